@@ -1,0 +1,48 @@
+# ccisac: the two commands a newcomer needs are `make demo` and `make test`.
+# Both create .venv on first use (make setup: idempotent, installs the exact pins).
+
+PYTHON   ?= python3.11
+VENV     ?= .venv
+PKGS     := ros_ws/src/ccisac_msgs_py ros_ws/src/ccisac_camera ros_ws/src/ccisac_bs
+STAMP    := $(VENV)/.ccisac-setup
+PYTEST_ARGS ?=
+
+# The venv prefix is an ament prefix: ros2-run layout, ament index, share/<pkg>/config.
+export AMENT_PREFIX_PATH := $(abspath $(VENV))
+export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
+export PATH := $(abspath $(VENV))/bin:$(PATH)
+export PIP_DISABLE_PIP_VERSION_CHECK := 1
+
+.PHONY: setup test lint demo lock clean help
+
+help:
+	@echo "make demo   - run the CC-ISAC graph (sets up .venv on first use)"
+	@echo "make test   - lint (ruff) and the full pytest suite"
+	@echo "make setup  - create .venv with the pinned requirements (idempotent)"
+	@echo "make lock   - rewrite requirements.lock from the working .venv"
+
+setup: $(STAMP)
+
+$(STAMP): requirements.lock $(foreach p,$(PKGS),$(p)/setup.py $(p)/setup.cfg $(p)/package.xml) tools/ament_develop.py
+	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (Python 3.11) on PATH"; exit 1; }
+	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install --quiet -r requirements.lock
+	$(VENV)/bin/python -m pip install --quiet --no-deps --no-build-isolation $(foreach p,$(PKGS),-e $(p))
+	$(VENV)/bin/python tools/ament_develop.py $(VENV) $(PKGS)
+	@touch $@
+
+lint: setup
+	$(VENV)/bin/ruff check .
+
+test: setup lint
+	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
+
+demo: setup
+	@$(VENV)/bin/python tools/demo.py
+
+lock: setup
+	$(VENV)/bin/python -m pip freeze --exclude-editable | tools/filter_lock.sh > requirements.lock.new
+	mv requirements.lock.new requirements.lock
+
+clean:
+	rm -rf $(VENV) build install log .pytest_cache .ruff_cache

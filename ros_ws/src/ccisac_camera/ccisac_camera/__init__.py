@@ -1,0 +1,1 @@
+"""CC-ISAC Task A: synthetic airspace, camera rendering, UAV detector, DeepSense 6G import, scene and camera nodes."""

@@ -1,0 +1,25 @@
+<?xml version="1.0"?>
+<?xml-model href="http://download.ros.org/schema/package_format3.xsd" schematypens="http://www.w3.org/2001/XMLSchema"?>
+<package format="3">
+  <name>ccisac_camera</name>
+  <version>0.1.0</version>
+  <description>CC-ISAC Task A: synthetic airspace, camera rendering, UAV detector, DeepSense 6G import, scene and camera nodes.</description>
+  <maintainer email="dev@ccisac.invalid">ccisac developers</maintainer>
+  <license>Apache-2.0</license>
+
+  <exec_depend>ccisac_msgs_py</exec_depend>
+  <exec_depend>rclpy</exec_depend>
+  <exec_depend>ament_index_python</exec_depend>
+  <exec_depend>std_msgs</exec_depend>
+  <exec_depend>sensor_msgs</exec_depend>
+  <exec_depend>nav_msgs</exec_depend>
+  <exec_depend>diagnostic_msgs</exec_depend>
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+
+  <test_depend>python3-pytest</test_depend>
+
+  <export>
+    <build_type>ament_python</build_type>
+  </export>
+</package>

@@ -1,0 +1,1 @@
+"""CC-ISAC topic contract: topics, QoS, frames, domain objects, conversions, MCAP schemas."""

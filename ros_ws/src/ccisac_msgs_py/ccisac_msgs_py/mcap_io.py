@@ -1,0 +1,144 @@
+"""Write and read rosbag2-compatible MCAP files for the CC-ISAC topics.
+
+Writer (what ``ros2 bag record -s mcap`` produces): profile ``ros2``; one schema per
+message type, named ``pkg/msg/Type``, encoding ``ros2msg``, data from
+:func:`ccisac_msgs_py.schemas.schema_text`; one channel per topic, message encoding
+``cdr``, metadata ``offered_qos_profiles`` (rosbag2 Jazzy YAML) and
+``topic_type_hash``. Chunked and zstd-compressed: a writer that dies mid-run leaves a
+file that readers can recover up to its last complete chunk, so keep chunks small
+(``DEFAULT_CHUNK_BYTES``).
+
+The low-level ``mcap.writer.Writer`` is used because ``mcap_ros2.writer.Writer`` does
+not write ``offered_qos_profiles`` (REFERENCE.md section 6).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from . import schemas
+from .topics import Durability, QosSpec, Reliability, Topic, by_name
+
+#: Chunk size [bytes]: ~0.5 s of the graph's state topics at 30 fps without full frames,
+#: so a killed recorder loses at most about that much.
+DEFAULT_CHUNK_BYTES = 256 * 1024
+
+# rmw's infinite duration (INT64_MAX ns) as rosbag2 writes it.
+_INFINITE = {"sec": 9223372036, "nsec": 854775807}
+
+
+def offered_qos_yaml(qos: QosSpec) -> str:
+    """The ``offered_qos_profiles`` channel metadata for one publisher, rosbag2 Jazzy format."""
+    rel = "reliable" if qos.reliability is Reliability.RELIABLE else "best_effort"
+    dur = "volatile" if qos.durability is Durability.VOLATILE else "transient_local"
+    inf = f"\n    sec: {_INFINITE['sec']}\n    nsec: {_INFINITE['nsec']}"
+    return (
+        f"- history: keep_last\n  depth: {qos.depth}\n  reliability: {rel}\n  durability: {dur}\n"
+        f"  deadline:{inf}\n  lifespan:{inf}\n  liveliness: automatic\n  liveliness_lease_duration:{inf}\n"
+        "  avoid_ros_namespace_conventions: false\n"
+    )
+
+
+class McapWriter:
+    """rosbag2-compatible MCAP writer. Use as a context manager.
+
+    ``write(topic, msg, log_time_ns)`` serialises a ROS message to CDR;
+    ``write_cdr(topic, data, log_time_ns)`` takes bytes already serialised (the raw
+    recorder). Channels and schemas are registered on first use of a topic.
+    """
+
+    def __init__(self, path: str | Path, *, chunk_size: int = DEFAULT_CHUNK_BYTES, compression: str = "zstd"):
+        self.path = Path(path)
+        self._fh = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
+        self._writer = Writer(self._fh, chunk_size=chunk_size, compression=comp)
+        self._writer.start(profile="ros2", library="ccisac")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._seq: dict[str, int] = {}
+        self.counts: dict[str, int] = {}
+        self._closed = False
+
+    def _channel(self, topic: Topic) -> int:
+        cid = self._channels.get(topic.name)
+        if cid is not None:
+            return cid
+        type_name = schemas.ros_type_name(topic.msg_type)
+        sid = self._schemas.get(type_name)
+        if sid is None:
+            sid = self._writer.register_schema(
+                name=type_name, encoding="ros2msg", data=schemas.schema_text(type_name).encode()
+            )
+            self._schemas[type_name] = sid
+        cid = self._writer.register_channel(
+            topic=topic.name,
+            message_encoding="cdr",
+            schema_id=sid,
+            metadata={"offered_qos_profiles": offered_qos_yaml(topic.qos), "topic_type_hash": schemas.type_hash(type_name)},
+        )
+        self._channels[topic.name] = cid
+        self._seq[topic.name] = 0
+        self.counts[topic.name] = 0
+        return cid
+
+    def write_cdr(self, topic: Topic, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        cid = self._channel(topic)
+        seq = self._seq[topic.name]
+        self._writer.add_message(
+            channel_id=cid, log_time=int(log_time_ns), data=bytes(data),
+            publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns), sequence=seq,
+        )
+        self._seq[topic.name] = seq + 1
+        self.counts[topic.name] += 1
+
+    def write(self, topic: Topic, msg, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        from rclpy.serialization import serialize_message
+
+        if not isinstance(msg, topic.msg_class):
+            raise TypeError(f"{topic.name}: expected {topic.msg_type}, got {type(msg).__name__}")
+        self.write_cdr(topic, serialize_message(msg), log_time_ns, publish_time_ns)
+
+    def close(self) -> None:
+        if not self._closed:
+            self._closed = True
+            self._writer.finish()
+            self._fh.close()
+
+    def __enter__(self) -> McapWriter:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+@dataclass(frozen=True)
+class RecordedMessage:
+    """One message read back: topic, type, CDR bytes and times [ns]."""
+
+    topic: str
+    msg_type: str
+    data: bytes
+    log_time_ns: int
+    publish_time_ns: int
+
+    def deserialize(self):
+        """The ROS message (via rclpy's CDR deserialiser and the contract's type for this topic)."""
+        from rclpy.serialization import deserialize_message
+
+        return deserialize_message(self.data, by_name(self.topic).msg_class)
+
+
+def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator[RecordedMessage]:
+    """Iterate the messages of an MCAP file in log-time order (optionally only ``topics``)."""
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+            yield RecordedMessage(
+                topic=channel.topic, msg_type=schema.name if schema else "", data=message.data,
+                log_time_ns=message.log_time, publish_time_ns=message.publish_time,
+            )

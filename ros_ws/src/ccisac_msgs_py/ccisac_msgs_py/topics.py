@@ -1,0 +1,172 @@
+"""Every topic of the CC-ISAC graph with its message type and QoS: the one place they are named.
+
+QoS policy (plain data here, so offline tools can read it without rclpy):
+
+* ``SENSOR``: best effort, keep last 5, volatile. Full camera frames only: a lost
+  frame is fine, the next one replaces it, and a slow subscriber must not stall the
+  camera.
+* ``STATE``: reliable, keep last 50, volatile. Everything a lost message would lose
+  state for: truth (the echo synthesiser and evaluation need every instant),
+  detections and crops (the VSI of that frame), VSI/ESI (MMFE history), MSI, beam
+  decisions and resources (the record of the run). 50 messages is 1.7 s at 30 fps,
+  enough to ride out a stalled subscriber without unbounded memory.
+* ``DIAGNOSTICS``: reliable, keep last 10, volatile (``/diagnostics``, the ROS convention).
+
+Run ``ccisac-topics`` to print the table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import enum
+import json
+import sys
+from dataclasses import asdict, dataclass
+
+
+class Reliability(enum.Enum):
+    RELIABLE = "reliable"
+    BEST_EFFORT = "best_effort"
+
+
+class Durability(enum.Enum):
+    VOLATILE = "volatile"
+    TRANSIENT_LOCAL = "transient_local"
+
+
+@dataclass(frozen=True)
+class QosSpec:
+    """A QoS profile as data (history is always keep-last ``depth``)."""
+
+    name: str
+    reliability: Reliability
+    durability: Durability
+    depth: int
+
+    def to_rclpy(self):
+        """The equivalent ``rclpy.qos.QoSProfile`` (imports rclpy on first use)."""
+        from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+        return QoSProfile(
+            history=HistoryPolicy.KEEP_LAST,
+            depth=self.depth,
+            reliability=(
+                ReliabilityPolicy.RELIABLE if self.reliability is Reliability.RELIABLE else ReliabilityPolicy.BEST_EFFORT
+            ),
+            durability=(
+                DurabilityPolicy.VOLATILE if self.durability is Durability.VOLATILE else DurabilityPolicy.TRANSIENT_LOCAL
+            ),
+        )
+
+
+SENSOR = QosSpec("sensor", Reliability.BEST_EFFORT, Durability.VOLATILE, 5)
+STATE = QosSpec("state", Reliability.RELIABLE, Durability.VOLATILE, 50)
+DIAGNOSTICS = QosSpec("diagnostics", Reliability.RELIABLE, Durability.VOLATILE, 10)
+
+
+@dataclass(frozen=True)
+class Topic:
+    """One topic: its name, ROS message type (``pkg/msg/Type``), QoS and what it carries."""
+
+    name: str
+    msg_type: str
+    qos: QosSpec
+    publisher: str
+    description: str
+
+    @property
+    def msg_class(self):
+        """The Python message class (imports the ROS message package)."""
+        import importlib
+
+        pkg, _, cls = self.msg_type.split("/")
+        return getattr(importlib.import_module(f"{pkg}.msg"), cls)
+
+
+TRUTH = Topic(
+    "/ccisac/truth", "nav_msgs/msg/Odometry", STATE, "scene_node",
+    "UAV ground truth in bs_enu: position [m], attitude, velocity (twist in the uav body frame)",
+)
+TRUTH_CAMERA = Topic(
+    "/ccisac/truth/camera", "sensor_msgs/msg/JointState", STATE, "scene_node",
+    "UAV ground truth in the camera: in_view, normalised box, visible fraction, flight id, frame index",
+)
+IMAGE = Topic(
+    "/ccisac/camera/image", "sensor_msgs/msg/Image", SENSOR, "camera_node",
+    "full camera frame, rgb8 (optional, large)",
+)
+IMAGE_COMPRESSED = Topic(
+    "/ccisac/camera/image/compressed", "sensor_msgs/msg/CompressedImage", SENSOR, "camera_node",
+    "full camera frame, JPEG (optional)",
+)
+DETECTION = Topic(
+    "/ccisac/camera/detection", "sensor_msgs/msg/JointState", STATE, "camera_node",
+    "detector output, eq. (9): detected, x_c, y_c, w, h, score",
+)
+CROP = Topic(
+    "/ccisac/camera/crop", "sensor_msgs/msg/Image", STATE, "camera_node",
+    "UAV crop of eq. (10) resized to 64x64, rgb8",
+)
+VSI = Topic(
+    "/ccisac/vsi", "sensor_msgs/msg/JointState", STATE, "v2eda_node",
+    "visual sensing information: valid, theta [rad], phi [rad], score",
+)
+ESI = Topic(
+    "/ccisac/bs/esi", "sensor_msgs/msg/JointState", STATE, "bs_node",
+    "echo sensing information: valid, theta, phi [rad], radial velocity [m/s], range [m], SNR [dB]",
+)
+MSI = Topic(
+    "/ccisac/bs/msi", "sensor_msgs/msg/JointState", STATE, "bs_node",
+    "multimodal sensing information: valid, method, theta, phi [rad], fallback",
+)
+BEAM = Topic(
+    "/ccisac/bs/beam", "sensor_msgs/msg/JointState", STATE, "bs_node",
+    "beam decision per slot: level, m_h, m_v, beams scanned, phase, hit, stage",
+)
+RESOURCES = Topic(
+    "/ccisac/bs/resources", "sensor_msgs/msg/JointState", STATE, "bs_node",
+    "T_sens / T_comm [ms] per half-frame, paper numerology and 3GPP FR2 case D",
+)
+DIAGNOSTICS_TOPIC = Topic(
+    "/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", DIAGNOSTICS, "every node",
+    "counters (received, published, rejected, fallbacks) and stage latencies",
+)
+
+#: Every topic of the graph, in pipeline order.
+ALL_TOPICS: tuple[Topic, ...] = (
+    TRUTH, TRUTH_CAMERA, IMAGE, IMAGE_COMPRESSED, DETECTION, CROP, VSI, ESI, MSI, BEAM, RESOURCES, DIAGNOSTICS_TOPIC,
+)
+_BY_NAME = {t.name: t for t in ALL_TOPICS}
+
+
+def by_name(name: str) -> Topic:
+    """The contract entry for a topic name; ``KeyError`` naming the known topics otherwise."""
+    try:
+        return _BY_NAME[name]
+    except KeyError:
+        raise KeyError(f"topic {name!r} is not in the ccisac contract; known: {sorted(_BY_NAME)}") from None
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``ccisac-topics``: print the topic contract (names, types, QoS)."""
+    parser = argparse.ArgumentParser(prog="ccisac-topics", description="Print the CC-ISAC topic contract.")
+    parser.add_argument("--json", action="store_true", help="machine-readable output")
+    args = parser.parse_args(argv)
+    if args.json:
+        rows = []
+        for t in ALL_TOPICS:
+            row = asdict(t)
+            row["qos"] = {**asdict(t.qos), "reliability": t.qos.reliability.value, "durability": t.qos.durability.value}
+            rows.append(row)
+        json.dump(rows, sys.stdout, indent=2)
+        print()
+        return 0
+    width = max(len(t.name) for t in ALL_TOPICS)
+    for t in ALL_TOPICS:
+        q = t.qos
+        print(f"{t.name:<{width}}  {t.msg_type:<38} {q.reliability.value:<11} depth {q.depth:<3} {t.publisher:<12} {t.description}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
