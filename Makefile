@@ -13,17 +13,18 @@ export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
 export PATH := $(abspath $(VENV))/bin:$(PATH)
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: setup test lint demo lock clean help
+.PHONY: setup test test-reliability lint demo lock clean help
 
 help:
 	@echo "make demo   - run the CC-ISAC graph (sets up .venv on first use)"
 	@echo "make test   - lint (ruff) and the full pytest suite"
+	@echo "make test-reliability - only the fault-injection / recovery tests"
 	@echo "make setup  - create .venv with the pinned requirements (idempotent)"
 	@echo "make lock   - rewrite requirements.lock from the working .venv"
 
 setup: $(STAMP)
 
-$(STAMP): requirements.lock $(foreach p,$(PKGS),$(p)/setup.py $(p)/setup.cfg $(p)/package.xml) tools/ament_develop.py
+$(STAMP): requirements.lock tools/ament_develop.py $(foreach p,$(PKGS),$(p)/setup.py $(p)/setup.cfg $(p)/package.xml $(wildcard $(p)/config/*.yaml $(p)/weights/*))
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (Python 3.11) on PATH"; exit 1; }
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet -r requirements.lock
@@ -36,6 +37,9 @@ lint: setup
 
 test: setup lint
 	$(VENV)/bin/python -m pytest $(PYTEST_ARGS)
+
+test-reliability: setup
+	$(VENV)/bin/python -m pytest -m reliability $(PYTEST_ARGS)
 
 demo: setup
 	@$(VENV)/bin/python tools/demo.py

@@ -79,7 +79,12 @@ RECORD_FIELDS: dict[str, tuple[str, ...]] = {
     "msi": ("valid", "method", "theta_rad", "phi_rad", "fallback"),
     "beam": ("level", "m_h", "m_v", "beams_scanned", "phase", "hit", "stage"),
     "resources": (
-        "beams", "t_sens_paper_ms", "t_comm_paper_ms", "t_sens_fr2_ms", "t_comm_fr2_ms", "half_frames_fr2",
+        "beams",
+        "t_sens_paper_ms",
+        "t_comm_paper_ms",
+        "t_sens_fr2_ms",
+        "t_comm_fr2_ms",
+        "half_frames_fr2",
     ),
 }
 
@@ -120,7 +125,9 @@ def _record_from_msg(kind: str, msg) -> tuple[int, dict]:
         raise ContractError(f"{kind}: expected {len(names)} values in position, got {len(msg.position)}")
     for extra in ("velocity", "effort"):
         if len(getattr(msg, extra)) not in (0, len(names)):
-            raise ContractError(f"{kind}: expected {extra} empty or of length {len(names)}, got {len(getattr(msg, extra))}")
+            raise ContractError(
+                f"{kind}: expected {extra} empty or of length {len(names)}, got {len(getattr(msg, extra))}"
+            )
     if msg.header.frame_id != RECORD_FRAMES[kind]:
         raise ContractError(f"{kind}: expected header.frame_id {RECORD_FRAMES[kind]!r}, got {msg.header.frame_id!r}")
     values = {}
@@ -144,8 +151,13 @@ def detection_to_msg(det: Detection) -> JointState:
 def detection_from_msg(msg: JointState) -> Detection:
     stamp, v = _record_from_msg("detection", msg)
     return Detection(
-        stamp_ns=stamp, detected=_flag("detection", "detected", v["detected"]),
-        x_c=v["x_c"], y_c=v["y_c"], w=v["w"], h=v["h"], score=v["score"],
+        stamp_ns=stamp,
+        detected=_flag("detection", "detected", v["detected"]),
+        x_c=v["x_c"],
+        y_c=v["y_c"],
+        w=v["w"],
+        h=v["h"],
+        score=v["score"],
     )
 
 
@@ -155,8 +167,13 @@ def vsi_to_msg(vsi: VSI) -> JointState:
 
 def vsi_from_msg(msg: JointState) -> VSI:
     stamp, v = _record_from_msg("vsi", msg)
-    return VSI(stamp_ns=stamp, valid=_flag("vsi", "valid", v["valid"]),
-               theta_rad=v["theta_rad"], phi_rad=v["phi_rad"], score=v["score"])
+    return VSI(
+        stamp_ns=stamp,
+        valid=_flag("vsi", "valid", v["valid"]),
+        theta_rad=v["theta_rad"],
+        phi_rad=v["phi_rad"],
+        score=v["score"],
+    )
 
 
 def esi_to_msg(esi: ESI) -> JointState:
@@ -166,8 +183,13 @@ def esi_to_msg(esi: ESI) -> JointState:
 def esi_from_msg(msg: JointState) -> ESI:
     stamp, v = _record_from_msg("esi", msg)
     return ESI(
-        stamp_ns=stamp, valid=_flag("esi", "valid", v["valid"]), theta_rad=v["theta_rad"], phi_rad=v["phi_rad"],
-        radial_velocity_mps=v["radial_velocity_mps"], range_m=v["range_m"], snr_db=v["snr_db"],
+        stamp_ns=stamp,
+        valid=_flag("esi", "valid", v["valid"]),
+        theta_rad=v["theta_rad"],
+        phi_rad=v["phi_rad"],
+        radial_velocity_mps=v["radial_velocity_mps"],
+        range_m=v["range_m"],
+        snr_db=v["snr_db"],
     )
 
 
@@ -178,8 +200,12 @@ def msi_to_msg(msi: MSI) -> JointState:
 def msi_from_msg(msg: JointState) -> MSI:
     stamp, v = _record_from_msg("msi", msg)
     return MSI(
-        stamp_ns=stamp, valid=_flag("msi", "valid", v["valid"]), method=v["method"],
-        theta_rad=v["theta_rad"], phi_rad=v["phi_rad"], fallback=_flag("msi", "fallback", v["fallback"]),
+        stamp_ns=stamp,
+        valid=_flag("msi", "valid", v["valid"]),
+        method=v["method"],
+        theta_rad=v["theta_rad"],
+        phi_rad=v["phi_rad"],
+        fallback=_flag("msi", "fallback", v["fallback"]),
     )
 
 
@@ -190,8 +216,14 @@ def beam_to_msg(beam: BeamDecision) -> JointState:
 def beam_from_msg(msg: JointState) -> BeamDecision:
     stamp, v = _record_from_msg("beam", msg)
     return BeamDecision(
-        stamp_ns=stamp, level=v["level"], m_h=v["m_h"], m_v=v["m_v"], beams_scanned=v["beams_scanned"],
-        phase=v["phase"], hit=_flag("beam", "hit", v["hit"]), stage=v["stage"],
+        stamp_ns=stamp,
+        level=v["level"],
+        m_h=v["m_h"],
+        m_v=v["m_v"],
+        beams_scanned=v["beams_scanned"],
+        phase=v["phase"],
+        hit=_flag("beam", "hit", v["hit"]),
+        stage=v["stage"],
     )
 
 
@@ -234,9 +266,18 @@ def truth_to_msgs(truth: UAVTruth) -> tuple[Odometry, JointState]:
     lin.x, lin.y, lin.z = (float(c) for c in vb)
     xc, yc, w, h = truth.box_xywh
     cam = _record_to_msg(
-        "truth_camera", truth.stamp_ns,
-        {"in_view": truth.in_view, "x_c": xc, "y_c": yc, "w": w, "h": h, "visible_fraction": truth.visible_fraction,
-         "flight_id": truth.flight_id, "frame_index": truth.frame_index},
+        "truth_camera",
+        truth.stamp_ns,
+        {
+            "in_view": truth.in_view,
+            "x_c": xc,
+            "y_c": yc,
+            "w": w,
+            "h": h,
+            "visible_fraction": truth.visible_fraction,
+            "flight_id": truth.flight_id,
+            "frame_index": truth.frame_index,
+        },
     )
     return odom, cam
 
@@ -277,7 +318,9 @@ def truth_from_msgs(odom: Odometry, camera: JointState | None) -> UAVTruth:
         kw = dict(
             in_view=_flag("truth_camera", "in_view", c["in_view"]),
             box_xywh=(c["x_c"], c["y_c"], c["w"], c["h"]),
-            visible_fraction=c["visible_fraction"], flight_id=c["flight_id"], frame_index=c["frame_index"],
+            visible_fraction=c["visible_fraction"],
+            flight_id=c["flight_id"],
+            frame_index=c["frame_index"],
         )
     return UAVTruth(stamp_ns=stamp, position_enu_m=(p.x, p.y, p.z), velocity_enu_mps=v_enu, attitude_xyzw=q, **kw)
 
@@ -320,8 +363,9 @@ def rgb_from_image_msg(msg: Image, *, expect_hw: tuple[int, int] | None = None) 
         raise ContractError(f"image.step: expected >= {3 * w} bytes for width {w}, got {msg.step}")
     if len(msg.data) != msg.step * h:
         raise ContractError(f"image.data: expected step*height = {msg.step * h} bytes, got {len(msg.data)}")
-    buf = np.frombuffer(bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray, memoryview)) else msg.data,
-                        dtype=np.uint8)
+    buf = np.frombuffer(
+        bytes(msg.data) if not isinstance(msg.data, (bytes, bytearray, memoryview)) else msg.data, dtype=np.uint8
+    )
     arr = buf.reshape(h, msg.step)[:, : 3 * w].reshape(h, w, 3)
     if msg.encoding == "bgr8":
         arr = arr[..., ::-1]
@@ -337,3 +381,42 @@ def crop_from_msg(msg: Image) -> Crop:
 
     stamp, rgb = rgb_from_image_msg(msg, expect_hw=(CROP_SIZE_PX, CROP_SIZE_PX))
     return Crop(stamp_ns=stamp, image=rgb)
+
+
+# ---------------------------------------------------------------------------------------
+# one decoder per contract topic
+
+
+def truth_camera_from_msg(msg: JointState) -> tuple[int, dict]:
+    """The camera-side truth record alone: (stamp_ns, validated field values)."""
+    stamp, v = _record_from_msg("truth_camera", msg)
+    _flag("truth_camera", "in_view", v["in_view"])
+    return stamp, v
+
+
+def _image_stamp(msg) -> int:
+    return rgb_from_image_msg(msg)[0]
+
+
+def _compressed_stamp(msg) -> int:
+    if msg.format.split(";")[0].strip().lower() not in ("jpeg", "jpg", "png", "rgb8; jpeg compressed rgb8"):
+        raise ContractError(f"image/compressed.format: expected 'jpeg' or 'png', got {msg.format!r}")
+    if not msg.data:
+        raise ContractError("image/compressed.data: empty")
+    return stamp_from_msg(msg.header.stamp)
+
+
+#: topic name -> function decoding (and validating) one message of it.
+DECODERS = {
+    "/ccisac/truth": truth_from_odometry,
+    "/ccisac/truth/camera": truth_camera_from_msg,
+    "/ccisac/camera/image": _image_stamp,
+    "/ccisac/camera/image/compressed": _compressed_stamp,
+    "/ccisac/camera/detection": detection_from_msg,
+    "/ccisac/camera/crop": crop_from_msg,
+    "/ccisac/vsi": vsi_from_msg,
+    "/ccisac/bs/esi": esi_from_msg,
+    "/ccisac/bs/msi": msi_from_msg,
+    "/ccisac/bs/beam": beam_from_msg,
+    "/ccisac/bs/resources": resources_from_msg,
+}

@@ -82,8 +82,7 @@ class AngleWindow:
             raise ValueError(f"AngleWindow: bounds must be finite, got {vals}")
         if not self.theta_min_rad < self.theta_max_rad:
             raise ValueError(
-                f"AngleWindow: theta_min_rad ({self.theta_min_rad}) must be < theta_max_rad "
-                f"({self.theta_max_rad})"
+                f"AngleWindow: theta_min_rad ({self.theta_min_rad}) must be < theta_max_rad ({self.theta_max_rad})"
             )
         if not -math.pi / 2 <= self.phi_min_rad < self.phi_max_rad <= math.pi / 2:
             raise ValueError(

@@ -79,7 +79,10 @@ class McapWriter:
             topic=topic.name,
             message_encoding="cdr",
             schema_id=sid,
-            metadata={"offered_qos_profiles": offered_qos_yaml(topic.qos), "topic_type_hash": schemas.type_hash(type_name)},
+            metadata={
+                "offered_qos_profiles": offered_qos_yaml(topic.qos),
+                "topic_type_hash": schemas.type_hash(type_name),
+            },
         )
         self._channels[topic.name] = cid
         self._seq[topic.name] = 0
@@ -90,8 +93,11 @@ class McapWriter:
         cid = self._channel(topic)
         seq = self._seq[topic.name]
         self._writer.add_message(
-            channel_id=cid, log_time=int(log_time_ns), data=bytes(data),
-            publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns), sequence=seq,
+            channel_id=cid,
+            log_time=int(log_time_ns),
+            data=bytes(data),
+            publish_time=int(log_time_ns if publish_time_ns is None else publish_time_ns),
+            sequence=seq,
         )
         self._seq[topic.name] = seq + 1
         self.counts[topic.name] += 1
@@ -139,6 +145,9 @@ def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator
         reader = make_reader(fh)
         for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
             yield RecordedMessage(
-                topic=channel.topic, msg_type=schema.name if schema else "", data=message.data,
-                log_time_ns=message.log_time, publish_time_ns=message.publish_time,
+                topic=channel.topic,
+                msg_type=schema.name if schema else "",
+                data=message.data,
+                log_time_ns=message.log_time,
+                publish_time_ns=message.publish_time,
             )

@@ -45,7 +45,7 @@ def _share_file(pkg: str, name: str, suffix: str) -> Path:
     return path
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def msg_text(type_name: str) -> str:
     """The ``.msg`` text of one type, as installed."""
     pkg, name = _split_type(type_name)
@@ -76,7 +76,7 @@ def dependencies(type_name: str) -> list[str]:
     return out
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def schema_text(type_name: str) -> str:
     """The rosbag2 ``ros2msg`` schema of ``type_name``: its text, then every dependency's."""
     pkg, name = _split_type(type_name)
@@ -95,7 +95,7 @@ def schema_text(type_name: str) -> str:
     return "\n".join(parts) + "\n"
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def type_hash(type_name: str) -> str:
     """RIHS01 hash of ``type_name`` from its installed type description (``RIHS01_<hex>``)."""
     pkg, name = _split_type(type_name)

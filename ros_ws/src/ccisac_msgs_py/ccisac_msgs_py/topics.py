@@ -51,10 +51,14 @@ class QosSpec:
             history=HistoryPolicy.KEEP_LAST,
             depth=self.depth,
             reliability=(
-                ReliabilityPolicy.RELIABLE if self.reliability is Reliability.RELIABLE else ReliabilityPolicy.BEST_EFFORT
+                ReliabilityPolicy.RELIABLE
+                if self.reliability is Reliability.RELIABLE
+                else ReliabilityPolicy.BEST_EFFORT
             ),
             durability=(
-                DurabilityPolicy.VOLATILE if self.durability is Durability.VOLATILE else DurabilityPolicy.TRANSIENT_LOCAL
+                DurabilityPolicy.VOLATILE
+                if self.durability is Durability.VOLATILE
+                else DurabilityPolicy.TRANSIENT_LOCAL
             ),
         )
 
@@ -84,57 +88,104 @@ class Topic:
 
 
 TRUTH = Topic(
-    "/ccisac/truth", "nav_msgs/msg/Odometry", STATE, "scene_node",
+    "/ccisac/truth",
+    "nav_msgs/msg/Odometry",
+    STATE,
+    "scene_node",
     "UAV ground truth in bs_enu: position [m], attitude, velocity (twist in the uav body frame)",
 )
 TRUTH_CAMERA = Topic(
-    "/ccisac/truth/camera", "sensor_msgs/msg/JointState", STATE, "scene_node",
+    "/ccisac/truth/camera",
+    "sensor_msgs/msg/JointState",
+    STATE,
+    "scene_node",
     "UAV ground truth in the camera: in_view, normalised box, visible fraction, flight id, frame index",
 )
 IMAGE = Topic(
-    "/ccisac/camera/image", "sensor_msgs/msg/Image", SENSOR, "camera_node",
+    "/ccisac/camera/image",
+    "sensor_msgs/msg/Image",
+    SENSOR,
+    "camera_node",
     "full camera frame, rgb8 (optional, large)",
 )
 IMAGE_COMPRESSED = Topic(
-    "/ccisac/camera/image/compressed", "sensor_msgs/msg/CompressedImage", SENSOR, "camera_node",
+    "/ccisac/camera/image/compressed",
+    "sensor_msgs/msg/CompressedImage",
+    SENSOR,
+    "camera_node",
     "full camera frame, JPEG (optional)",
 )
 DETECTION = Topic(
-    "/ccisac/camera/detection", "sensor_msgs/msg/JointState", STATE, "camera_node",
+    "/ccisac/camera/detection",
+    "sensor_msgs/msg/JointState",
+    STATE,
+    "camera_node",
     "detector output, eq. (9): detected, x_c, y_c, w, h, score",
 )
 CROP = Topic(
-    "/ccisac/camera/crop", "sensor_msgs/msg/Image", STATE, "camera_node",
+    "/ccisac/camera/crop",
+    "sensor_msgs/msg/Image",
+    STATE,
+    "camera_node",
     "UAV crop of eq. (10) resized to 64x64, rgb8",
 )
 VSI = Topic(
-    "/ccisac/vsi", "sensor_msgs/msg/JointState", STATE, "v2eda_node",
+    "/ccisac/vsi",
+    "sensor_msgs/msg/JointState",
+    STATE,
+    "v2eda_node",
     "visual sensing information: valid, theta [rad], phi [rad], score",
 )
 ESI = Topic(
-    "/ccisac/bs/esi", "sensor_msgs/msg/JointState", STATE, "bs_node",
+    "/ccisac/bs/esi",
+    "sensor_msgs/msg/JointState",
+    STATE,
+    "bs_node",
     "echo sensing information: valid, theta, phi [rad], radial velocity [m/s], range [m], SNR [dB]",
 )
 MSI = Topic(
-    "/ccisac/bs/msi", "sensor_msgs/msg/JointState", STATE, "bs_node",
+    "/ccisac/bs/msi",
+    "sensor_msgs/msg/JointState",
+    STATE,
+    "bs_node",
     "multimodal sensing information: valid, method, theta, phi [rad], fallback",
 )
 BEAM = Topic(
-    "/ccisac/bs/beam", "sensor_msgs/msg/JointState", STATE, "bs_node",
+    "/ccisac/bs/beam",
+    "sensor_msgs/msg/JointState",
+    STATE,
+    "bs_node",
     "beam decision per slot: level, m_h, m_v, beams scanned, phase, hit, stage",
 )
 RESOURCES = Topic(
-    "/ccisac/bs/resources", "sensor_msgs/msg/JointState", STATE, "bs_node",
+    "/ccisac/bs/resources",
+    "sensor_msgs/msg/JointState",
+    STATE,
+    "bs_node",
     "T_sens / T_comm [ms] per half-frame, paper numerology and 3GPP FR2 case D",
 )
 DIAGNOSTICS_TOPIC = Topic(
-    "/diagnostics", "diagnostic_msgs/msg/DiagnosticArray", DIAGNOSTICS, "every node",
+    "/diagnostics",
+    "diagnostic_msgs/msg/DiagnosticArray",
+    DIAGNOSTICS,
+    "every node",
     "counters (received, published, rejected, fallbacks) and stage latencies",
 )
 
 #: Every topic of the graph, in pipeline order.
 ALL_TOPICS: tuple[Topic, ...] = (
-    TRUTH, TRUTH_CAMERA, IMAGE, IMAGE_COMPRESSED, DETECTION, CROP, VSI, ESI, MSI, BEAM, RESOURCES, DIAGNOSTICS_TOPIC,
+    TRUTH,
+    TRUTH_CAMERA,
+    IMAGE,
+    IMAGE_COMPRESSED,
+    DETECTION,
+    CROP,
+    VSI,
+    ESI,
+    MSI,
+    BEAM,
+    RESOURCES,
+    DIAGNOSTICS_TOPIC,
 )
 _BY_NAME = {t.name: t for t in ALL_TOPICS}
 
@@ -164,7 +215,8 @@ def main(argv: list[str] | None = None) -> int:
     width = max(len(t.name) for t in ALL_TOPICS)
     for t in ALL_TOPICS:
         q = t.qos
-        print(f"{t.name:<{width}}  {t.msg_type:<38} {q.reliability.value:<11} depth {q.depth:<3} {t.publisher:<12} {t.description}")
+        qos = f"{q.reliability.value:<11} depth {q.depth:<3}"
+        print(f"{t.name:<{width}}  {t.msg_type:<38} {qos} {t.publisher:<12} {t.description}")
     return 0
 
 

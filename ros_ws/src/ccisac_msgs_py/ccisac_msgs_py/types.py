@@ -97,7 +97,7 @@ class Method(enum.IntEnum):
         return self.name.lower().replace("_", "-")
 
     @classmethod
-    def from_cli_name(cls, name: str) -> "Method":
+    def from_cli_name(cls, name: str) -> Method:
         for m in cls:
             if m.cli_name == name:
                 return m
@@ -215,7 +215,7 @@ class Detection:
             raise ContractError(f"{o}.score: a 'no detection' carries score 0, got {self.score}")
 
     @classmethod
-    def none(cls, stamp_ns: int) -> "Detection":
+    def none(cls, stamp_ns: int) -> Detection:
         """The explicit "no detection" for a frame."""
         return cls(stamp_ns=stamp_ns, detected=False)
 
@@ -339,7 +339,9 @@ class MSI:
         try:
             object.__setattr__(self, "method", Method(int(_finite(o, "method", self.method))))
         except ValueError:
-            raise ContractError(f"{o}.method: expected one of {[int(m) for m in Method]}, got {self.method!r}") from None
+            raise ContractError(
+                f"{o}.method: expected one of {[int(m) for m in Method]}, got {self.method!r}"
+            ) from None
         th, ph = _angles(o, self.theta_rad, self.phi_rad, self.valid)
         object.__setattr__(self, "theta_rad", th)
         object.__setattr__(self, "phi_rad", ph)
@@ -375,7 +377,9 @@ class BeamDecision:
         object.__setattr__(self, "level", s)
         object.__setattr__(self, "m_h", _int_in_range(o, "m_h", self.m_h, 1, 2**s))
         object.__setattr__(self, "m_v", _int_in_range(o, "m_v", self.m_v, 1, 2**s))
-        object.__setattr__(self, "beams_scanned", _int_in_range(o, "beams_scanned", self.beams_scanned, 0, 4**LEVEL_MAX))
+        object.__setattr__(
+            self, "beams_scanned", _int_in_range(o, "beams_scanned", self.beams_scanned, 0, 4**LEVEL_MAX)
+        )
         try:
             object.__setattr__(self, "phase", Phase(_int_in_range(o, "phase", self.phase, 0, 255)))
         except ValueError:
@@ -384,7 +388,9 @@ class BeamDecision:
         try:
             object.__setattr__(self, "stage", ScanStage(_int_in_range(o, "stage", self.stage, 0, 255)))
         except ValueError:
-            raise ContractError(f"{o}.stage: expected one of {[int(p) for p in ScanStage]}, got {self.stage!r}") from None
+            raise ContractError(
+                f"{o}.stage: expected one of {[int(p) for p in ScanStage]}, got {self.stage!r}"
+            ) from None
 
 
 @dataclass(frozen=True)
@@ -410,4 +416,6 @@ class SlotResources:
         object.__setattr__(self, "beams", _int_in_range(o, "beams", self.beams, 0, 4**LEVEL_MAX))
         for name in ("t_sens_paper_ms", "t_comm_paper_ms", "t_sens_fr2_ms", "t_comm_fr2_ms"):
             object.__setattr__(self, name, _in_range(o, name, getattr(self, name), 0.0, 1e6))
-        object.__setattr__(self, "half_frames_fr2", _int_in_range(o, "half_frames_fr2", self.half_frames_fr2, 0, 4**LEVEL_MAX))
+        object.__setattr__(
+            self, "half_frames_fr2", _int_in_range(o, "half_frames_fr2", self.half_frames_fr2, 0, 4**LEVEL_MAX)
+        )

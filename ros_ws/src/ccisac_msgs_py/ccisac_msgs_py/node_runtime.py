@@ -1,0 +1,224 @@
+"""What every CC-ISAC node shares: YAML defaults, validated parameters, diagnostics, main().
+
+* Parameters: each node declares a list of :class:`Param` (name, default from its YAML
+  file in ``share/<pkg>/config/<node>.yaml``, allowed range or choices, description).
+  :func:`declare_parameters` declares them with ROS descriptors (so ranges show in
+  ``ros2 param describe``) and validates the values actually given (YAML, ``--ros-args
+  -p``); a bad value raises :class:`ParameterError` naming the parameter and the
+  allowed range, and :func:`run_node` turns that into a clear message and exit code 2.
+* Diagnostics: :class:`Diagnostics` keeps counters (received, published, rejected,
+  fallbacks, ...) and per-stage latencies and publishes a
+  ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` once a second.
+* :class:`RateLimitedLog`: one log line per key per interval, with the count of what
+  was suppressed, so hostile input cannot flood the log.
+* :func:`run_node`: init, construct, spin, clean shutdown on SIGINT/SIGTERM.
+"""
+
+from __future__ import annotations
+
+import math
+import signal
+import sys
+import time
+from collections import defaultdict, deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+from . import topics
+from .paths import config_file
+
+
+class ParameterError(ValueError):
+    """An invalid node parameter (name, value and the allowed range in the message)."""
+
+
+def load_defaults(path: str | Path, node_name: str) -> dict:
+    """The ``ros__parameters`` of ``node_name`` in a ROS parameter YAML file, flattened to dotted keys."""
+    with open(path) as fh:
+        doc = yaml.safe_load(fh) or {}
+    try:
+        params = doc[node_name]["ros__parameters"]
+    except (KeyError, TypeError):
+        raise ParameterError(f"{path}: expected '{node_name}: ros__parameters:' at the top level") from None
+    out: dict = {}
+
+    def flatten(prefix: str, d: dict) -> None:
+        for k, v in d.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict):
+                flatten(key + ".", v)
+            else:
+                out[key] = v
+
+    flatten("", params)
+    return out
+
+
+def node_defaults(package: str, node_name: str) -> dict:
+    """The installed defaults of a node (``share/<package>/config/<node_name>.yaml``)."""
+    return load_defaults(config_file(package, node_name), node_name)
+
+
+@dataclass(frozen=True)
+class Param:
+    """One node parameter: allowed ``[lo, hi]`` for numbers, ``choices`` for strings."""
+
+    name: str
+    description: str
+    lo: float | None = None
+    hi: float | None = None
+    choices: tuple[str, ...] | None = None
+
+    def check(self, value):
+        if self.choices is not None:
+            if value not in self.choices:
+                raise ParameterError(f"parameter '{self.name}': expected one of {list(self.choices)}, got {value!r}")
+            return value
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            if self.lo is None and self.hi is None:
+                return value
+            raise ParameterError(f"parameter '{self.name}': expected a number in [{self.lo}, {self.hi}], got {value!r}")
+        if (
+            not math.isfinite(value)
+            or (self.lo is not None and value < self.lo)
+            or (self.hi is not None and value > self.hi)
+        ):
+            raise ParameterError(f"parameter '{self.name}': expected a value in [{self.lo}, {self.hi}], got {value!r}")
+        return value
+
+
+def declare_parameters(node, specs: Sequence[Param], defaults: dict) -> dict:
+    """Declare ``specs`` on an rclpy node with ``defaults``; return the validated values by name."""
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+    values = {}
+    for spec in specs:
+        if spec.name not in defaults:
+            raise ParameterError(f"parameter '{spec.name}': no default in the node's YAML file")
+        default = defaults[spec.name]
+        desc = ParameterDescriptor(description=spec.description)
+        if spec.choices is not None:
+            desc.additional_constraints = f"one of {list(spec.choices)}"
+        elif isinstance(default, float) and spec.lo is not None and spec.hi is not None:
+            desc.additional_constraints = f"[{spec.lo}, {spec.hi}]"
+        elif isinstance(default, int) and not isinstance(default, bool) and spec.lo is not None and spec.hi is not None:
+            desc.integer_range = [IntegerRange(from_value=int(spec.lo), to_value=int(spec.hi), step=0)]
+        if isinstance(default, float) and spec.lo is not None and spec.hi is not None:
+            desc.floating_point_range = [FloatingPointRange(from_value=float(spec.lo), to_value=float(spec.hi))]
+        try:
+            node.declare_parameter(spec.name, default, desc)
+        except Exception as exc:  # rclpy raises InvalidParameterValueException for out-of-range overrides
+            raise ParameterError(f"parameter '{spec.name}': {exc}") from None
+        values[spec.name] = spec.check(node.get_parameter(spec.name).value)
+    return values
+
+
+class RateLimitedLog:
+    """Log at most one line per key per ``interval_s``; report how many were suppressed."""
+
+    def __init__(self, logger, interval_s: float = 5.0):
+        self._logger = logger
+        self._interval = interval_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = defaultdict(int)
+
+    def warn(self, key: str, text: str) -> None:
+        now = time.monotonic()
+        if now - self._last.get(key, -math.inf) >= self._interval:
+            n = self._suppressed.pop(key, 0)
+            suffix = f" ({n} similar suppressed)" if n else ""
+            self._logger.warning(f"{text}{suffix}")
+            self._last[key] = now
+        else:
+            self._suppressed[key] += 1
+
+
+class Diagnostics:
+    """Counters and stage latencies of one node, published on ``/diagnostics`` at 1 Hz."""
+
+    WINDOW = 512  # latency samples kept per stage
+
+    def __init__(self, node, period_s: float = 1.0):
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self._node = node
+        self.counters: dict[str, int] = defaultdict(int)
+        self._lat: dict[str, deque] = defaultdict(lambda: deque(maxlen=self.WINDOW))
+        self._pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC.name, topics.DIAGNOSTICS.to_rclpy())
+        self._timer = node.create_timer(period_s, self.publish)
+        self.level_override: int | None = None
+        self.message = "ok"
+
+    def count(self, name: str, n: int = 1) -> None:
+        self.counters[name] += n
+
+    def latency(self, stage: str, seconds: float) -> None:
+        self._lat[stage].append(seconds * 1e3)
+
+    def stage_ms(self, stage: str) -> tuple[float, float]:
+        """(median, p99) [ms] of the recent latencies of ``stage``; NaN if none."""
+        vals = sorted(self._lat.get(stage, ()))
+        if not vals:
+            return math.nan, math.nan
+        return vals[len(vals) // 2], vals[min(len(vals) - 1, int(0.99 * len(vals)))]
+
+    def status(self):
+        from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+
+        st = DiagnosticStatus()
+        st.name = self._node.get_fully_qualified_name()
+        st.hardware_id = "ccisac"
+        st.level = DiagnosticStatus.OK if self.level_override is None else bytes([self.level_override])
+        if self.level_override is None and self.counters.get("rejected", 0):
+            st.level = DiagnosticStatus.WARN
+        st.message = self.message
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in sorted(self.counters.items())]
+        for stage in sorted(self._lat):
+            med, p99 = self.stage_ms(stage)
+            st.values.append(KeyValue(key=f"latency_ms.{stage}.p50", value=f"{med:.3f}"))
+            st.values.append(KeyValue(key=f"latency_ms.{stage}.p99", value=f"{p99:.3f}"))
+        return st
+
+    def publish(self) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        arr = DiagnosticArray()
+        arr.header.stamp = self._node.get_clock().now().to_msg()
+        arr.status = [self.status()]
+        self._pub.publish(arr)
+
+
+def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, *, name: str = "node") -> int:
+    """Init rclpy, build the node with ``factory(args)``, spin until SIGINT/SIGTERM, shut down cleanly.
+
+    ``factory`` receives the command line without ROS arguments. A :class:`ParameterError`
+    during construction prints ``<name>: <error>`` and returns 2.
+    """
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    argv = list(sys.argv if argv is None else argv)
+    rclpy.init(args=argv)
+    node = None
+    try:
+        try:
+            node = factory(rclpy.utilities.remove_ros_args(argv)[1:])
+        except ParameterError as exc:
+            print(f"{name}: invalid configuration: {exc}", file=sys.stderr)
+            return 2
+        signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+        try:
+            rclpy.spin(node)
+        except (KeyboardInterrupt, ExternalShutdownException):
+            pass
+        return 0
+    finally:
+        if node is not None:
+            close = getattr(node, "close", None)
+            if callable(close):
+                close()
+            node.destroy_node()
+        rclpy.try_shutdown()

@@ -1,0 +1,68 @@
+"""docker/Dockerfile stays consistent with the pins and the ament layout (no Docker engine here)."""
+
+import re
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+DOCKERFILE = (REPO / "docker" / "Dockerfile").read_text()
+
+
+def pins() -> dict[str, str]:
+    out = {}
+    for line in (REPO / "requirements.lock").read_text().splitlines():
+        if line and not line.startswith("#"):
+            name, _, ver = line.partition("==")
+            out[name.lower()] = ver
+    return out
+
+
+def test_base_image_is_stock_jazzy():
+    assert re.search(r"^FROM ros:jazzy-[a-z-]+$", DOCKERFILE, re.M)
+
+
+def test_every_runtime_library_is_pinned_and_torch_is_the_cpu_pin():
+    runtime = re.search(r'^ARG PIP_RUNTIME="([^"]+)"', DOCKERFILE, re.M).group(1).split()
+    p = pins()
+    missing = [r for r in runtime if r.lower() not in p]
+    assert not missing, f"not pinned in requirements.lock: {missing}"
+    assert p["torch"] == "2.13.0"
+    assert "requirements.lock" in DOCKERFILE and "-c /tmp/constraints.txt" in DOCKERFILE
+
+
+def test_every_third_party_import_of_the_packages_is_installed_by_the_image():
+    """Each top-level import in ros_ws/src is ROS (rosdep), stdlib, ours, or in PIP_RUNTIME."""
+    import sys
+
+    runtime = {r.lower() for r in re.search(r'^ARG PIP_RUNTIME="([^"]+)"', DOCKERFILE, re.M).group(1).split()}
+    import_names = {"cv2": "opencv-python-headless", "yaml": "pyyaml", "mcap": "mcap", "rosbags": "rosbags"}
+    ros = {
+        "rclpy",
+        "ament_index_python",
+        "builtin_interfaces",
+        "std_msgs",
+        "sensor_msgs",
+        "nav_msgs",
+        "geometry_msgs",
+        "diagnostic_msgs",
+        "visualization_msgs",
+        "rcl_interfaces",
+    }
+    ours = {p.name for p in (REPO / "ros_ws" / "src").iterdir()}
+    apt_provided = {"yaml", "setuptools"}  # python3-yaml via rosdep key in package.xml; setuptools in the base image
+    for py in (REPO / "ros_ws" / "src").rglob("*.py"):
+        for m in re.finditer(r"^\s*(?:from|import)\s+([a-zA-Z_][\w]*)", py.read_text(), re.M):
+            mod = m.group(1)
+            if (
+                mod in sys.stdlib_module_names
+                or mod in ros
+                or mod in ours
+                or mod in apt_provided
+                or mod == "__future__"
+            ):
+                continue
+            assert import_names.get(mod, mod).lower() in runtime, f"{py}: imports {mod}, not installed by the image"
+
+
+def test_workspace_is_colcon_built_and_sourced():
+    assert "colcon build" in DOCKERFILE and "rosdep install --from-paths src" in DOCKERFILE
+    assert "source /ws/install/setup.bash" in DOCKERFILE
