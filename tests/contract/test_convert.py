@@ -4,6 +4,11 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import Image, JointState
+
 from ccisac_msgs_py import convert, topics
 from ccisac_msgs_py.types import (
     ESI,
@@ -19,10 +24,6 @@ from ccisac_msgs_py.types import (
     SlotResources,
     UAVTruth,
 )
-from hypothesis import given, settings
-from hypothesis import strategies as st
-from rclpy.serialization import deserialize_message, serialize_message
-from sensor_msgs.msg import Image, JointState
 
 STAMP = 1_700_000_000_123_456_789
 unit = st.floats(0.0, 1.0)

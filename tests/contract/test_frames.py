@@ -4,9 +4,10 @@ import math
 
 import numpy as np
 import pytest
-from ccisac_msgs_py import frames
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+from ccisac_msgs_py import frames
 
 
 def test_bearing_convention_is_compass_clockwise_from_north():

@@ -4,11 +4,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from ccisac_msgs_py import convert, mcap_io, schemas, topics
-from ccisac_msgs_py.types import ESI, MSI, VSI, BeamDecision, Crop, Detection, Phase, SlotResources, UAVTruth
 from rclpy.serialization import serialize_message
 from rosbags.highlevel import AnyReader
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+from ccisac_msgs_py import convert, mcap_io, schemas, topics
+from ccisac_msgs_py.types import ESI, MSI, VSI, BeamDecision, Crop, Detection, Phase, SlotResources, UAVTruth
 
 STAMP = 1_234_567_890_000
 

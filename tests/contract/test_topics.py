@@ -3,6 +3,7 @@
 import importlib
 
 import pytest
+
 from ccisac_msgs_py import convert, topics
 
 

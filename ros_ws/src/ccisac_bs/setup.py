@@ -20,7 +20,7 @@ setup(
     zip_safe=True,
     maintainer="ccisac developers",
     maintainer_email="dev@ccisac.invalid",
-    description="CC-ISAC base station: V2EDA, echo synthesis and processing, beam management, MMFE tracking, and the BS nodes.",
+    description="CC-ISAC base station: V2EDA, echo synthesis and processing, beam management, MMFE tracking, BS nodes.",
     license="Apache-2.0",
     entry_points={
         # Node executables (ros2 run names) and their ccisac-* twins arrive with the

@@ -20,7 +20,7 @@ setup(
     zip_safe=True,
     maintainer="ccisac developers",
     maintainer_email="dev@ccisac.invalid",
-    description="CC-ISAC Task A: synthetic airspace, camera rendering, UAV detector, DeepSense 6G import, scene and camera nodes.",
+    description="CC-ISAC Task A: synthetic airspace, camera rendering, UAV detector, DeepSense 6G import, nodes.",
     license="Apache-2.0",
     entry_points={
         # Node executables (ros2 run names) and their ccisac-* twins arrive with the

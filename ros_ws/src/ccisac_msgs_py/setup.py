@@ -25,8 +25,12 @@ setup(
         "console_scripts": [
             # ros2 run names
             "echo_node = ccisac_msgs_py.echo_node:main",
+            "recorder_node = ccisac_msgs_py.recorder_node:main",
+            "replay = ccisac_msgs_py.replay:main",
             # the same on PATH for users without a ROS install
             "ccisac-echo = ccisac_msgs_py.echo_node:main",
+            "ccisac-recorder = ccisac_msgs_py.recorder_node:main",
+            "ccisac-replay = ccisac_msgs_py.replay:main",
             "ccisac-topics = ccisac_msgs_py.topics:main",
         ],
     },

@@ -14,11 +14,11 @@ not write ``offered_qos_profiles`` (REFERENCE.md section 6).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
-from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
 from . import schemas
@@ -109,6 +109,13 @@ class McapWriter:
             raise TypeError(f"{topic.name}: expected {topic.msg_type}, got {type(msg).__name__}")
         self.write_cdr(topic, serialize_message(msg), log_time_ns, publish_time_ns)
 
+    def flush(self, fsync: bool = False) -> None:
+        """Close the open chunk and push it to the file (bounds what a killed writer loses)."""
+        self._writer.flush()
+        self._fh.flush()
+        if fsync:
+            os.fsync(self._fh.fileno())
+
     def close(self) -> None:
         if not self._closed:
             self._closed = True
@@ -139,15 +146,75 @@ class RecordedMessage:
         return deserialize_message(self.data, by_name(self.topic).msg_class)
 
 
-def read_messages(path: str | Path, topics: list[str] | None = None) -> Iterator[RecordedMessage]:
-    """Iterate the messages of an MCAP file in log-time order (optionally only ``topics``)."""
+class McapReadError(ValueError):
+    """A truncated, corrupt or foreign MCAP file; the message names the file and the byte offset."""
+
+    def __init__(self, path, offset: int, reason: str):
+        super().__init__(f"{path}: {reason} (at byte offset {offset})")
+        self.path = Path(path)
+        self.offset = offset
+        self.reason = reason
+
+
+@dataclass
+class ReadReport:
+    """What :func:`read_messages` met: messages read, and where a damaged file stopped."""
+
+    messages: int = 0
+    partial: bool = False
+    error: str = ""
+
+
+def read_messages(
+    path: str | Path, topics: list[str] | None = None, *, allow_partial: bool = False, report: ReadReport | None = None
+) -> Iterator[RecordedMessage]:
+    """Iterate the messages of a ros2 MCAP file in file order (the recorder writes in receive order).
+
+    Reads the file as a record stream, so a file whose writer was killed (no summary,
+    a cut last chunk) is read up to its last complete chunk. A damaged or foreign file
+    raises :class:`McapReadError` naming the file and offset, unless ``allow_partial``:
+    then iteration stops there and ``report.partial``/``report.error`` say so.
+    """
+    from mcap.exceptions import McapError
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    path = Path(path)
+    report = report if report is not None else ReadReport()
+    wanted = set(topics) if topics else None
+    schemas_by_id: dict[int, Schema] = {}
+    channels: dict[int, Channel] = {}
     with open(path, "rb") as fh:
-        reader = make_reader(fh)
-        for schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
-            yield RecordedMessage(
-                topic=channel.topic,
-                msg_type=schema.name if schema else "",
-                data=message.data,
-                log_time_ns=message.log_time,
-                publish_time_ns=message.publish_time,
-            )
+        try:
+            for record in StreamReader(fh, skip_magic=False).records:
+                if isinstance(record, Schema):
+                    schemas_by_id[record.id] = record
+                elif isinstance(record, Channel):
+                    if record.message_encoding != "cdr":
+                        raise McapReadError(path, fh.tell(), f"channel {record.topic!r} is not cdr-encoded")
+                    channels[record.id] = record
+                elif isinstance(record, Message):
+                    ch = channels.get(record.channel_id)
+                    if ch is None:
+                        raise McapReadError(path, fh.tell(), f"message on unknown channel {record.channel_id}")
+                    if wanted is not None and ch.topic not in wanted:
+                        continue
+                    schema = schemas_by_id.get(ch.schema_id)
+                    report.messages += 1
+                    yield RecordedMessage(
+                        topic=ch.topic,
+                        msg_type=schema.name if schema else "",
+                        data=record.data,
+                        log_time_ns=record.log_time,
+                        publish_time_ns=record.publish_time,
+                    )
+        except (McapError, EOFError, ValueError, OSError) as exc:
+            if isinstance(exc, McapReadError):
+                err = exc
+            else:
+                kind = "not an MCAP file" if "magic" in type(exc).__name__.lower() else "truncated or corrupt MCAP"
+                err = McapReadError(path, fh.tell(), f"{kind}: {type(exc).__name__}: {exc}")
+            if not allow_partial:
+                raise err from None
+            report.partial = True
+            report.error = str(err)

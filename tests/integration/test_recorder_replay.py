@@ -1,0 +1,133 @@
+"""recorder_node and replay as processes over DDS: nothing lost, SIGKILL-safe, timing kept, bad files refused."""
+
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from rosbags.highlevel import AnyReader
+
+from ccisac_msgs_py import convert, mcap_io, topics
+from ccisac_msgs_py.types import ESI, VSI, Detection
+from ros_harness import Collector, wait_for
+
+LIB = Path(sys.prefix) / "lib" / "ccisac_msgs_py"
+RECORDED = (topics.DETECTION, topics.VSI, topics.ESI)
+
+
+def sample(topic, i: int):
+    stamp = 1_000_000_000 + i * 33_333_333
+    if topic is topics.DETECTION:
+        return convert.detection_to_msg(Detection(stamp, True, 0.5, 0.4, 0.02, 0.01, 0.9))
+    if topic is topics.VSI:
+        return convert.vsi_to_msg(VSI(stamp, True, 2.3, 0.6, 0.9))
+    return convert.esi_to_msg(ESI(stamp, True, 2.3, 0.6, 1.0, 150.0, 15.0))
+
+
+def start_recorder(processes, out: Path, *extra: str):
+    return processes.start(LIB / "recorder_node", "--output", str(out), *extra)
+
+
+def wait_matched(pubs, timeout_s=20.0) -> bool:
+    return wait_for(lambda: all(p.get_subscription_count() >= 1 for p in pubs), timeout_s)
+
+
+def make_publishers(node):
+    return {t: node.create_publisher(t.msg_class, t.name, t.qos.to_rclpy()) for t in RECORDED}
+
+
+def test_recorded_counts_equal_published_and_rosbags_decodes_all(ros_context, spin, processes, tmp_path):
+    from rclpy.node import Node
+
+    out = tmp_path / "run" / "graph.mcap"
+    rec = start_recorder(processes, out)
+    src = Node("test_source", context=ros_context)
+    pubs = make_publishers(src)
+    spin(src)
+    assert wait_matched(pubs.values()), processes.output(rec)
+    n = 60
+    for i in range(n):
+        for t, p in pubs.items():
+            p.publish(sample(t, i))
+        time.sleep(0.01)
+    time.sleep(1.0)
+    assert processes.stop(rec) == 0, processes.output(rec)
+    with AnyReader([out]) as reader:
+        counts: dict[str, int] = {}
+        for conn, _ts, raw in reader.messages():
+            msg = reader.deserialize(raw, conn.msgtype)
+            counts[conn.topic] = counts.get(conn.topic, 0) + 1
+            if conn.topic != topics.DIAGNOSTICS_TOPIC.name:
+                assert list(msg.name)[0] in ("detected", "valid")
+    assert counts.pop(topics.DIAGNOSTICS_TOPIC.name, 0) >= 1  # the graph's diagnostics are recorded too
+    assert counts == {t.name: n for t in RECORDED}
+    assert "wrote" in processes.output(rec)
+
+
+def test_sigkill_leaves_a_file_readable_up_to_its_last_chunk(ros_context, spin, processes, tmp_path):
+    from rclpy.node import Node
+
+    out = tmp_path / "killed.mcap"
+    rec = start_recorder(processes, out, "--ros-args", "-p", "flush_period_s:=0.2")
+    src = Node("test_source", context=ros_context)
+    pubs = make_publishers(src)
+    spin(src)
+    assert wait_matched(pubs.values()), processes.output(rec)
+    sent = 0
+    for i in range(40):
+        pubs[topics.VSI].publish(sample(topics.VSI, i))
+        sent += 1
+        time.sleep(0.01)
+    time.sleep(1.0)  # several flush periods: everything so far is in complete chunks
+    rec.send_signal(signal.SIGKILL)
+    rec.wait(timeout=10)
+    report = mcap_io.ReadReport()
+    msgs = list(mcap_io.read_messages(out, [topics.VSI.name], allow_partial=True, report=report))
+    assert len(msgs) == sent
+    assert all(convert.vsi_from_msg(m.deserialize()).valid for m in msgs)
+    stamps = [convert.vsi_from_msg(m.deserialize()).stamp_ns for m in msgs]
+    assert stamps == sorted(stamps)
+
+
+def test_replay_republishes_in_order_with_recorded_timing(ros_context, spin, processes, tmp_path):
+    from rclpy.node import Node
+
+    path = tmp_path / "in.mcap"
+    n = 20
+    with mcap_io.McapWriter(path) as w:
+        for i in range(n):
+            w.write(topics.VSI, sample(topics.VSI, i), 5_000_000_000 + i * 50_000_000)  # 50 ms apart
+    sink = Node("test_sink", context=ros_context)
+    col = Collector(sink, topics.VSI)
+    spin(sink)
+    t0 = time.monotonic()
+    proc = processes.start(LIB / "replay", str(path), "--rate", "2.0", "--ros-args", "-p", "discovery_wait_s:=2.0")
+    got = col.wait(n, timeout_s=30.0)
+    proc.wait(timeout=30)
+    assert proc.returncode == 0, processes.output(proc)
+    assert len(got) == n
+    stamps = [convert.vsi_from_msg(m).stamp_ns for m in got]
+    assert stamps == [1_000_000_000 + i * 33_333_333 for i in range(n)]
+    # 19 gaps of 50 ms at rate 2 take at least 0.475 s: the recorded timing was kept, not flushed at once
+    assert time.monotonic() - t0 >= 0.475
+
+
+def test_replay_refuses_damaged_or_foreign_files(tmp_path):
+    good = tmp_path / "g.mcap"
+    with mcap_io.McapWriter(good) as w:
+        for i in range(200):
+            w.write(topics.VSI, sample(topics.VSI, i), i)
+    data = good.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 3])
+    foreign = tmp_path / "foreign.mcap"
+    foreign.write_bytes(b"PK\x03\x04 not an mcap" * 10)
+    for bad, what in ((cut, "truncated or corrupt"), (foreign, "not an MCAP file")):
+        r = subprocess.run([str(LIB / "replay"), str(bad)], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2
+        assert str(bad) in r.stderr and what in r.stderr and "byte offset" in r.stderr
+    r = subprocess.run([str(LIB / "replay"), str(tmp_path / "missing.mcap")], capture_output=True, text=True)
+    assert r.returncode == 2 and "no such file" in r.stderr
