@@ -79,6 +79,10 @@ class EchoNode(Node):
         print("valid(-rejected): " + (" ".join(parts) if parts else "no messages yet"), flush=True)
 
 
+#: The node class, for running several nodes in one process (ccisac-launch --single-process).
+NODE_CLASS = EchoNode
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv if argv is None else argv)
     parser = argparse.ArgumentParser(

@@ -104,6 +104,10 @@ class RecorderNode(Node):
             print(f"recorder_node: wrote {self.path}: {counts or 'no messages'}", flush=True)
 
 
+#: The node class, for running several nodes in one process (ccisac-launch --single-process).
+NODE_CLASS = RecorderNode
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv if argv is None else argv)
     parser = argparse.ArgumentParser(

@@ -1,0 +1,444 @@
+"""``ccisac-launch``: start the CC-ISAC graph, one OS process per node (as ``ros2 launch`` would).
+
+    ccisac-launch [--config FILE] [--duration S] [--seed N] [--snr-db X] [--level S] [--method M]
+                  [--fps F] [--out DIR] [--respawn] [--single-process]
+
+1. Writes ``DIR/params.yaml``: every node's parameter overrides (the ``--config`` file, a
+   ROS parameter YAML with sections per node, then the flags) and starts each node of
+   :data:`GRAPH` as ``<prefix>/lib/<pkg>/<exe> --ros-args --params-file DIR/params.yaml``,
+   its output in ``DIR/logs/<node>.log``. The recorder writes ``DIR/graph.mcap``.
+2. Waits for discovery (every node visible on the graph), then runs for ``--duration``
+   seconds or until ``scene_node`` ends the flight. A node that dies is restarted with
+   ``--respawn`` (at most ``MAX_RESPAWNS`` times), otherwise the run fails.
+3. Stops the graph sources first and the recorder last (so it records everything): SIGINT,
+   then SIGTERM and SIGKILL after grace periods. Writes ``DIR/summary.json``
+   (``ccisac_msgs_py.summary`` of the recording, plus ``node_exit_codes`` and
+   ``respawns``) and ``DIR/launch.log``, and exits non-zero if any node failed.
+
+``--single-process`` runs all nodes in this process on one multi-threaded executor
+(each node module exposes ``NODE_CLASS``), which is convenient for profiling.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+#: Grace periods [s] before SIGTERM and then SIGKILL when stopping a node.
+SIGINT_GRACE_S = 5.0
+SIGTERM_GRACE_S = 2.0
+#: Time [s] the recorder keeps running after the other nodes stopped (drains DDS queues).
+RECORDER_DRAIN_S = 0.5
+#: Discovery timeout [s]: every node must be on the graph by then.
+DISCOVERY_TIMEOUT_S = 30.0
+MAX_RESPAWNS = 3
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """One node of the graph: ``ros2 run <package> <executable>``; ``module`` for --single-process."""
+
+    name: str
+    package: str
+    module: str
+
+    @property
+    def executable(self) -> Path:
+        return Path(sys.prefix) / "lib" / self.package / self.name
+
+
+#: The CC-ISAC graph in start order (sources first; the recorder is started first too, so
+#: it is subscribed before anything is published, and stopped last).
+GRAPH: tuple[NodeSpec, ...] = (
+    NodeSpec("recorder_node", "ccisac_msgs_py", "ccisac_msgs_py.recorder_node"),
+    NodeSpec("bs_node", "ccisac_bs", "ccisac_bs.bs_node"),
+    NodeSpec("v2eda_node", "ccisac_bs", "ccisac_bs.v2eda_node"),
+    NodeSpec("camera_node", "ccisac_camera", "ccisac_camera.camera_node"),
+    NodeSpec("scene_node", "ccisac_camera", "ccisac_camera.scene_node"),
+)
+#: Nodes that --nodes may name besides the graph's (a validating watcher of the topics).
+EXTRA_NODES: tuple[NodeSpec, ...] = (NodeSpec("echo_node", "ccisac_msgs_py", "ccisac_msgs_py.echo_node"),)
+
+#: The node whose clean exit means "the flight is over".
+FLIGHT_NODE = "scene_node"
+
+#: Launcher flag -> (node, parameter) it sets.
+FLAG_PARAMS: dict[str, list[tuple[str, str]]] = {
+    "seed": [("scene_node", "seed"), ("camera_node", "seed")],
+    "fps": [("scene_node", "fps")],
+    "duration": [("scene_node", "duration_s")],
+    "snr_db": [("bs_node", "echo.snr_db")],
+    "level": [("bs_node", "codebook.level")],
+    "method": [("bs_node", "method")],
+}
+
+
+def build_params(config: Path | None, flags: dict, out_dir: Path, graph=GRAPH) -> dict:
+    """Parameter overrides per node: the ``--config`` file, then the flags, then the output path."""
+    params: dict[str, dict] = {spec.name: {} for spec in graph}
+    if config is not None:
+        doc = yaml.safe_load(config.read_text()) or {}
+        if not isinstance(doc, dict):
+            raise ValueError(f"{config}: expected a ROS parameter YAML (node: ros__parameters: ...)")
+        for node, section in doc.items():
+            if node not in params:
+                raise ValueError(f"{config}: unknown node {node!r}; the graph has {sorted(params)}")
+            if not isinstance(section, dict) or "ros__parameters" not in section:
+                raise ValueError(f"{config}: node {node!r} needs a 'ros__parameters' mapping")
+            params[node].update(section["ros__parameters"] or {})
+    for flag, value in flags.items():
+        if value is None:
+            continue
+        for node, key in FLAG_PARAMS[flag]:
+            if node in params:
+                params[node][key] = value
+    if "recorder_node" in params:
+        params["recorder_node"]["output"] = str(out_dir / "graph.mcap")
+    return params
+
+
+def write_params_file(params: dict, path: Path) -> None:
+    path.write_text(yaml.safe_dump({n: {"ros__parameters": p} for n, p in params.items() if p}, sort_keys=True))
+
+
+@dataclass
+class Running:
+    spec: NodeSpec
+    proc: subprocess.Popen
+    log: Path
+    respawns: int = 0
+    exit_codes: list[int] = field(default_factory=list)
+
+
+class Launcher:
+    """Process supervision of one run of the graph."""
+
+    def __init__(self, out_dir: Path, params_file: Path, graph=GRAPH, respawn: bool = False, log=print):
+        self.out_dir = out_dir
+        self.params_file = params_file
+        self.graph = graph
+        self.respawn = respawn
+        self.log = log
+        self.running: dict[str, Running] = {}
+        (out_dir / "logs").mkdir(parents=True, exist_ok=True)
+
+    def _spawn(self, spec: NodeSpec) -> subprocess.Popen:
+        if not os.access(spec.executable, os.X_OK):
+            raise FileNotFoundError(f"{spec.executable}: not installed (run 'make setup')")
+        log = self.out_dir / "logs" / f"{spec.name}.log"
+        fh = open(log, "ab")  # noqa: SIM115 - the child owns it
+        args = [str(spec.executable), "--ros-args", "--params-file", str(self.params_file)]
+        return subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+
+    def start(self) -> None:
+        for spec in self.graph:
+            proc = self._spawn(spec)
+            self.running[spec.name] = Running(spec, proc, self.out_dir / "logs" / f"{spec.name}.log")
+            self.log(f"started {spec.package}/{spec.name} (pid {proc.pid})")
+
+    def poll(self) -> str | None:
+        """Check the nodes once: respawn or report a dead one. Returns 'flight_over', 'failed' or None."""
+        for name, r in self.running.items():
+            code = r.proc.poll()
+            if code is None:
+                continue
+            if name == FLIGHT_NODE and code == 0:
+                self.log(f"{name} finished the flight")
+                return "flight_over"
+            r.exit_codes.append(code)
+            self.log(f"{name} exited with code {code}; see {r.log}")
+            if self.respawn and r.respawns < MAX_RESPAWNS:
+                r.respawns += 1
+                r.proc = self._spawn(r.spec)
+                self.log(f"respawned {name} (pid {r.proc.pid}, respawn {r.respawns}/{MAX_RESPAWNS})")
+                continue
+            return "failed"
+        return None
+
+    def stop(self) -> dict[str, int]:
+        """Stop all nodes, recorder last; return each node's final exit code."""
+        order = [n for n in self.running if n != "recorder_node"]
+        self._stop_group(order)
+        if "recorder_node" in self.running:
+            time.sleep(RECORDER_DRAIN_S)
+            self._stop_group(["recorder_node"])
+        return {n: r.proc.returncode for n, r in self.running.items()}
+
+    def _stop_group(self, names: list[str]) -> None:
+        procs = [self.running[n].proc for n in names]
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGINT)
+        for sig, grace in ((signal.SIGTERM, SIGINT_GRACE_S), (signal.SIGKILL, SIGTERM_GRACE_S)):
+            deadline = time.monotonic() + grace
+            while time.monotonic() < deadline and any(p.poll() is None for p in procs):
+                time.sleep(0.05)
+            for n, p in zip(names, procs):
+                if p.poll() is None:
+                    self.log(f"{n} did not stop; sending {sig.name}")
+                    p.send_signal(sig)
+        for p in procs:
+            p.wait()
+
+
+def wait_for_discovery(node_names: list[str], timeout_s: float, alive=lambda: True) -> bool:
+    """Wait until every name in ``node_names`` is visible on the ROS graph."""
+    import rclpy
+    from rclpy.node import Node
+
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    probe = Node("ccisac_launch_probe", context=ctx)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and alive():
+            seen = {n for n, _ns in probe.get_node_names_and_namespaces()}
+            if set(node_names) <= seen:
+                return True
+            time.sleep(0.1)
+        return False
+    finally:
+        probe.destroy_node()
+        ctx.try_shutdown()
+
+
+class Progress:
+    """A one-line live view (frames, phase, beams per slot) when stdout is a terminal."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.frames = 0
+        self.slots = 0
+        self.beams = 0
+        self.phase = "-"
+        self._stop = threading.Event()
+        self._thread = None
+
+    def start(self) -> None:
+        if not self.enabled:
+            return
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+
+        from ccisac_msgs_py import convert, topics
+        from ccisac_msgs_py.types import Phase
+
+        ctx = rclpy.context.Context()
+        rclpy.init(context=ctx)
+        node = Node("ccisac_launch_progress", context=ctx)
+
+        def on_truth(_msg):
+            self.frames += 1
+
+        def on_beam(msg):
+            try:
+                b = convert.beam_from_msg(msg)
+            except ValueError:
+                return
+            self.slots += 1
+            self.beams += b.beams_scanned
+            self.phase = Phase(b.phase).name.lower()
+
+        node.create_subscription(topics.TRUTH.msg_class, topics.TRUTH.name, on_truth, topics.TRUTH.qos.to_rclpy())
+        node.create_subscription(topics.BEAM.msg_class, topics.BEAM.name, on_beam, topics.BEAM.qos.to_rclpy())
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        last = 0.0
+        while not self._stop.is_set():
+            ex.spin_once(timeout_sec=0.1)
+            if time.monotonic() - last > 0.5:
+                last = time.monotonic()
+                mean = self.beams / self.slots if self.slots else math.nan
+                sys.stdout.write(f"\rframes {self.frames:6d}  phase {self.phase:<6}  beams/slot {mean:5.2f}   ")
+                sys.stdout.flush()
+        node.destroy_node()
+        ctx.try_shutdown()
+        sys.stdout.write("\n")
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+
+
+def run_single_process(params: dict, duration_s: float | None, graph=GRAPH, log=print) -> dict[str, int]:
+    """All nodes on one MultiThreadedExecutor in this process; returns exit codes (0 = clean)."""
+    import rclpy
+    from rclpy.executors import MultiThreadedExecutor
+
+    rclpy.init()
+    nodes = []
+    try:
+        for spec in graph:
+            cls = importlib.import_module(spec.module).NODE_CLASS
+            nodes.append(cls(params.get(spec.name, {})))
+            log(f"created {spec.name} in-process")
+        ex = MultiThreadedExecutor(num_threads=max(2, len(nodes)))
+        for n in nodes:
+            ex.add_node(n)
+        t_end = time.monotonic() + (duration_s if duration_s else math.inf)
+        try:
+            while rclpy.ok() and time.monotonic() < t_end:
+                ex.spin_once(timeout_sec=0.1)
+        except KeyboardInterrupt:
+            pass
+        return {spec.name: 0 for spec in graph}
+    finally:
+        for n in reversed(nodes):
+            close = getattr(n, "close", None)
+            if callable(close):
+                close()
+            n.destroy_node()
+        rclpy.try_shutdown()
+
+
+def _nan_to_none(obj):
+    """JSON has no NaN: write null for figures that have no data (e.g. latency with no beam decisions)."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: _nan_to_none(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_nan_to_none(v) for v in obj]
+    return obj
+
+
+def parse_args(argv):
+    parser = argparse.ArgumentParser(prog="ccisac-launch", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", type=Path, help="ROS parameter YAML with per-node overrides")
+    parser.add_argument("--duration", type=float, default=30.0, help="run time [s] (default 30)")
+    parser.add_argument("--seed", type=int, help="scenario seed")
+    parser.add_argument("--fps", type=float, help="camera frame rate [1/s]")
+    parser.add_argument("--snr-db", type=float, dest="snr_db", help="transmit SNR p/sigma^2 [dB]")
+    parser.add_argument("--level", type=int, choices=range(2, 7), help="codebook level s")
+    parser.add_argument("--method", choices=["mmfe", "echo-only", "kf", "mmfe-nofuse", "vision-only"])
+    parser.add_argument("--out", type=Path, default=Path("runs/latest"), help="output directory")
+    parser.add_argument("--respawn", action="store_true", help="restart nodes that die")
+    parser.add_argument("--single-process", action="store_true", help="all nodes in this process")
+    parser.add_argument(
+        "--nodes",
+        help="comma-separated subset of nodes to start, e.g. v2eda_node,bs_node,recorder_node to "
+        "re-run the BS side on a replayed camera stream (default: the whole graph)",
+    )
+    return parser.parse_args(argv)
+
+
+def select_graph(nodes: str | None) -> tuple[NodeSpec, ...]:
+    """The node specs named by ``--nodes`` (in graph order), or the whole graph."""
+    if not nodes:
+        return GRAPH
+    known = {s.name: s for s in (*GRAPH, *EXTRA_NODES)}
+    names = [n.strip() for n in nodes.split(",") if n.strip()]
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise ValueError(f"--nodes: unknown {unknown}; known nodes: {sorted(known)}")
+    return tuple(known[n] for n in names)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    log_fh = open(out / "launch.log", "w")  # noqa: SIM115 - closed below
+
+    def log(text: str) -> None:
+        line = f"[{time.strftime('%H:%M:%S')}] {text}"
+        log_fh.write(line + "\n")
+        log_fh.flush()
+        if not sys.stdout.isatty():
+            print(line, flush=True)
+
+    flags = {
+        "seed": args.seed,
+        "fps": args.fps,
+        "duration": args.duration,
+        "snr_db": args.snr_db,
+        "level": args.level,
+        "method": args.method,
+    }
+    try:
+        graph = select_graph(args.nodes)
+        params = build_params(args.config, flags, out.resolve(), graph)
+    except (ValueError, OSError) as exc:
+        print(f"ccisac-launch: {exc}", file=sys.stderr)
+        return 2
+    params_file = out / "params.yaml"
+    write_params_file(params, params_file)
+    t0 = time.monotonic()
+    if args.single_process:
+        codes = run_single_process(params, args.duration, graph, log=log)
+        respawns: dict[str, int] = {}
+        failed = False
+    else:
+        launcher = Launcher(out.resolve(), params_file.resolve(), graph, respawn=args.respawn, log=log)
+        try:
+            launcher.start()
+        except FileNotFoundError as exc:
+            print(f"ccisac-launch: {exc}", file=sys.stderr)
+            launcher.stop()
+            return 2
+        progress = Progress(sys.stdout.isatty())
+        failed = False
+        try:
+            names = [s.name for s in launcher.graph]
+            if not wait_for_discovery(names, DISCOVERY_TIMEOUT_S, alive=lambda: launcher.poll() is None):
+                log(f"discovery failed: not every node of {names} appeared within {DISCOVERY_TIMEOUT_S} s")
+                failed = True
+            else:
+                log("graph up: every node discovered")
+                progress.start()
+                t_end = time.monotonic() + args.duration
+                while time.monotonic() < t_end:
+                    state = launcher.poll()
+                    if state == "failed":
+                        failed = True
+                        break
+                    if state == "flight_over":
+                        break
+                    time.sleep(0.1)
+        except KeyboardInterrupt:
+            log("interrupted")
+        finally:
+            progress.stop()
+            codes = launcher.stop()
+        respawns = {n: r.respawns for n, r in launcher.running.items() if r.respawns}
+        for name, r in launcher.running.items():
+            if r.exit_codes and not args.respawn:
+                codes[name] = r.exit_codes[0]
+    wall = time.monotonic() - t0
+    summary: dict = {}
+    mcap = out / "graph.mcap"
+    if mcap.is_file():
+        from ccisac_msgs_py.summary import summarise
+
+        summary = summarise(mcap, allow_partial=True)
+    summary.update({"node_exit_codes": codes, "respawns": respawns, "wall_s": wall, "mcap": str(mcap)})
+    (out / "summary.json").write_text(json.dumps(_nan_to_none(summary), indent=2))
+    bad = {n: c for n, c in codes.items() if c not in (0, None)}
+    log(f"stopped after {wall:.1f} s; exit codes {codes}")
+    log_fh.close()
+    if failed or bad:
+        print(f"ccisac-launch: the run failed (exit codes {codes}); logs in {out / 'logs'}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
