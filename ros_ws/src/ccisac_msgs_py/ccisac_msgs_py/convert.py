@@ -399,6 +399,10 @@ def _image_stamp(msg) -> int:
 
 
 def _compressed_stamp(msg) -> int:
+    from sensor_msgs.msg import CompressedImage
+
+    if not isinstance(msg, CompressedImage):
+        raise ContractError(f"image/compressed: expected sensor_msgs/CompressedImage, got {type(msg).__name__}")
     if msg.format.split(";")[0].strip().lower() not in ("jpeg", "jpg", "png", "rgb8; jpeg compressed rgb8"):
         raise ContractError(f"image/compressed.format: expected 'jpeg' or 'png', got {msg.format!r}")
     if not msg.data:
