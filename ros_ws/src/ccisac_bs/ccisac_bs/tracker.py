@@ -1,0 +1,161 @@
+"""The CC-ISAC state machine of the BS, one sensing slot per camera frame (paper Sec. III).
+
+Pure Python (no rclpy): ``bs_node`` and the offline study drive the same object.
+
+Phases (``ccisac_msgs_py.types.Phase``) and what a slot does in each::
+
+    IDLE   no target known. With a valid VSI: a SEARCH slot (Task B). Without: nothing is
+           illuminated (vision is the airspace monitor; the BS spends no beams).
+    SEARCH diffusive scan I1 -> I4 around the VSI's beam (eq. (12)-(13)), then the adaptive
+           hierarchical fallback (``scanning.scan``). Found -> TRACK, else back to IDLE.
+    TRACK  Task C: the predictor (MMFE by default, or a baseline) turns the last P (VSI, ESI)
+           pairs and the current VSI into the predicted angle; the same scan runs around its
+           beam. Missing or unreliable vision -> the predictor falls back to Echo-only from the
+           history ESI (Sec. V-B). Found -> TRACK (the new ESI joins the history), else LOST.
+    LOST   re-search: with a valid VSI a SEARCH slot; without, the history (Echo-only) still
+           predicts for ``lost_slots_before_idle`` slots (hierarchical fallback included), then IDLE.
+
+The slot's illumination is a callable ``illuminate(beam) -> DwellResult | bool`` supplied by
+the caller: the BS synthesises each beam's echo from the UAV's *true* state at that instant
+(never from the VSI), so what the scan finds is physics, not vision.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from ccisac_msgs_py.types import ESI, MSI, VSI, BeamDecision, Method, Phase, ScanStage, SlotResources
+
+from .codebook import Beam
+from .resources import slot_resources
+from .scanning import ScanResult, scan_around_angles
+
+#: Slots a lost track keeps predicting from the echo history before giving up (documented
+#: choice: 3 frames = 0.1 s at 30 fps, shorter than the coherence time of s <= 5 at 100 m).
+DEFAULT_LOST_SLOTS_BEFORE_IDLE = 3
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Level s of the codebook, history length P, and the tracking predictor's method."""
+
+    level: int = 4
+    history: int = 6
+    method: Method = Method.MMFE
+    lost_slots_before_idle: int = DEFAULT_LOST_SLOTS_BEFORE_IDLE
+
+    def __post_init__(self) -> None:
+        if not 2 <= self.level <= 6:
+            raise ValueError(f"TrackerConfig.level: expected 2..6, got {self.level}")
+        if self.history < 1:
+            raise ValueError(f"TrackerConfig.history: expected >= 1, got {self.history}")
+        if self.lost_slots_before_idle < 0:
+            raise ValueError(f"TrackerConfig.lost_slots_before_idle: expected >= 0, got {self.lost_slots_before_idle}")
+
+
+@dataclass(frozen=True)
+class SlotOutcome:
+    """What one slot produced: the four published records and the scan behind them."""
+
+    beam: BeamDecision
+    esi: ESI
+    msi: MSI
+    resources: SlotResources
+    scan: ScanResult | None
+    next_phase: Phase
+
+
+class CcIsacTracker:
+    """Search / track / lost state machine over a codebook level, with a pluggable predictor.
+
+    ``predictor``: an object with ``predict_one(vsi_hist, esi_hist, vsi_now) ->
+    (theta, phi, Method, fallback, valid)`` (``ccisac_bs.models.robust.Predictor``).
+    """
+
+    def __init__(self, cfg: TrackerConfig, predictor) -> None:
+        self.cfg = cfg
+        self.predictor = predictor
+        self.phase = Phase.IDLE
+        self.history: deque[tuple[VSI, ESI]] = deque(maxlen=cfg.history)
+        self.lost_slots = 0
+        self.last_beam = Beam(cfg.level, 1, 1)
+
+    def reset(self) -> None:
+        """Forget the track (e.g. a BS restart): back to IDLE with an empty history."""
+        self.phase = Phase.IDLE
+        self.history.clear()
+        self.lost_slots = 0
+
+    def _padded_history(self) -> tuple[list[VSI], list[ESI]]:
+        """The last P pairs, oldest first; missing steps as invalid pairs (the predictor imputes them)."""
+        pairs = list(self.history)
+        pad = self.cfg.history - len(pairs)
+        stamp = pairs[0][0].stamp_ns if pairs else 0
+        blank = (VSI(stamp, False), ESI(stamp, False))
+        pairs = [blank] * pad + pairs
+        return [v for v, _ in pairs], [e for _, e in pairs]
+
+    def step(self, stamp_ns: int, vsi: VSI | None, illuminate: Callable, *, echo_lost: bool = False) -> SlotOutcome:
+        """Run one sensing slot at frame ``stamp_ns``.
+
+        ``vsi``: the frame's VSI, or None when it did not arrive in time. ``echo_lost``: the
+        slot's echo is lost after the scan (fault injection, paper Sec. VI-B "few/many lost"):
+        the beam is still found, but no ESI enters the history.
+        """
+        vsi = vsi if vsi is not None else VSI(stamp_ns, False)
+        slot_phase = self.phase
+        msi = MSI(stamp_ns, False)
+        result: ScanResult | None = None
+
+        if self.phase in (Phase.IDLE, Phase.LOST) and vsi.valid:
+            slot_phase = Phase.SEARCH
+            msi = MSI(stamp_ns, True, Method.VISION_ONLY, vsi.theta_rad, vsi.phi_rad)
+            result = scan_around_angles(vsi.theta_rad, vsi.phi_rad, self.cfg.level, illuminate)
+        elif self.phase in (Phase.TRACK, Phase.LOST) and self.history:
+            vh, eh = self._padded_history()
+            theta, phi, method, fallback, valid = self.predictor.predict_one(vh, eh, vsi)
+            if valid:
+                msi = MSI(stamp_ns, True, method, theta, phi, fallback)
+                result = scan_around_angles(theta, phi, self.cfg.level, illuminate)
+
+        found = result is not None and result.found
+        esi = ESI(stamp_ns, False)
+        if found:
+            payload = result.payload
+            esi_payload = getattr(payload, "esi", None)
+            if esi_payload is not None and esi_payload.valid and not echo_lost:
+                esi = esi_payload
+            self.last_beam = result.beam
+            if slot_phase is Phase.SEARCH:
+                self.history.clear()
+            self.history.append((vsi, esi))
+            self.phase = Phase.TRACK
+            self.lost_slots = 0
+        elif slot_phase is Phase.SEARCH:
+            self.phase = Phase.IDLE if not self.history else Phase.LOST
+        elif slot_phase in (Phase.TRACK, Phase.LOST):
+            self.history.append((vsi, esi))
+            self.lost_slots += 1
+            self.phase = Phase.LOST if self.lost_slots <= self.cfg.lost_slots_before_idle else Phase.IDLE
+            if self.phase is Phase.IDLE:
+                self.history.clear()
+
+        beams = result.beams_scanned if result is not None else 0
+        beam = (
+            result.beam
+            if found
+            else (Beam.from_angles(msi.theta_rad, msi.phi_rad, self.cfg.level) if msi.valid else self.last_beam)
+        )
+        decision = BeamDecision(
+            stamp_ns,
+            self.cfg.level,
+            beam.m_h,
+            beam.m_v,
+            beams,
+            slot_phase,
+            found,
+            result.stage if result is not None else ScanStage.NONE,
+        )
+        return SlotOutcome(decision, esi, msi, slot_resources(beams, stamp_ns), result, self.phase)
