@@ -23,8 +23,17 @@ setup(
     description="CC-ISAC base station: V2EDA, echo synthesis and processing, beam management, MMFE tracking, BS nodes.",
     license="Apache-2.0",
     entry_points={
-        # Node executables (ros2 run names) and their ccisac-* twins arrive with the
-        # issues that build them.
-        "console_scripts": [],
+        "console_scripts": [
+            # ros2 run names of the nodes, and their twins on PATH
+            "v2eda_node = ccisac_bs.v2eda_node:main",
+            "bs_node = ccisac_bs.bs_node:main",
+            "ccisac-v2eda-node = ccisac_bs.v2eda_node:main",
+            "ccisac-bs-node = ccisac_bs.bs_node:main",
+            # tools
+            "ccisac-launch = ccisac_bs.tools.launch:main",
+            "ccisac-echo-plots = ccisac_bs.tools.echo_plots:main",
+            "ccisac-coherence = ccisac_bs.tools.coherence:main",
+            "ccisac-echo-check = ccisac_bs.tools.echo_check:main",
+        ],
     },
 )

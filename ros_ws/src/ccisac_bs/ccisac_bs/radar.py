@@ -1,0 +1,392 @@
+"""Echo processing -> ESI (paper Sec. III-B, "Pipeline for echo sensing information").
+
+Chain of one dwell (one illuminated beam):
+
+1. IF mixing ``r = y s*`` (done in :func:`ccisac_bs.echo.synthesize_if`: the cube is IF).
+2. Windowed range FFT per element and chirp: ``R[k] = sum_n w[n] r[n] e^{+j 2 pi k n / N_s}``
+   (periodic Hann). With ``r = y s*`` the beat tone sits at the negative frequency
+   ``-S tau``; the ``+j`` kernel (N_s times an inverse FFT) reads it at bin ``k = d / dr``.
+3. Receive combining toward the illuminated beam (``echo.rx_combiner``) -> one channel.
+4. Windowed Doppler FFT over the chirps (periodic Hann), fftshift: column N_c/2 = 0 Hz.
+5. CFAR on ``|X|^2``: CA-CFAR (threshold ``N (Pfa^(-1/N) - 1) * mean of the training cells``)
+   or OS-CFAR (k-th training cell times the factor solving
+   ``Pfa = prod_{i<k} (N - i) / (N - i + alpha)``), 2-D window of guard and training
+   cells, Doppler wraps around; detections only inside the range gate. N is the
+   effective number of independent training cells (Hann-windowed cells are correlated:
+   :func:`effective_training_cells`), so the false-alarm rate meets its setting.
+6. The strongest detection gives range and radial velocity (optional parabolic sub-bin
+   interpolation of the log power; the range is corrected for the range-Doppler coupling).
+7. 2-D MUSIC (:mod:`ccisac_bs.music`) on the per-element range-bin snapshots -> angles.
+
+:class:`EchoSimulator` runs echo synthesis (fast or full path) and this chain for a UAV
+truth and one beam and returns a :class:`DwellResult` carrying the ESI of the contract.
+The physical hit criterion of beam scanning is ``detected`` plus an angle gate: the echo's
+direction must lie in the illuminated beam's cell grown by ``scan.angle_gate_cells`` (a
+detection through a sidelobe is then not counted as that beam's hit). The gate uses the
+Doppler-focused direction (the chirps summed coherently at the detected Doppler, then the
+beamformer peak: the one-target ML estimate, whose threshold is ~N_c = 21 dB below MUSIC's,
+docs/physics.md), because MUSIC's sample-covariance subspace breaks down below ~25 dB.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import brentq
+
+from ccisac_msgs_py import frames, types
+
+from .codebook import Beam
+from .echo import (
+    HANN_NOISE_FACTOR,
+    EchoTarget,
+    FmcwParams,
+    RangeDopplerData,
+    cfar_half_extent,
+    gate_bins,
+    noise_variance,
+    periodic_hann,
+    rx_combiner,
+    synthesize_fast,
+    synthesize_if,
+)
+from .music import Music2D, MusicResult
+from .physics_config import PhysicsConfig, RadarConfig
+
+
+# ---- steps 2-4 on the full cube --------------------------------------------------------------
+def range_fft(cube: np.ndarray) -> np.ndarray:
+    """Step 2: windowed range transform along axis 1 of ``(N_c, N_s, ...)``; same shape."""
+    n_s = cube.shape[1]
+    w = periodic_hann(n_s).reshape((1, n_s) + (1,) * (cube.ndim - 2))
+    return n_s * np.fft.ifft(cube * w, axis=1)
+
+
+def doppler_fft(z: np.ndarray) -> np.ndarray:
+    """Step 4: windowed Doppler FFT of ``z[c, k]`` -> map ``(N_s, N_c)``, fftshifted columns."""
+    n_c = z.shape[0]
+    return np.fft.fftshift(np.fft.fft(periodic_hann(n_c)[:, None] * z, axis=0), axes=0).T
+
+
+def process_cube(cube: np.ndarray, beam: Beam, cfg: PhysicsConfig) -> RangeDopplerData:
+    """Steps 2-4 on an IF cube ``(N_c, N_s, N_rh, N_rv)`` -> :class:`RangeDopplerData` (full map)."""
+    rng_bins = range_fft(cube)
+    w_h, w_v = rx_combiner(beam, cfg.echo)
+    z = np.einsum("ckhv,h,v->ck", rng_bins, w_h.conj(), w_v.conj(), optimize=True)
+    cells = doppler_fft(z)
+    n_s, n_c = cfg.echo.samples_per_chirp, cfg.echo.chirps_per_dwell
+    noise_cell = noise_variance(cfg.echo) * HANN_NOISE_FACTOR**2 * n_s * n_c
+    return RangeDopplerData(cells=cells, k0=0, eval_rows=slice(0, n_s), full_map=True, noise_cell_power=noise_cell,
+                            snapshot_fn=lambda k: rng_bins[:, k % n_s], outside_false_alarms=[])
+
+
+# ---- step 5: CFAR ------------------------------------------------------------------------------
+def ca_cfar_factor(pfa: float, n_train: float) -> float:
+    """CA-CFAR: threshold = factor * (sum of N independent training powers), factor = Pfa^(-1/N) - 1."""
+    return pfa ** (-1.0 / n_train) - 1.0
+
+
+def os_cfar_factor(pfa: float, n_train: int, k: int) -> float:
+    """OS-CFAR: threshold = alpha * (k-th smallest training power), alpha solves prod (N-i)/(N-i+alpha) = Pfa."""
+    if not 1 <= k <= n_train:
+        raise ValueError(f"k: expected 1 <= k <= n_train = {n_train}, got {k}")
+    i = np.arange(k)
+
+    def f(log_alpha: float) -> float:
+        a = math.exp(log_alpha)
+        return float(np.sum(np.log(n_train - i) - np.log(n_train - i + a))) - math.log(pfa)
+
+    return math.exp(brentq(f, -20.0, 30.0))
+
+
+@functools.lru_cache(maxsize=16)
+def _n_eff_cached(guard_r: int, train_r: int, guard_d: int, train_d: int) -> float:
+    rc = RadarConfig(cfar_guard_range=guard_r, cfar_train_range=train_r, cfar_guard_doppler=guard_d,
+                     cfar_train_doppler=train_d)
+    return effective_training_cells(cfar_geometry(rc)[2])
+
+
+def cfar_geometry(rcfg: RadarConfig) -> tuple[int, int, np.ndarray]:
+    """Half extents (range, Doppler) and the boolean training mask of the 2-D window."""
+    hr, hd = cfar_half_extent(rcfg)
+    mask = np.ones((2 * hr + 1, 2 * hd + 1), bool)
+    gr, gd = rcfg.cfar_guard_range, rcfg.cfar_guard_doppler
+    mask[hr - gr:hr + gr + 1, hd - gd:hd + gd + 1] = False
+    return hr, hd, mask
+
+
+#: Correlation |rho|^2 of the powers of two cells 0, 1, 2 bins apart after a periodic Hann window
+#: (complex correlation 1, -2/3, 1/6 from the DFT kernel [-1/4, 1/2, -1/4]); 0 further away.
+HANN_POWER_CORRELATION = (1.0, 4.0 / 9.0, 1.0 / 36.0)
+
+
+def effective_training_cells(mask: np.ndarray) -> float:
+    """N_eff = N^2 / sum_ij rho_ij^2 of the training cells under Hann correlation (both axes).
+
+    The training mean of correlated cells fluctuates like the mean of N_eff independent cells;
+    the CFAR factors are computed with N_eff so that the false-alarm rate meets its setting.
+    """
+    idx = np.argwhere(mask)
+    c = np.zeros(5)
+    c[2 + np.arange(-2, 3)] = [HANN_POWER_CORRELATION[abs(i)] for i in range(-2, 3)]
+    dr = idx[:, None, 0] - idx[None, :, 0]
+    dd = idx[:, None, 1] - idx[None, :, 1]
+    rho2 = np.where((np.abs(dr) <= 2) & (np.abs(dd) <= 2), c[np.clip(dr + 2, 0, 4)] * c[np.clip(dd + 2, 0, 4)], 0.0)
+    n = len(idx)
+    return float(n * n / rho2.sum())
+
+
+def cfar_threshold(power: np.ndarray, rcfg: RadarConfig, wrap_range: bool) -> tuple[np.ndarray, np.ndarray]:
+    """CFAR threshold and noise estimate for the cells of ``power`` ``(rows, N_c)`` whose window fits.
+
+    ``wrap_range``: the map is the full circular range axis (else only rows ``hr .. rows-hr-1``
+    are evaluated). Returns ``(threshold, noise_mean)``, shape ``(rows_eval, N_c)``.
+    """
+    hr, hd, mask = cfar_geometry(rcfg)
+    n_train = int(mask.sum())
+    n_eff = _n_eff_cached(rcfg.cfar_guard_range, rcfg.cfar_train_range, rcfg.cfar_guard_doppler,
+                          rcfg.cfar_train_doppler)
+    p = np.pad(power, ((hr, hr) if wrap_range else (0, 0), (hd, hd)), mode="wrap")
+    if rcfg.cfar == "ca":
+        c = np.zeros((p.shape[0] + 1, p.shape[1] + 1))
+        c[1:, 1:] = np.cumsum(np.cumsum(p, axis=0), axis=1)
+
+        rows, cols = p.shape[0] - 2 * hr, p.shape[1] - 2 * hd
+
+        def box(h: int, d: int) -> np.ndarray:
+            """Sum of p over [i+hr-h, i+hr+h] x [j+hd-d, j+hd+d] for every output cell (i, j)."""
+            a0, a1 = hr - h, hr + h + 1
+            b0, b1 = hd - d, hd + d + 1
+            return (c[a1:a1 + rows, b1:b1 + cols] - c[a0:a0 + rows, b1:b1 + cols]
+                    - c[a1:a1 + rows, b0:b0 + cols] + c[a0:a0 + rows, b0:b0 + cols])
+
+        total = box(hr, hd) - box(rcfg.cfar_guard_range, rcfg.cfar_guard_doppler)
+        mean = total / n_train
+        return ca_cfar_factor(rcfg.cfar_pfa, n_eff) * n_eff * mean, mean
+    # OS-CFAR: k-th order statistic of the training cells, in row chunks (memory).
+    k = max(1, min(n_train, int(round(rcfg.os_rank_fraction * n_train))))
+    n_os = max(2, int(round(n_eff)))
+    alpha = os_cfar_factor(rcfg.cfar_pfa, n_os, max(1, min(n_os, int(round(rcfg.os_rank_fraction * n_os)))))
+    win = np.lib.stride_tricks.sliding_window_view(p, mask.shape)  # (rows, N_c, 2hr+1, 2hd+1)
+    out = np.empty(win.shape[:2])
+    mean = np.empty(win.shape[:2])
+    for r0 in range(0, win.shape[0], 32):
+        t = win[r0:r0 + 32][:, :, mask]  # (chunk, N_c, n_train)
+        out[r0:r0 + 32] = np.partition(t, k - 1, axis=-1)[..., k - 1]
+        mean[r0:r0 + 32] = t.mean(axis=-1)
+    return alpha * out, mean
+
+
+@dataclass(frozen=True)
+class Peak:
+    """A CFAR detection: absolute range bin, Doppler column, power, noise estimate, sub-bin offsets."""
+
+    k: int
+    col: int
+    power: float
+    noise: float
+    dk: float = 0.0
+    dcol: float = 0.0
+
+
+def _parabolic(lm: float, l0: float, lp: float) -> float:
+    den = lm - 2.0 * l0 + lp
+    return 0.0 if den >= 0 else float(np.clip(0.5 * (lm - lp) / den, -0.5, 0.5))
+
+
+def cfar_detect(rd: RangeDopplerData, cfg: PhysicsConfig) -> Peak | None:
+    """Step 5-6: strongest CFAR detection in the range gate (patch and outside false alarms), or None."""
+    rcfg = cfg.radar
+    fm = FmcwParams(cfg.echo)
+    n_s = cfg.echo.samples_per_chirp
+    power = rd.cells.real**2 + rd.cells.imag**2
+    thr, noise = cfar_threshold(power, rcfg, wrap_range=rd.full_map)
+    rows = np.arange(rd.eval_rows.start, rd.eval_rows.stop)
+    k_abs = (rd.k0 + rows) % n_s
+    k_lo, k_hi = gate_bins(fm, rcfg)
+    in_gate = (k_abs >= k_lo) & (k_abs <= k_hi)
+    pe = power[rd.eval_rows]
+    det = (pe > thr) & in_gate[:, None]
+    best: Peak | None = None
+    if det.any():
+        masked = np.where(det, pe, -1.0)
+        r, col = np.unravel_index(int(np.argmax(masked)), masked.shape)
+        row = int(rows[r])
+        best = Peak(int(rd.k0 + row), int(col), float(pe[r, col]), float(noise[r, col]))
+        if rcfg.subbin:
+            lg = lambda x: math.log(max(x, 1e-300))  # noqa: E731
+            n_c = power.shape[1]
+            dcol = _parabolic(lg(power[row, (col - 1) % n_c]), lg(power[row, col]), lg(power[row, (col + 1) % n_c]))
+            dk = 0.0
+            if 0 < row < power.shape[0] - 1:
+                dk = _parabolic(lg(power[row - 1, col]), lg(power[row, col]), lg(power[row + 1, col]))
+            elif rd.full_map:
+                dk = _parabolic(lg(power[row - 1, col]), lg(power[row, col]), lg(power[(row + 1) % n_s, col]))
+            best = Peak(best.k, best.col, best.power, best.noise, dk, dcol)
+    for k, col, p in rd.outside_false_alarms:
+        if best is None or p > best.power:
+            best = Peak(int(k), int(col), float(p), float(rd.noise_cell_power))
+    return best
+
+
+# ---- the dwell ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class DwellResult:
+    """One illuminated beam, processed: detection, estimates, and the ESI of the contract.
+
+    ``hit`` is the physical hit criterion (``detected`` and the Doppler-focused direction
+    estimate inside the beam's cell grown by ``scan.angle_gate_cells``); ``psi_*_rad`` are
+    MUSIC's (the ESI angles), ``psi_*_focused_rad`` the focused estimate. A detection that is
+    not a hit skips MUSIC (``music = None``) and reports the focused direction instead.
+    ``snr_db``: detection SNR of the peak, 10 log10(peak power / noise floor), the floor =
+    median map power / ln 2.
+    """
+
+    beam: Beam
+    detected: bool
+    hit: bool
+    esi: types.ESI
+    snr_db: float
+    range_m: float = 0.0
+    radial_velocity_mps: float = 0.0
+    psi_h_rad: float = 0.0
+    psi_v_rad: float = 0.0
+    music: MusicResult | None = None
+    psi_h_focused_rad: float = 0.0  # Doppler-focused (ML) direction: the angle gate's input
+    psi_v_focused_rad: float = 0.0
+
+
+class EchoSimulator:
+    """Eq. (1) echoes of a UAV for one beam, processed to an ESI (fast or full synthesis path)."""
+
+    def __init__(self, cfg: PhysicsConfig) -> None:
+        self.cfg = cfg
+        self.fm = FmcwParams(cfg.echo)
+        self.music = Music2D(cfg.echo.rx_elements_h, cfg.echo.rx_elements_v, cfg.music)
+
+    def rd_data(self, target: EchoTarget, beam: Beam, rng: np.random.Generator,
+                fast: bool | None = None) -> RangeDopplerData:
+        """Synthesis + steps 1-4: the range-Doppler data of one dwell."""
+        fast = self.cfg.echo.fast_path if fast is None else fast
+        if fast:
+            return synthesize_fast(target, beam, self.cfg.echo, self.cfg.radar, rng)
+        return process_cube(synthesize_if(target, beam, self.cfg.echo, rng), beam, self.cfg)
+
+    def dwell(self, target, beam: Beam, rng: np.random.Generator, stamp_ns: int = 0,
+              fast: bool | None = None) -> DwellResult:
+        """Illuminate ``beam`` toward ``target`` (an :class:`EchoTarget` or a ``types.UAVTruth``)."""
+        if isinstance(target, types.UAVTruth):
+            target = EchoTarget.from_truth(target)
+        if not isinstance(target, EchoTarget):
+            raise TypeError(f"target: expected EchoTarget or types.UAVTruth, got {type(target).__name__}")
+        if not isinstance(beam, Beam):
+            raise TypeError(f"beam: expected codebook.Beam, got {type(beam).__name__}")
+        rd = self.rd_data(target, beam, rng, fast)
+        peak = cfar_detect(rd, self.cfg)
+        if peak is None:
+            return DwellResult(beam, False, False, types.ESI(stamp_ns=stamp_ns, valid=False), float("-inf"))
+        n_c = self.cfg.echo.chirps_per_dwell
+        mu = float(self.fm.doppler_from_bin(peak.col - n_c // 2 + peak.dcol))
+        rng_m = float(self.fm.range_from_bin((peak.k % self.cfg.echo.samples_per_chirp) + peak.dk, mu))
+        vel = float(self.fm.radial_velocity_mps(mu))
+        snaps = rd.snapshots(peak.k)
+        # Doppler-focused snapshot: coherent sum over the chirps at the detected Doppler (gain N_c);
+        # its beamformer peak is the single-target ML direction, robust far below MUSIC's threshold.
+        # It decides the angle gate and seeds MUSIC's power iteration; the ESI angles are MUSIC's.
+        focus = np.exp(-2j * np.pi * mu * self.cfg.echo.chirp_period_s * np.arange(n_c))
+        y_d = np.einsum("c,chv->hv", focus, snaps).reshape(-1)
+        u_d = y_d / max(math.sqrt(float(np.sum(y_d.real**2 + y_d.imag**2))), 1e-300)
+        gate_h, gate_v, _ = self.music.peak_from_eigenvector(u_d)
+        gate_h = (gate_h + np.pi) % (2 * np.pi) - np.pi  # the array's principal psi interval
+        gate_v = (gate_v + np.pi) % (2 * np.pi) - np.pi
+        hit = bool(beam.contains_psi(gate_h, gate_v, self.cfg.scan.angle_gate_cells))
+        # Detection SNR: peak over the map's noise floor (median of exponential powers = ln 2 x mean);
+        # robust to the target's own leakage, unlike the CFAR training mean.
+        floor = float(np.median(rd.cells.real**2 + rd.cells.imag**2)) / math.log(2.0)
+        snr_db = 10.0 * math.log10(max(peak.power / max(floor, 1e-300), 1e-10))
+        if hit:
+            mres = self.music.estimate(snaps, init_vector=u_d)
+            psi_h, psi_v, theta, phi = mres.psi_h_rad, mres.psi_v_rad, mres.theta_rad, mres.phi_rad
+        else:  # not this beam's echo (sidelobe or false alarm): the scanner moves on, MUSIC is skipped
+            mres = None
+            r = math.hypot(gate_h, gate_v) / np.pi
+            psi_h, psi_v = (gate_h / r, gate_v / r) if r > 1.0 else (gate_h, gate_v)
+            theta, phi = (float(x) for x in frames.angles_from_spatial_frequencies(psi_h, psi_v))
+        esi = types.ESI(stamp_ns=stamp_ns, valid=True, theta_rad=theta, phi_rad=phi,
+                        radial_velocity_mps=vel, range_m=max(rng_m, 0.0), snr_db=float(np.clip(snr_db, -99, 199)))
+        return DwellResult(beam, True, hit, esi, snr_db, rng_m, vel, psi_h, psi_v, mres, gate_h, gate_v)
+
+
+# ---- Monte-Carlo check of the dwell (the figures of ccisac-echo-check) ----------------------------
+def _off_target_beam(beam: Beam) -> Beam:
+    """A beam three cells away on the horizontal axis (outside the on-target beam's main lobe and gate)."""
+    n = 2**beam.level
+    m_h = beam.m_h + 3 if beam.m_h + 3 <= n else beam.m_h - 3
+    return Beam(beam.level, m_h, beam.m_v)
+
+
+def echo_check(cfg: PhysicsConfig, snr_db: float | None = None, range_m: float = 300.0, trials: int = 200,
+               seed: int = 0, fast: bool | None = None) -> dict:
+    """Seeded Monte-Carlo of dwells on and off target at ``range_m`` [m] and transmit SNR ``snr_db``.
+
+    Per trial a UAV at a uniform direction of the camera FoV window (``frames.FOV_WINDOW``) and
+    a uniform radial velocity in +-20 m/s; the on-target beam is the level-s beam containing
+    it, the off-target beam is three cells away. Returns ``pd`` (on-target detection), ``hit``
+    (on-target physical hit), ``pfa`` (off-target physical hit: detection plus angle gate),
+    ``pfa_raw`` (off-target CFAR detection through sidelobes or noise), MUSIC RMSE and the
+    mean CRB in degrees (``az``/``el``), range and velocity RMSE, and the median and p99 dwell
+    time [ms] (includes synthesis).
+    """
+    import time
+
+    from . import physics_config as pc
+    from .echo import snapshot_post_snr
+    from .music import crb_angles
+
+    if snr_db is not None:
+        cfg = pc.replace(cfg, echo={"snr_db": float(snr_db)})
+    if trials < 1:
+        raise ValueError(f"trials: expected >= 1, got {trials}")
+    sim = EchoSimulator(cfg)
+    rng = np.random.default_rng(seed)
+    level = cfg.codebook.level
+    win = frames.FOV_WINDOW
+    det = hit = fa = fa_raw = 0
+    err_az, err_el, err_r, err_v, crb_az, crb_el, times = [], [], [], [], [], [], []
+    for _ in range(trials):
+        theta = rng.uniform(win.theta_min_rad, win.theta_max_rad)
+        phi = rng.uniform(win.phi_min_rad, win.phi_max_rad)
+        v = rng.uniform(-20.0, 20.0)
+        target = EchoTarget.from_angles(theta, phi, range_m, v)
+        beam = Beam.from_psi(target.psi_h_rad, target.psi_v_rad, level)
+        t0 = time.perf_counter()
+        res = sim.dwell(target, beam, rng, fast=fast)
+        times.append(time.perf_counter() - t0)
+        off = sim.dwell(target, _off_target_beam(beam), rng, fast=fast)
+        fa += off.hit
+        fa_raw += off.detected
+        cov = crb_angles(theta, phi, snapshot_post_snr(target, beam, cfg.echo), cfg.echo.rx_elements_h,
+                         cfg.echo.rx_elements_v)
+        crb_az.append(cov[0, 0])
+        crb_el.append(cov[1, 1])
+        if res.detected:
+            det += 1
+            hit += res.hit
+            err_az.append((res.esi.theta_rad - theta + np.pi) % (2 * np.pi) - np.pi)
+            err_el.append(res.esi.phi_rad - phi)
+            err_r.append(res.range_m - range_m)
+            err_v.append(res.radial_velocity_mps - v)
+    rms = lambda e: float(np.sqrt(np.mean(np.square(e)))) if e else float("nan")  # noqa: E731
+    return {
+        "snr_db": cfg.echo.snr_db, "range_m": range_m, "trials": trials, "seed": seed, "level": level,
+        "pd": det / trials, "hit": hit / trials, "pfa": fa / trials, "pfa_raw": fa_raw / trials,
+        "music_rmse_deg": {"az": float(np.degrees(rms(err_az))), "el": float(np.degrees(rms(err_el)))},
+        "crb_deg": {"az": float(np.degrees(np.sqrt(np.mean(crb_az)))),
+                    "el": float(np.degrees(np.sqrt(np.mean(crb_el))))},
+        "range_rmse_m": rms(err_r), "velocity_rmse_mps": rms(err_v),
+        "dwell_ms": float(np.median(times) * 1e3), "dwell_p99_ms": float(np.percentile(times, 99) * 1e3),
+    }
+

@@ -1,0 +1,227 @@
+"""Vision-guided diffusive beam scanning, paper eq. (13), the hierarchical fallback, and overheads.
+
+One slot (Task B search, and Task C tracking around a predicted angle)::
+
+    centre beam (eq. (12)) -> I1 -> I2 -> I3 -> I4 (eq. (13), out-of-range beams removed)
+    -> all failed: adaptive hierarchical search, levels 1 .. s, 4 children per level,
+       illuminated one by one until one hits (Zhong et al. 2020, the paper's [zhong2020novel])
+
+Each beam is illuminated through a caller-supplied ``illuminate(beam)``; it returns a bool
+or an object with a ``hit`` attribute (e.g. :class:`ccisac_bs.radar.DwellResult`), so the
+same scanner serves both hit criteria:
+
+* geometric (:func:`geometric_illuminator`): the UAV's (psi_h, psi_v) lies in the beam's
+  cell (eq. (12) map; the paper's Fig. 10 statistics);
+* physical (:func:`physical_illuminator`): CFAR detection in that dwell plus the MUSIC
+  angle gate (the live default).
+
+Overhead accountings of one slot, side by side (:func:`overheads`):
+
+(a) ``simulation``: the beams actually illuminated;
+(b) ``paper``: eq. (over), ``q_1 = 1``, ``q_i = sum_{j<i} |I_j| + |I_i| / 2`` with the
+    truncated sizes, ``q_end = sum_j |I_j| + H`` (H = hierarchical cost: 2.5 s expected
+    scans, Table 2, or log2 K = 2 s);
+(c) ``authors``: 1, 3.5, 7.5, 17.5 for I1..I4 and 2.5 s on a miss (REFERENCE.md sec. 2;
+    untruncated sets, (n + 1)/2 for the expected position, no charge for the 25 beams).
+
+The mean of (b) over slots is eq. (over)'s ``sum p_i q_i``. A perfect VSI costs exactly one
+beam in every accounting.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+from ccisac_msgs_py import types
+
+from .codebook import LEVEL_ROOT, Beam, beams_per_axis
+
+#: Eq. (13): index offsets (d_h, d_v) of the candidate sets I1..I4 around the centre beam.
+DIFFUSIVE_OFFSETS: tuple[tuple[tuple[int, int], ...], ...] = (
+    ((0, 0),),
+    ((1, 0), (-1, 0), (0, 1), (0, -1)),
+    ((1, 1), (-1, 1), (1, -1), (-1, -1)),
+    tuple([(s * 2, s2 * u) for s in (1, -1) for u in (0, 1, 2) for s2 in ((1,) if u == 0 else (1, -1))]
+          + [(s2 * u, s * 2) for s in (1, -1) for u in (0, 1) for s2 in ((1,) if u == 0 else (1, -1))]),
+)
+#: Set sizes of eq. (13) without truncation.
+FULL_SET_SIZES = tuple(len(o) for o in DIFFUSIVE_OFFSETS)  # (1, 4, 4, 16)
+#: Expected scans per hierarchical level: 4 children, uniform position -> (1+2+3+4)/4 (Table 2).
+HIERARCHICAL_SCANS_PER_LEVEL = 2.5
+#: The authors' per-stage costs (REFERENCE.md section 2).
+AUTHORS_STAGE_COST = {types.ScanStage.I1: 1.0, types.ScanStage.I2: 3.5, types.ScanStage.I3: 7.5,
+                      types.ScanStage.I4: 17.5}
+
+
+def diffusive_sets(center: Beam) -> tuple[tuple[Beam, ...], ...]:
+    """Eq. (13) around ``center``, beams outside ``[1, 2^s]^2`` removed: four tuples I1..I4."""
+    n = beams_per_axis(center.level)
+    out = []
+    for offsets in DIFFUSIVE_OFFSETS:
+        out.append(tuple(Beam(center.level, center.m_h + dh, center.m_v + dv) for dh, dv in offsets
+                         if 1 <= center.m_h + dh <= n and 1 <= center.m_v + dv <= n))
+    return tuple(out)
+
+
+def _is_hit(result) -> bool:
+    if isinstance(result, bool):
+        return result
+    hit = getattr(result, "hit", None)
+    if hit is None:
+        raise TypeError(f"illuminate: expected a bool or an object with .hit, got {type(result).__name__}")
+    return bool(hit)
+
+
+def _estimate_psi(result) -> tuple[float, float] | None:
+    """The echo direction (psi_h, psi_v) [rad] of a detecting physical dwell (the gate's estimate), else None."""
+    if isinstance(result, bool) or not getattr(result, "detected", False):
+        return None
+    for names in (("psi_h_focused_rad", "psi_v_focused_rad"), ("psi_h_rad", "psi_v_rad")):
+        if hasattr(result, names[0]) and hasattr(result, names[1]):
+            return float(getattr(result, names[0])), float(getattr(result, names[1]))
+    return None
+
+
+@dataclass(frozen=True)
+class ScanResult:
+    """One slot's scan: the beam found (level s) or None, the stage, and the bookkeeping.
+
+    ``illuminated``: every beam illuminated, in order (diffusive then hierarchical);
+    ``set_sizes``: the truncated sizes |I1|..|I4|; ``sets_scanned``: how many sets were
+    (partly) scanned; ``hierarchical_beams``: beams illuminated by the fallback;
+    ``payload``: what ``illuminate`` returned for the hit (e.g. the DwellResult with the ESI).
+    """
+
+    level: int
+    found: bool
+    beam: Beam | None
+    stage: types.ScanStage
+    illuminated: tuple[Beam, ...]
+    set_sizes: tuple[int, int, int, int]
+    sets_scanned: int
+    hierarchical_beams: int = 0
+    payload: object = field(default=None, compare=False, repr=False)
+
+    @property
+    def beams_scanned(self) -> int:
+        return len(self.illuminated)
+
+
+def hierarchical_search(level: int, illuminate: Callable, start_level: int = LEVEL_ROOT):
+    """Adaptive hierarchical search from ``start_level`` (4 beams) down to ``level``.
+
+    At each level the four children of the previous level's hit are illuminated in the
+    order of :meth:`Beam.children` until one hits. Returns ``(beam or None, illuminated, payload)``.
+
+    With physical dwells (a result carrying ``detected`` and the MUSIC ``psi_h_rad, psi_v_rad``)
+    the descent continues below the beam of the level that contains the echo's direction
+    rather than below the beam that hit: the angle gate accepts a beam next to the UAV's cell,
+    and descending below it would leave the UAV outside every child. Where the two readings
+    differ and none of the first four children hits, the children of the beam that hit are
+    tried too (a MUSIC outlier near its threshold), so a level costs 4 dwells or, rarely, 8.
+    """
+    illuminated: list[Beam] = []
+    n = beams_per_axis(start_level)
+    candidates = tuple(Beam(start_level, m_h, m_v) for m_v in range(1, n + 1) for m_h in range(1, n + 1))
+    alternative: tuple[Beam, ...] = ()
+    payload = None
+    found: Beam | None = None
+    for lvl in range(start_level, level + 1):
+        hit_beam = None
+        for beam in candidates + alternative:
+            illuminated.append(beam)
+            res = illuminate(beam)
+            if _is_hit(res):
+                hit_beam, payload = beam, res
+                break
+        if hit_beam is None:
+            return None, illuminated, None
+        found = hit_beam
+        if lvl < level:
+            est = _estimate_psi(payload)
+            parent = Beam.from_psi(est[0], est[1], lvl) if est is not None else hit_beam
+            candidates = parent.children()
+            # Children of the other reading (the beam that hit), tried only if all of these fail.
+            alternative = hit_beam.children() if parent != hit_beam else ()
+    return found, illuminated, payload
+
+
+def scan(center: Beam, illuminate: Callable, hierarchical: bool = True) -> ScanResult:
+    """Diffusive scan I1 -> I4 around ``center`` (eq. (13)), then the hierarchical fallback."""
+    if not isinstance(center, Beam):
+        raise TypeError(f"center: expected codebook.Beam, got {type(center).__name__}")
+    sets = diffusive_sets(center)
+    sizes = tuple(len(s) for s in sets)
+    illuminated: list[Beam] = []
+    for i, cand in enumerate(sets):
+        for beam in cand:
+            illuminated.append(beam)
+            res = illuminate(beam)
+            if _is_hit(res):
+                return ScanResult(center.level, True, beam, types.ScanStage(i + 1), tuple(illuminated), sizes, i + 1,
+                                  0, res)
+    if not hierarchical:
+        return ScanResult(center.level, False, None, types.ScanStage.NONE, tuple(illuminated), sizes, 4)
+    beam, h_ill, payload = hierarchical_search(center.level, illuminate)
+    illuminated += h_ill
+    stage = types.ScanStage.HIERARCHICAL if beam is not None else types.ScanStage.NONE
+    return ScanResult(center.level, beam is not None, beam, stage, tuple(illuminated), sizes, 4, len(h_ill), payload)
+
+
+def scan_around_angles(theta_rad: float, phi_rad: float, level: int, illuminate: Callable,
+                       hierarchical: bool = True) -> ScanResult:
+    """Search (VSI) or tracking (predicted MSI): the scan around the eq. (12) beam of (theta, phi) [rad]."""
+    return scan(Beam.from_angles(theta_rad, phi_rad, level), illuminate, hierarchical)
+
+
+# ---- hit criteria -----------------------------------------------------------------------------
+def geometric_illuminator(psi_h_rad: float, psi_v_rad: float) -> Callable[[Beam], bool]:
+    """Geometric hit: the UAV's (psi_h, psi_v) [rad] lies in the beam's cell (same map as eq. (12))."""
+    return lambda beam: bool(beam.contains_psi(psi_h_rad, psi_v_rad))
+
+
+def physical_illuminator(simulator, target, rng, stamp_ns: int = 0) -> Callable:
+    """Physical hit: synthesise and process a dwell per beam (``radar.EchoSimulator.dwell``)."""
+    return lambda beam: simulator.dwell(target, beam, rng, stamp_ns=stamp_ns)
+
+
+# ---- overhead accountings ---------------------------------------------------------------------
+def hierarchical_cost(level: int, kind: str = "expected") -> float:
+    """Cost H of the hierarchical fallback: 2.5 s ("expected", Table 2) or log2 K = 2 s ("log2k")."""
+    if kind == "expected":
+        return HIERARCHICAL_SCANS_PER_LEVEL * level
+    if kind == "log2k":
+        return math.log2(4**level)
+    raise ValueError(f"kind: expected 'expected' or 'log2k', got {kind!r}")
+
+
+def paper_q(stage: types.ScanStage, set_sizes, level: int, kind: str = "expected") -> float:
+    """Eq. (over)'s q for a slot that ended in ``stage``, with the truncated ``set_sizes``."""
+    stage = types.ScanStage(stage)
+    if stage == types.ScanStage.I1:
+        return 1.0
+    if stage in (types.ScanStage.I2, types.ScanStage.I3, types.ScanStage.I4):
+        i = int(stage) - 1
+        return float(sum(set_sizes[:i]) + 0.5 * set_sizes[i])
+    return float(sum(set_sizes) + hierarchical_cost(level, kind))
+
+
+def authors_q(stage: types.ScanStage, level: int) -> float:
+    """The authors' per-slot cost (REFERENCE.md section 2)."""
+    stage = types.ScanStage(stage)
+    return AUTHORS_STAGE_COST.get(stage, HIERARCHICAL_SCANS_PER_LEVEL * level)
+
+
+@dataclass(frozen=True)
+class Overheads:
+    simulation: int
+    paper: float
+    authors: float
+
+
+def overheads(result: ScanResult, hierarchical_kind: str = "expected") -> Overheads:
+    """The three accountings of one slot (module docstring)."""
+    return Overheads(result.beams_scanned, paper_q(result.stage, result.set_sizes, result.level, hierarchical_kind),
+                     authors_q(result.stage, result.level))

@@ -1,0 +1,36 @@
+"""``ccisac-echo-check [--snr-db X] [--range-m D] [--trials N] [--seed K] [--json]``.
+
+A seeded Monte-Carlo of dwells on and off target (:func:`ccisac_bs.radar.echo_check`): detection
+probability on target (``pd``), false alarms off target (``pfa``), MUSIC RMSE and the CRB
+(``music_rmse_deg``, ``crb_deg``), range and velocity RMSE and the median cost of one dwell.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+from ..physics_config import load_physics_config
+from ..radar import echo_check
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="ccisac-echo-check", description="Seeded Monte-Carlo of dwells on and off target.")
+    p.add_argument("--snr-db", type=float, default=None, help="transmit SNR label [dB] (default: echo.snr_db)")
+    p.add_argument("--range-m", type=float, default=300.0, help="UAV range [m]")
+    p.add_argument("--trials", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--config", default=None, help="bs_node.yaml (default: the installed one)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    args = p.parse_args(argv)
+    out = echo_check(load_physics_config(args.config), args.snr_db, args.range_m, args.trials, args.seed)
+    if args.json:
+        print(json.dumps(out))
+    else:
+        for k, v in out.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
