@@ -25,6 +25,17 @@ setup(
     entry_points={
         # Node executables (ros2 run names) and their ccisac-* twins arrive with the
         # issues that build them.
-        "console_scripts": [],
+        "console_scripts": [
+            # ros2 run names of the nodes, and their twins on PATH
+            "scene_node = ccisac_camera.scene_node:main",
+            "camera_node = ccisac_camera.camera_node:main",
+            "ccisac-scene-node = ccisac_camera.scene_node:main",
+            "ccisac-camera-node = ccisac_camera.camera_node:main",
+            # tools
+            "ccisac-train-detector = ccisac_camera.detector.train:main",
+            "ccisac-eval-detector = ccisac_camera.detector.evaluate:main",
+            "ccisac-import-deepsense = ccisac_camera.deepsense:main",
+            "ccisac-contact-sheet = ccisac_camera.tools.contact_sheet:main",
+        ],
     },
 )

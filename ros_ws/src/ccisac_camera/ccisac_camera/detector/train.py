@@ -1,0 +1,327 @@
+"""``ccisac-train-detector``: train the two-stage UAV detector from scratch on frames rendered on the fly.
+
+Recipe (defaults in ``config/camera_node.yaml``, key ``train_*``; the shipped weights used them)
+    * Data: flights of the default scenario (``config/scene_node.yaml``) from the training seeds
+      ``train_seed_first .. train_seed_last`` (disjoint from the evaluation seeds of ``evaluate``);
+      each step renders ``train_frames_per_step`` frames from two random flights, three quarters of
+      them chosen where the UAV is on the image.
+    * Stage 1: a 136x240 window of the half-resolution frame (grid-aligned, containing the UAV when
+      there is one, 80 % of the time), CenterNet focal loss on a Gaussian heatmap (sigma 0.8 cells).
+    * Stage 2: per frame one positive patch (centre = the true box centre jittered by up to
+      :data:`POSITIVE_JITTER_PX`; after :data:`HARD_MINING_START` steps the stage-1 peak nearest to the
+      UAV, as at inference), and negatives: random patches, patches on birds, and the stage-1 false
+      peaks (hard negatives). Loss: BCE on the score + smooth-L1 on the box of the positives, plus
+      ``1 - IoU`` of the box from :data:`IOU_LOSS_START` on.
+    * Adam, cosine learning-rate decay, ``torch.set_num_threads(1)``.
+    * Seeded: the data of step ``i`` is drawn from ``numpy.random.default_rng((seed, i))``, so a run
+      resumed from a checkpoint (``--resume``) continues with exactly the data it would have seen.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..render import Renderer
+from ..scene import Scene, SceneConfig, default_config_path, read_node_params
+from .model import BOX_UNIT_PX, COARSE_DOWNSCALE, COARSE_STRIDE, TwoStageDetector
+
+#: Largest offset [px] between a positive stage-2 patch centre and the true box centre (a stage-1 cell is
+#: 16 px wide, so its centre is at most ~11 px from the UAV centre; plus margin).
+POSITIVE_JITTER_PX = 12
+#: Smallest distance [px] of a negative patch centre from the UAV centre.
+NEGATIVE_MIN_DIST_PX = 40
+#: Step from which stage-2 samples come from the stage-1 peaks (hard examples).
+HARD_MINING_START = 300
+#: Step from which the stage-2 box also gets an IoU loss (1 - IoU of the decoded boxes). It weighs the
+#: small boxes by their relative error, which smooth-L1 in 16-px units does not; it starts once the box
+#: head has warmed up (IoU losses are flat for boxes that do not overlap).
+IOU_LOSS_START = 1400
+#: Weights of the stage-2 box losses.
+BOX_L1_WEIGHT = 2.0
+BOX_IOU_WEIGHT = 2.0
+#: Ground truth counts as a UAV to find when this much of it is visible (below: ignored, PASCAL "difficult").
+MIN_VISIBLE_FRACTION = 0.3
+#: Stage-1 training window (H, W) in half-resolution pixels.
+COARSE_CROP_HW = (136, 240)
+#: Heatmap Gaussian sigma [cells].
+HEATMAP_SIGMA_CELLS = 0.8
+
+
+@dataclass
+class TrainConfig:
+    seed: int = 0
+    steps: int = 2000
+    frames_per_step: int = 8
+    lr: float = 2e-3
+    seed_first: int = 1000
+    seed_last: int = 1999
+
+    @classmethod
+    def from_yaml(cls, path=None) -> TrainConfig:
+        p = read_node_params(path or default_config_path("camera_node.yaml"), "camera_node")
+        return cls(seed=int(p.get("train_seed", 0)), steps=int(p.get("train_steps", 2000)),
+                   frames_per_step=int(p.get("train_frames_per_step", 8)), lr=float(p.get("train_lr", 2e-3)),
+                   seed_first=int(p.get("train_seed_first", 1000)), seed_last=int(p.get("train_seed_last", 1999)))
+
+
+def gt_box_px(truth, width_px: int, height_px: int):
+    """The truth box (x0, y0, x1, y1) [px] of a UAV to find, or None (not in view / mostly hidden)."""
+    if not truth.in_view or truth.visible_fraction < MIN_VISIBLE_FRACTION:
+        return None
+    xc, yc, w, h = truth.box_xywh
+    return ((xc - w / 2) * width_px, (yc - h / 2) * height_px, (xc + w / 2) * width_px, (yc + h / 2) * height_px)
+
+
+class FrameSource:
+    """Rendered frames of random flights of the training seeds (one Scene/Renderer per seed, cached)."""
+
+    def __init__(self, scene_config: SceneConfig, seed_first: int, seed_last: int):
+        self.base = scene_config
+        self.seed_first, self.seed_last = seed_first, seed_last
+        self._cache: dict[int, tuple[Scene, Renderer]] = {}
+
+    def scene(self, seed: int) -> tuple[Scene, Renderer]:
+        if seed not in self._cache:
+            if len(self._cache) >= 4:
+                self._cache.pop(next(iter(self._cache)))
+            from dataclasses import replace
+
+            sc = Scene(replace(self.base, seed=seed))
+            self._cache[seed] = (sc, Renderer(sc, noise_seed=seed))
+        return self._cache[seed]
+
+    def frames(self, rng: np.random.Generator, n: int, on_image_share: float = 0.75):
+        """``n`` (rgb, truth, setup) triples from two random flights."""
+        out = []
+        for j in range(2):
+            seed = int(rng.integers(self.seed_first, self.seed_last + 1))
+            sc, rd = self.scene(seed)
+            fid = int(rng.integers(0, 100_000))
+            setup = sc.flight_setup(fid)
+            uv, depth = sc.camera.project(setup.flight.position_enu_m)
+            on = np.flatnonzero(sc.camera.in_image(uv) & (depth > 0))
+            m = n // 2 if j == 0 else n - n // 2
+            for _ in range(m):
+                if len(on) and rng.random() < on_image_share:
+                    i = int(rng.choice(on))
+                else:
+                    i = int(rng.integers(0, sc.frames_per_flight))
+                truth = sc.truth(fid * sc.frames_per_flight + i)
+                out.append((rd.render(truth), truth, setup))
+        return out
+
+
+def box_iou_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean ``1 - IoU`` of centre-size boxes (n, 4) = (dx, dy, w, h) in the same units (w, h >= 1/16 unit)."""
+    pw, ph = pred[:, 2].clamp(min=1.0 / BOX_UNIT_PX), pred[:, 3].clamp(min=1.0 / BOX_UNIT_PX)
+    tw, th = target[:, 2], target[:, 3]
+    ix = (torch.min(pred[:, 0] + pw / 2, target[:, 0] + tw / 2) - torch.max(pred[:, 0] - pw / 2, target[:, 0] - tw / 2))
+    iy = (torch.min(pred[:, 1] + ph / 2, target[:, 1] + th / 2) - torch.max(pred[:, 1] - ph / 2, target[:, 1] - th / 2))
+    inter = ix.clamp(min=0) * iy.clamp(min=0)
+    return (1.0 - inter / (pw * ph + tw * th - inter)).mean()
+
+
+def focal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """CenterNet focal loss (alpha 2, beta 4) on a Gaussian heatmap, normalised by the number of peaks."""
+    p = torch.sigmoid(logits).clamp(1e-4, 1 - 1e-4)
+    pos = target >= 0.999
+    pos_loss = -((1 - p) ** 2 * torch.log(p))[pos].sum()
+    neg_loss = -(((1 - target) ** 4) * p**2 * torch.log(1 - p))[~pos].sum()
+    return (pos_loss + neg_loss) / max(1, int(pos.sum()))
+
+
+def coarse_sample(rng, rgb, box):
+    """A stage-1 training window and its heatmap target: (3, 136, 240) float tensor, (1, 17, 30)."""
+    x = TwoStageDetector.coarse_input(rgb)[0]
+    _, H, W = x.shape
+    ch, cw = COARSE_CROP_HW
+    gh, gw = ch // COARSE_STRIDE, cw // COARSE_STRIDE
+    centre = None
+    if box is not None:
+        centre = ((box[0] + box[2]) / 2 / COARSE_DOWNSCALE, (box[1] + box[3]) / 2 / COARSE_DOWNSCALE)
+    if centre is not None and rng.random() < 0.8:
+        lo_x = max(0, int(centre[0] - cw + 8) // COARSE_STRIDE)
+        hi_x = min((W - cw) // COARSE_STRIDE, int(centre[0] - 8) // COARSE_STRIDE)
+        lo_y = max(0, int(centre[1] - ch + 8) // COARSE_STRIDE)
+        hi_y = min((H - ch) // COARSE_STRIDE, int(centre[1] - 8) // COARSE_STRIDE)
+        ox = int(rng.integers(lo_x, max(lo_x, hi_x) + 1)) * COARSE_STRIDE
+        oy = int(rng.integers(lo_y, max(lo_y, hi_y) + 1)) * COARSE_STRIDE
+    else:
+        ox = int(rng.integers(0, (W - cw) // COARSE_STRIDE + 1)) * COARSE_STRIDE
+        oy = int(rng.integers(0, (H - ch) // COARSE_STRIDE + 1)) * COARSE_STRIDE
+    target = torch.zeros(1, gh, gw)
+    if centre is not None:
+        gx, gy = (centre[0] - ox) / COARSE_STRIDE, (centre[1] - oy) / COARSE_STRIDE
+        ix, iy = int(math.floor(gx)), int(math.floor(gy))
+        if 0 <= ix < gw and 0 <= iy < gh:
+            yy, xx = torch.meshgrid(torch.arange(gh), torch.arange(gw), indexing="ij")
+            g = torch.exp(-((xx - ix) ** 2 + (yy - iy) ** 2) / (2 * HEATMAP_SIGMA_CELLS**2))
+            target[0] = g
+            target[0, iy, ix] = 1.0
+    return x[:, oy:oy + ch, ox:ox + cw], target
+
+
+def refine_samples(rng, rgb, truth, setup, box, peaks):
+    """Stage-2 patches (n, 96, 96, 3) uint8, labels (n,), box targets (n, 4) for one frame."""
+    H, W = rgb.shape[:2]
+    patches, labels, targets = [], [], []
+    centre = None
+    if box is not None:
+        centre = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
+        c = centre + rng.uniform(-POSITIVE_JITTER_PX, POSITIVE_JITTER_PX, 2)
+        if peaks:  # the stage-1 peak nearest to the UAV, as seen at inference
+            near = min(peaks, key=lambda p: np.hypot(p[0] - centre[0], p[1] - centre[1]))
+            if np.hypot(near[0] - centre[0], near[1] - centre[1]) <= POSITIVE_JITTER_PX and rng.random() < 0.7:
+                c = np.array(near, dtype=float)
+        c = np.round(c)
+        patches.append(TwoStageDetector.patch_at(rgb, c[0], c[1]))
+        labels.append(1.0)
+        targets.append([(centre[0] - c[0]) / BOX_UNIT_PX, (centre[1] - c[1]) / BOX_UNIT_PX,
+                        (box[2] - box[0]) / BOX_UNIT_PX, (box[3] - box[1]) / BOX_UNIT_PX])
+    negs = [p for p in peaks if centre is None or np.hypot(p[0] - centre[0], p[1] - centre[1]) > NEGATIVE_MIN_DIST_PX]
+    negs = negs[:2]
+    k = truth.frame_index
+    for bird in setup.birds:
+        bp = bird.position(k)
+        if k >= bird.first_frame and 0 <= bp[0] < W and 0 <= bp[1] < H:
+            negs.append(tuple(np.round(bp + rng.uniform(-6, 6, 2))))
+    while len(negs) < 3:
+        negs.append((float(rng.integers(0, W)), float(rng.integers(0, H))))
+    for p in negs:
+        if centre is not None and np.hypot(p[0] - centre[0], p[1] - centre[1]) <= NEGATIVE_MIN_DIST_PX:
+            continue
+        patches.append(TwoStageDetector.patch_at(rgb, p[0], p[1]))
+        labels.append(0.0)
+        targets.append([0.0, 0.0, 0.0, 0.0])
+    return patches, labels, targets
+
+
+@torch.no_grad()
+def coarse_peaks(model: TwoStageDetector, rgb: np.ndarray, k: int = 4) -> list[tuple[float, float]]:
+    """Centres [px] of the ``k`` best stage-1 peaks of a frame."""
+    model.eval()
+    logits = model.coarse(model.coarse_input(rgb))[0, 0]
+    pooled = nn.functional.max_pool2d(logits[None, None], 3, 1, 1)[0, 0]
+    peaks = torch.nonzero(logits == pooled)
+    vals = logits[peaks[:, 0], peaks[:, 1]]
+    order = torch.argsort(vals, descending=True)[:k]
+    cell = COARSE_DOWNSCALE * COARSE_STRIDE
+    return [((c + 0.5) * cell, (r + 0.5) * cell) for r, c in peaks[order].tolist()]
+
+
+def train(cfg: TrainConfig, out: Path, resume: Path | None = None, scene_config: SceneConfig | None = None,
+          progress: bool = True, checkpoint_every: int = 100, max_steps: int | None = None) -> dict:
+    """Run the recipe; writes ``out`` (weights) and ``out.with_suffix('.ckpt')`` (resumable state).
+
+    ``max_steps``: stop after that many steps of this call (the schedule still spans ``cfg.steps``), e.g.
+    to split a run; ``resume`` continues from a checkpoint.
+    """
+    from tqdm import tqdm
+
+    torch.set_num_threads(1)
+    torch.manual_seed(cfg.seed)
+    model = TwoStageDetector()
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
+    start = 0
+    ckpt_path = out.with_suffix(".ckpt")
+    if resume is not None:
+        state = torch.load(resume, map_location="cpu", weights_only=False)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start = int(state["step"])
+    source = FrameSource(scene_config or SceneConfig.from_yaml(), cfg.seed_first, cfg.seed_last)
+    bce = nn.BCEWithLogitsLoss()
+    stop = cfg.steps if max_steps is None else min(cfg.steps, start + max_steps)
+    bar = tqdm(range(start, stop), initial=start, total=cfg.steps, desc="train detector", disable=not progress)
+    t0 = time.time()
+    history = {}
+    for step in bar:
+        rng = np.random.default_rng((cfg.seed, step))
+        frames = source.frames(rng, cfg.frames_per_step)
+        xs, ys, patches, labels, targets = [], [], [], [], []
+        for rgb, truth, setup in frames:
+            box = gt_box_px(truth, rgb.shape[1], rgb.shape[0])
+            x, y = coarse_sample(rng, rgb, box)
+            xs.append(x)
+            ys.append(y)
+            peaks = coarse_peaks(model, rgb) if step >= HARD_MINING_START else []
+            p, lab, tgt = refine_samples(rng, rgb, truth, setup, box, peaks)
+            patches += p
+            labels += lab
+            targets += tgt
+        model.train()
+        loss1 = focal_loss(model.coarse(torch.stack(xs)), torch.stack(ys))
+        px = torch.from_numpy(np.stack(patches)).permute(0, 3, 1, 2).float() / 255.0
+        lab = torch.tensor(labels)
+        tgt = torch.tensor(targets)
+        score, box_pred = model.refine(px)
+        loss_s = bce(score, lab)
+        pos = lab > 0.5
+        loss_b = nn.functional.smooth_l1_loss(box_pred[pos], tgt[pos], beta=0.1) if pos.any() else score.sum() * 0
+        loss = loss1 + loss_s + BOX_L1_WEIGHT * loss_b
+        loss_iou = torch.zeros(())
+        if step >= IOU_LOSS_START and pos.any():
+            loss_iou = box_iou_loss(box_pred[pos], tgt[pos])
+            loss = loss + BOX_IOU_WEIGHT * loss_iou
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        history = {"step": step + 1, "loss_coarse": loss1.item(), "loss_score": loss_s.item(),
+                   "loss_box": loss_b.item(), "loss_iou": loss_iou.item()}
+        bar.set_postfix(coarse=f"{history['loss_coarse']:.3f}", score=f"{history['loss_score']:.3f}",
+                        box=f"{history['loss_box']:.3f}", iou=f"{history['loss_iou']:.3f}")
+        if (step + 1) % checkpoint_every == 0 or step + 1 == stop:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                        "step": step + 1, "config": cfg.__dict__}, ckpt_path)
+            torch.save(model.state_dict(), out)
+    history["wall_s"] = time.time() - t0
+    return history
+
+
+def main(argv: list[str] | None = None) -> int:
+    defaults = TrainConfig.from_yaml()
+    ap = argparse.ArgumentParser(prog="ccisac-train-detector", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, default=Path("detector_weights.pt"), help="weights file to write")
+    ap.add_argument("--steps", type=int, default=defaults.steps)
+    ap.add_argument("--seed", type=int, default=defaults.seed)
+    ap.add_argument("--frames-per-step", type=int, default=defaults.frames_per_step)
+    ap.add_argument("--lr", type=float, default=defaults.lr)
+    ap.add_argument("--seeds", default=f"{defaults.seed_first}:{defaults.seed_last}",
+                    help="training scene seeds FIRST:LAST (inclusive; keep disjoint from the evaluation seeds)")
+    ap.add_argument("--resume", type=Path, default=None, help="checkpoint (.ckpt) to continue from")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    first, last = _parse_seeds(args.seeds)
+    cfg = TrainConfig(seed=args.seed, steps=args.steps, frames_per_step=args.frames_per_step, lr=args.lr,
+                      seed_first=first, seed_last=last)
+    hist = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+    print(f"wrote {args.out} after {hist.get('step')} steps ({hist.get('wall_s', 0):.0f} s)")
+    return 0
+
+
+def _parse_seeds(text: str) -> tuple[int, int]:
+    try:
+        a, b = (int(v) for v in text.split(":"))
+    except ValueError:
+        raise SystemExit(f"--seeds: expected FIRST:LAST (integers), got {text!r}") from None
+    if a < 0 or b < a:
+        raise SystemExit(f"--seeds: expected 0 <= FIRST <= LAST, got {text!r}")
+    return a, b
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+

@@ -1,0 +1,1 @@
+"""Command-line tools of ccisac_camera (contact sheet)."""

@@ -1,0 +1,21 @@
+# Camera and detector defaults (ccisac_camera.detector); the offline tools read this file too.
+camera_node:
+  ros__parameters:
+    source: render               # where frames come from (render: the synthetic camera)
+    seed: 0                      # scenario seed of the world to render (= scene_node's seed)
+    score_threshold: 0.5         # below: the explicit "no detection"
+    top_k: 6                     # stage-1 cells refined per frame
+    weights: ""                  # empty: the shipped weights (share/ccisac_camera/weights/detector.pt)
+    publish_image: compressed    # none | compressed | raw; JPEG keeps MCAP logs usable (~60 KB/frame)
+    image_every_n: 1             # publish every n-th full frame
+    jpeg_quality: 85
+    # training recipe of the shipped weights (ccisac-train-detector)
+    train_seed: 0
+    train_steps: 2400
+    train_frames_per_step: 8
+    train_lr: 0.002
+    train_seed_first: 1000       # training scene seeds (evaluation uses 9000.. by default)
+    train_seed_last: 1999
+    eval_seed_first: 9000
+    eval_seed_last: 9009
+    eval_frames: 200

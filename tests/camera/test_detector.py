@@ -1,0 +1,81 @@
+"""Detector: forward shapes, a deterministic training step, detection/crop contract, AP and IoU helpers."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from ccisac_camera.detector import evaluate, model, train
+from ccisac_camera.detector.infer import Detector
+from ccisac_msgs_py.types import Detection
+
+
+def test_forward_shapes():
+    net = model.TwoStageDetector()
+    x = torch.zeros(2, 3, *model.COARSE_INPUT_HW)
+    assert net.coarse(x).shape == (2, 1, model.COARSE_INPUT_HW[0] // 8, model.COARSE_INPUT_HW[1] // 8)
+    score, box = net.refine(torch.zeros(5, 3, model.PATCH_PX, model.PATCH_PX))
+    assert score.shape == (5,) and box.shape == (5, 4)
+    rgb = np.zeros((540, 960, 3), np.uint8)
+    assert model.TwoStageDetector.coarse_input(rgb).shape == (1, 3, *model.COARSE_INPUT_HW)
+    assert model.TwoStageDetector.patch_at(rgb, 3.0, 530.0).shape == (96, 96, 3)
+
+
+def _tiny_run(tmp_path: Path, name: str, steps: int):
+    torch.set_num_threads(1)
+    cfg = train.TrainConfig(seed=1, steps=steps, frames_per_step=2, seed_first=1, seed_last=1)
+    from ccisac_camera.scene import SceneConfig
+
+    sc = SceneConfig(frames_per_flight=30)
+    train.train(cfg, tmp_path / name, scene_config=sc, progress=False, checkpoint_every=1)
+    return torch.load(tmp_path / name, weights_only=True)
+
+
+def test_training_step_is_deterministic_and_resumable(tmp_path):
+    a = _tiny_run(tmp_path, "a.pt", 2)
+    b = _tiny_run(tmp_path, "b.pt", 2)
+    init = model.TwoStageDetector().state_dict()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert any(not torch.equal(a[k], init[k]) for k in a if a[k].dtype.is_floating_point)
+    # resume 1 -> 2 steps gives the same weights as 2 steps in one go
+    torch.set_num_threads(1)
+    cfg1 = train.TrainConfig(seed=1, steps=2, frames_per_step=2, seed_first=1, seed_last=1)
+    from ccisac_camera.scene import SceneConfig
+
+    sc = SceneConfig(frames_per_flight=30)
+    c1 = train.TrainConfig(**{**cfg1.__dict__, "steps": 2})
+    # run one step, stop (a 2-step schedule interrupted after step 1), then resume
+    train.train(c1, tmp_path / "c.pt", scene_config=sc, progress=False, checkpoint_every=1, max_steps=1)
+    train.train(c1, tmp_path / "c.pt", resume=tmp_path / "c.ckpt", scene_config=sc, progress=False)
+    c = torch.load(tmp_path / "c.pt", weights_only=True)
+    for k in a:
+        assert torch.allclose(a[k].float(), c[k].float(), atol=1e-6), k
+
+
+def test_detector_contract(tmp_path):
+    torch.save(model.TwoStageDetector().state_dict(), tmp_path / "w.pt")
+    det = Detector(tmp_path / "w.pt", score_threshold=0.0)
+    rgb = np.full((540, 960, 3), 150, np.uint8)
+    d, crop = det.detect(rgb, stamp_ns=7)
+    assert isinstance(d, Detection) and d.stamp_ns == 7
+    if d.detected:
+        assert crop is not None and crop.image.shape == (64, 64, 3)
+    strict = Detector(tmp_path / "w.pt", score_threshold=1.0)
+    d2, crop2 = strict.detect(rgb, stamp_ns=7)
+    assert not d2.detected and crop2 is None
+    with pytest.raises(ValueError, match="score_threshold"):
+        Detector(tmp_path / "w.pt", score_threshold=2.0)
+    (tmp_path / "bad.pt").write_bytes(b"nonsense")
+    with pytest.raises(ValueError, match="not detector weights"):
+        Detector(tmp_path / "bad.pt")
+
+
+def test_iou_and_average_precision():
+    assert evaluate.iou((0, 0, 10, 10), (0, 0, 10, 10)) == 1.0
+    assert evaluate.iou((0, 0, 10, 10), (5, 0, 15, 10)) == pytest.approx(50 / 150)
+    assert evaluate.average_precision([0.9, 0.8], [True, True], 2) == pytest.approx(1.0)
+    # a false positive ranked first halves the precision at full recall of a single object
+    assert evaluate.average_precision([0.9, 0.8], [False, True], 1) == pytest.approx(0.5)
+    assert evaluate.average_precision([0.9], [True], 2) == pytest.approx(0.5)
