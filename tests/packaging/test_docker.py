@@ -50,17 +50,23 @@ def test_every_third_party_import_of_the_packages_is_installed_by_the_image():
     ours = {p.name for p in (REPO / "ros_ws" / "src").iterdir()}
     apt_provided = {"yaml", "setuptools"}  # python3-yaml via rosdep key in package.xml; setuptools in the base image
     for py in (REPO / "ros_ws" / "src").rglob("*.py"):
-        for m in re.finditer(r"^\s*(?:from|import)\s+([a-zA-Z_][\w]*)", py.read_text(), re.M):
-            mod = m.group(1)
-            if (
-                mod in sys.stdlib_module_names
-                or mod in ros
-                or mod in ours
-                or mod in apt_provided
-                or mod == "__future__"
-            ):
+        for mod in top_level_imports(py):
+            if mod in sys.stdlib_module_names or mod in ros or mod in ours or mod in apt_provided:
                 continue
             assert import_names.get(mod, mod).lower() in runtime, f"{py}: imports {mod}, not installed by the image"
+
+
+def top_level_imports(path: Path) -> set[str]:
+    """Top-level module names imported anywhere in a file (absolute imports only)."""
+    import ast
+
+    names = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            names |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names.add(node.module.split(".")[0])
+    return names - {"__future__"}
 
 
 def test_workspace_is_colcon_built_and_sourced():
