@@ -28,7 +28,7 @@ $(STAMP): requirements.lock tools/ament_develop.py $(foreach p,$(PKGS),$(p)/setu
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (Python 3.11) on PATH"; exit 1; }
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install --quiet -r requirements.lock
-	$(VENV)/bin/python -m pip install --quiet --no-deps --no-build-isolation $(foreach p,$(PKGS),-e $(p))
+	PYTHONWARNINGS=ignore $(VENV)/bin/python -m pip install --quiet --no-deps --no-build-isolation $(foreach p,$(PKGS),-e $(p))
 	$(VENV)/bin/python tools/ament_develop.py $(VENV) $(PKGS)
 	@touch $@
 

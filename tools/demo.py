@@ -7,12 +7,15 @@ missing and exits 1, so `make demo` never pretends to have run a graph it does n
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 PREFIX = Path(sys.prefix)
+#: Expected scans per level of the hierarchical search (paper Table 2: 2.5 s beams at level s).
+HIERARCHICAL_SCANS_PER_LEVEL = 2.5
 #: What the graph needs (package, executable), in pipeline order.
 GRAPH = [
     ("ccisac_camera", "scene_node"),
@@ -33,8 +36,46 @@ def main() -> int:
         print("What exists today: `make test`, `ccisac-topics` (the topic contract), `ccisac-echo` (watch topics).")
         return 1
     out = Path("runs/latest")
-    cmd = [str(PREFIX / "lib" / "ccisac_bs" / "ccisac-launch"), "--out", str(out), *sys.argv[1:]]
-    return subprocess.call(cmd)
+    args = sys.argv[1:] or ["--duration", "30"]
+    cmd = [str(PREFIX / "lib" / "ccisac_bs" / "ccisac-launch"), "--out", str(out), *args]
+    print(f"make demo: running the CC-ISAC graph ({' '.join(args)}); output in {out}/", flush=True)
+    rc = subprocess.call(cmd)
+    summary_path = out / "summary.json"
+    if not summary_path.is_file():
+        print("make demo: no summary was written; see", out / "launch.log")
+        return rc or 1
+    print_summary(json.loads(summary_path.read_text()), out)
+    return rc
+
+
+def print_summary(s: dict, out: Path) -> None:
+    """A short human summary of a run (summary.json of ccisac-launch)."""
+    level = s.get("level") or 4
+    frames = s.get("frames", 0)
+    pf = s.get("phase_fraction", {})
+    beams = s.get("mean_beams_per_slot")
+    lat = s.get("latency_ms", {})
+    err = s.get("esi_error_deg", {})
+    hier = HIERARCHICAL_SCANS_PER_LEVEL * level
+
+    def num(x, fmt="{:.2f}"):
+        return "n/a" if x is None else fmt.format(x)
+
+    print()
+    print(f"  frames            {frames} over {num(s.get('duration_s'), '{:.1f}')} s "
+          f"({s.get('dropped_frames', 0)} without a beam decision)")
+    print(f"  detections        {s.get('detections', 0)}   VSI {s.get('vsi', 0)}   valid ESI {s.get('esi_valid', 0)}")
+    print("  phase fraction    " + "  ".join(f"{k} {100 * v:.0f}%" for k, v in pf.items()))
+    print(f"  beams per slot    {num(beams)}  (hierarchical search at s={level}: {hier:.1f} per slot)")
+    print(f"  ESI error         azimuth {num(err.get('az_median'), '{:.3f}')} deg, "
+          f"elevation {num(err.get('el_median'), '{:.3f}')} deg (median, vs truth)")
+    print(f"  latency           capture -> beam decision p50 {num(lat.get('p50'))} ms, p99 {num(lat.get('p99'))} ms")
+    print(f"  node exit codes   {s.get('node_exit_codes')}")
+    print()
+    print(f"  MCAP              {out / 'graph.mcap'}  (rosbag2-compatible: profile ros2, cdr)")
+    print("  open it in Foxglove (File > Open local file), or on a ROS 2 install:")
+    print(f"    ros2 bag info {out / 'graph.mcap'}   /   ros2 bag play {out / 'graph.mcap'}")
+    print(f"  or replay it here: ccisac-replay {out / 'graph.mcap'}")
 
 
 if __name__ == "__main__":

@@ -41,7 +41,7 @@ bs_node:
     scan.hierarchical_cost: "expected"   # "expected" (2.5 per level, Table 2) or "log2k" (2 s)
     # --- the node (bs_node.py): tracking, timing, fault injection -------------------------
     method: "mmfe"                       # mmfe | echo-only | kf | mmfe-nofuse | vision-only (paper Sec. VI-B)
-    vsi_wait_s: 0.02                     # bounded wait for a frame's VSI after its truth [s]
+    vsi_wait_s: 0.1                      # bounded wait for a frame's VSI after its truth [s] (camera + V2EDA latency)
     sync_offset_mode: "none"             # none | delay [-t,0] | random [-t,t] | advance [0,t] (Sec. VI-B)
     sync_offset_max_s: 0.0166667         # t = half a frame period at 30 fps
     echo_loss_rate: 0.0                  # P(slot's echo lost): few = 0.2, many = 0.9 (Sec. VI-B)

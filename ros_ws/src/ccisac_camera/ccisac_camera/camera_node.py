@@ -12,6 +12,10 @@ publishes, stamped with that capture time:
 * ``/ccisac/camera/image[/compressed]``: the full frame, every ``image_every_n``-th frame,
   as ``publish_image`` says (``compressed`` = JPEG keeps MCAP logs usable).
 
+A camera that falls behind drops frames rather than lag: an instant whose turn comes more
+than ``max_frame_age_s`` after its capture is skipped (counted as ``dropped_frames``; the BS
+then runs that slot without VSI).
+
 The camera renders the UAV where the truth says; the sky, occluders and birds of a flight
 come from the scenario of ``seed`` (``scene_node.yaml`` for the other scenario parameters),
 so ``seed`` must match scene_node's (the launcher sets both).
@@ -47,6 +51,8 @@ NODE_PARAMS = (
     Param("publish_image", "full frames on the graph", choices=("none", "compressed", "raw")),
     Param("image_every_n", "publish every n-th full frame", lo=1, hi=10_000),
     Param("jpeg_quality", "JPEG quality of compressed frames", lo=1, hi=100),
+    Param("max_frame_age_s", "drop a truth instant older than this when its turn comes [s] (0 = never)",
+          lo=0.0, hi=60.0),
 )
 
 
@@ -67,9 +73,11 @@ class CameraNode(Node):
         except (ValueError, FileNotFoundError) as exc:
             raise ParameterError(str(exc)) from None
         self.renderer = Renderer(self.scene)
+        self.renderer.prepare(0)  # the first flight's sky, before the first frame arrives
         self.publish_image = p["publish_image"]
         self.image_every_n = int(p["image_every_n"])
         self.jpeg_quality = int(p["jpeg_quality"])
+        self.max_age_ns = int(float(p["max_frame_age_s"]) * 1e9)
         self.odom: dict[int, object] = {}
         self.cam: dict[int, object] = {}
         self.frames = 0
@@ -116,6 +124,9 @@ class CameraNode(Node):
                 self.diag.count("unpaired")
 
     def _frame(self, truth) -> None:
+        if self.max_age_ns and time.time_ns() - truth.stamp_ns > self.max_age_ns:
+            self.diag.count("dropped_frames")
+            return
         t0 = time.perf_counter()
         rgb = self.renderer.render(truth)
         t1 = time.perf_counter()

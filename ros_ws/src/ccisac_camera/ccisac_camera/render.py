@@ -349,6 +349,10 @@ class Renderer:
         self._flight_cache[flight_id] = out
         return out
 
+    def prepare(self, flight_id: int) -> None:
+        """Build the sky fields of a flight ahead of its first frame (they cost ~150 ms once per flight)."""
+        self._flight_fields(int(flight_id))
+
     # one frame ------------------------------------------------------------------------------------
     def render(self, truth) -> np.ndarray:
         """The RGB frame (H, W, 3) uint8 for a ``UAVTruth`` of the scene."""

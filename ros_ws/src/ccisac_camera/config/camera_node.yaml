@@ -16,6 +16,15 @@ camera_node:
     train_lr: 0.002
     train_seed_first: 1000       # training scene seeds (evaluation uses 9000.. by default)
     train_seed_last: 1999
+    # fine-tuning stage of the shipped weights (ccisac-train-detector --finetune --init STAGE1.pt)
+    finetune_seed: 1
+    finetune_steps: 1800
+    finetune_lr: 0.001
+    finetune_warmup_steps: 50
+    finetune_positives_per_frame: 3  # stage-2 positives per frame (peak + re-centred ones)
+    finetune_hard_share: 0.5         # on-image frames drawn as the hardest of 4 (small, flat, cut, occluded)
+    finetune_iou_loss_start: 0
     eval_seed_first: 9000
     eval_seed_last: 9009
     eval_frames: 200
+    max_frame_age_s: 0.1         # drop a frame whose turn comes later than this after capture [s] (0 = never)

@@ -217,6 +217,12 @@ def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, 
         return 0
     finally:
         if node is not None:
+            diag = getattr(node, "diag", None)
+            if isinstance(diag, Diagnostics):  # the final counters, so a recording has them all
+                try:
+                    diag.publish()
+                except Exception:  # noqa: BLE001 - the context may already be shutting down
+                    pass
             close = getattr(node, "close", None)
             if callable(close):
                 close()

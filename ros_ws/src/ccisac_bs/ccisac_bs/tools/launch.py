@@ -44,6 +44,11 @@ RECORDER_DRAIN_S = 0.5
 #: Discovery timeout [s]: every node must be on the graph by then.
 DISCOVERY_TIMEOUT_S = 30.0
 MAX_RESPAWNS = 3
+#: Longest wait [s] for scene_node to start the flight and end it after --duration.
+FLIGHT_START_MARGIN_S = 15.0
+#: Each node is one process on a small machine: numeric libraries get one thread each, so
+#: five processes do not oversubscribe the cores (threaded BLAS stalls tiny products badly).
+NODE_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 @dataclass(frozen=True)
@@ -106,6 +111,9 @@ def build_params(config: Path | None, flags: dict, out_dir: Path, graph=GRAPH) -
                 params[node][key] = value
     if "recorder_node" in params:
         params["recorder_node"]["output"] = str(out_dir / "graph.mcap")
+    if "scene_node" in params:  # start the flight when every truth consumer of the graph is subscribed
+        consumers = [n for n in ("camera_node", "bs_node", "recorder_node") if n in params]
+        params["scene_node"].setdefault("wait_for_subscribers", len(consumers))
     return params
 
 
@@ -140,7 +148,8 @@ class Launcher:
         log = self.out_dir / "logs" / f"{spec.name}.log"
         fh = open(log, "ab")  # noqa: SIM115 - the child owns it
         args = [str(spec.executable), "--ros-args", "--params-file", str(self.params_file)]
-        return subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True)
+        env = {**os.environ, **{k: v for k, v in NODE_ENV.items() if k not in os.environ}}
+        return subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env)
 
     def start(self) -> None:
         for spec in self.graph:
@@ -404,7 +413,10 @@ def main(argv: list[str] | None = None) -> int:
             else:
                 log("graph up: every node discovered")
                 progress.start()
-                t_end = time.monotonic() + args.duration
+                # With scene_node in the graph the flight itself lasts --duration (it starts once every
+                # truth consumer is subscribed) and its end stops the run; the margin only bounds a hang.
+                margin = FLIGHT_START_MARGIN_S if any(s.name == FLIGHT_NODE for s in graph) else 0.0
+                t_end = time.monotonic() + args.duration + margin
                 while time.monotonic() < t_end:
                     state = launcher.poll()
                     if state == "failed":
@@ -430,6 +442,11 @@ def main(argv: list[str] | None = None) -> int:
 
         summary = summarise(mcap, allow_partial=True)
     summary.update({"node_exit_codes": codes, "respawns": respawns, "wall_s": wall, "mcap": str(mcap)})
+    if "bs_node" in params:
+        from ccisac_msgs_py.node_runtime import node_defaults
+
+        bs = {**node_defaults("ccisac_bs", "bs_node"), **params["bs_node"]}
+        summary.update({"level": bs["codebook.level"], "method": bs["method"], "snr_db": bs["echo.snr_db"]})
     (out / "summary.json").write_text(json.dumps(_nan_to_none(summary), indent=2))
     bad = {n: c for n, c in codes.items() if c not in (0, None)}
     log(f"stopped after {wall:.1f} s; exit codes {codes}")

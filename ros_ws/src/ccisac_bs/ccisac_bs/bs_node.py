@@ -1,0 +1,219 @@
+"""``bs_node``: the ISAC base station. One sensing slot per camera frame (paper Sec. III).
+
+Wiring only; the algorithm is :class:`ccisac_bs.tracker.CcIsacTracker` (search / track /
+lost), the physics :class:`ccisac_bs.radar.EchoSimulator` (eq. (1) echoes, range-Doppler,
+CFAR, MUSIC) and the predictor :class:`ccisac_bs.models.robust.Predictor`.
+
+Timing. The slot of frame k runs when the VSI of frame k has arrived, or ``vsi_wait_s``
+after the truth of frame k arrived without it (vision missing: the tracker falls back to
+Echo-only). Slots run in frame order. The echo of every illuminated beam is synthesised
+from the UAV's *true* state at the slot instant (``/ccisac/truth``), shifted by the
+synchronisation offset of the robustness study (``sync_offset_mode``: none | delay
+[-t, 0] | random [-t, t] | advance [0, t], t = ``sync_offset_max_s``), propagated at the
+truth's velocity.
+
+Subscribes ``/ccisac/truth``, ``/ccisac/vsi``; publishes ``/ccisac/bs/esi``, ``msi``,
+``beam``, ``resources`` (stamp = the frame's capture time) and ``/diagnostics``.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections import OrderedDict
+
+import numpy as np
+from rclpy.node import Node
+
+from ccisac_msgs_py import convert, topics
+from ccisac_msgs_py.node_runtime import (
+    Diagnostics,
+    Param,
+    ParameterError,
+    RateLimitedLog,
+    declare_parameters,
+    node_defaults,
+    run_node,
+)
+from ccisac_msgs_py.types import ContractError, Method, UAVTruth
+
+from .echo import EchoTarget
+from .physics_config import physics_config_from_parameters
+from .radar import EchoSimulator
+from .tracker import CcIsacTracker, TrackerConfig
+
+PHYSICS_PREFIXES = ("echo.", "radar.", "music.", "codebook.", "scan.")
+NODE_PARAMS = (
+    Param("method", "tracking predictor", choices=tuple(m.cli_name for m in Method)),
+    Param("vsi_wait_s", "bounded wait for a frame's VSI after its truth [s]", lo=0.0, hi=1.0),
+    Param(
+        "sync_offset_mode",
+        "VSI/ESI time offset of the robustness study",
+        choices=("none", "delay", "random", "advance"),
+    ),
+    Param("sync_offset_max_s", "largest VSI/ESI offset t [s] (paper: half a frame)", lo=0.0, hi=1.0),
+    Param("echo_loss_rate", "probability that a slot's echo is lost (fault injection)", lo=0.0, hi=1.0),
+    Param("min_vision_score", "detection score below which the VSI is unreliable", lo=0.0, hi=1.0),
+    Param("seed", "seed of the echo noise and the fault injection", lo=0, hi=2**31 - 1),
+    Param("weights_dir", "directory of the model weights ('' = the shipped ones)"),
+    Param("truth_buffer", "frames of truth kept while waiting for their VSI", lo=2, hi=10_000),
+)
+
+
+class BsNode(Node):
+    """The CC-ISAC base station node (see the module docstring)."""
+
+    def __init__(self, overrides: dict | None = None, **node_kwargs):
+        super().__init__("bs_node", **node_kwargs)
+        defaults = {**node_defaults("ccisac_bs", "bs_node"), **(overrides or {})}
+        physics_keys = sorted(k for k in defaults if k.startswith(PHYSICS_PREFIXES))
+        specs = (*NODE_PARAMS, *(Param(k, "physics parameter, see docs/physics.md") for k in physics_keys))
+        p = declare_parameters(self, specs, defaults)
+        try:
+            self.physics = physics_config_from_parameters({k: p[k] for k in physics_keys})
+        except (ValueError, TypeError) as exc:
+            raise ParameterError(f"physics parameters: {exc}") from None
+        from .models.robust import Predictor
+
+        self.method = Method.from_cli_name(p["method"])
+        try:
+            self.predictor = Predictor.from_weights(
+                self.method, p["weights_dir"] or None, min_vision_score=float(p["min_vision_score"])
+            )
+        except (FileNotFoundError, ValueError) as exc:
+            raise ParameterError(f"parameter 'weights_dir': cannot load the {p['method']} weights: {exc}") from None
+        self.sim = EchoSimulator(self.physics)
+        self.tracker = CcIsacTracker(
+            TrackerConfig(level=self.physics.codebook.level, method=self.method), self.predictor
+        )
+        self.rng = np.random.default_rng(int(p["seed"]))
+        self.vsi_wait_s = float(p["vsi_wait_s"])
+        self.offset_mode = p["sync_offset_mode"]
+        self.offset_max_s = float(p["sync_offset_max_s"])
+        self.echo_loss_rate = float(p["echo_loss_rate"])
+        self.truth_buffer = int(p["truth_buffer"])
+        self.pending: OrderedDict[int, tuple[UAVTruth, float]] = OrderedDict()  # stamp -> (truth, arrival)
+        self.vsi: dict[int, object] = {}
+        self.last_slot_stamp = -1
+        self.diag = Diagnostics(self)
+        self.rlog = RateLimitedLog(self.get_logger())
+        self.pubs = {
+            t.name: self.create_publisher(t.msg_class, t.name, t.qos.to_rclpy())
+            for t in (topics.ESI, topics.MSI, topics.BEAM, topics.RESOURCES)
+        }
+        self.create_subscription(topics.TRUTH.msg_class, topics.TRUTH.name, self._on_truth, topics.TRUTH.qos.to_rclpy())
+        self.create_subscription(topics.VSI.msg_class, topics.VSI.name, self._on_vsi, topics.VSI.qos.to_rclpy())
+        self.create_timer(0.002, self._on_timer)
+        self.get_logger().info(f"bs_node: level s={self.physics.codebook.level}, method {self.method.cli_name}")
+
+    # --- inputs ---------------------------------------------------------------------------------
+    def _reject(self, what: str, exc: Exception) -> None:
+        self.diag.count("rejected")
+        self.rlog.warn(what, f"{what}: rejected: {exc}")
+
+    def _on_truth(self, msg) -> None:
+        self.diag.count("received_truth")
+        try:
+            truth = convert.truth_from_odometry(msg)
+        except ContractError as exc:
+            self._reject(topics.TRUTH.name, exc)
+            return
+        if truth.stamp_ns <= self.last_slot_stamp or truth.stamp_ns in self.pending:
+            self.diag.count("stale_or_duplicate_truth")
+            return
+        self.pending[truth.stamp_ns] = (truth, time.monotonic())
+        while len(self.pending) > self.truth_buffer:
+            self.pending.popitem(last=False)
+            self.diag.count("truth_overflow")
+        self._run_ready()
+
+    def _on_vsi(self, msg) -> None:
+        self.diag.count("received_vsi")
+        try:
+            vsi = convert.vsi_from_msg(msg)
+        except ContractError as exc:
+            self._reject(topics.VSI.name, exc)
+            return
+        if vsi.stamp_ns <= self.last_slot_stamp:
+            self.diag.count("late_vsi")
+            return
+        self.vsi[vsi.stamp_ns] = vsi
+        if len(self.vsi) > self.truth_buffer:
+            for s in sorted(self.vsi)[: len(self.vsi) - self.truth_buffer]:
+                del self.vsi[s]
+        self._run_ready()
+
+    def _on_timer(self) -> None:
+        self._run_ready()
+
+    # --- slots ----------------------------------------------------------------------------------
+    def _run_ready(self) -> None:
+        """Run, in frame order, every pending slot whose VSI is here or whose wait expired."""
+        now = time.monotonic()
+        while self.pending:
+            stamp, (truth, arrived) = next(iter(self.pending.items()))
+            later_vsi = any(s > stamp for s in self.vsi)
+            if stamp not in self.vsi and now - arrived < self.vsi_wait_s and not later_vsi:
+                return
+            del self.pending[stamp]
+            vsi = self.vsi.pop(stamp, None)
+            if vsi is None:
+                self.diag.count("vsi_missing")
+            self._slot(stamp, truth, vsi)
+
+    def _offset_s(self) -> float:
+        t = self.offset_max_s
+        if self.offset_mode == "delay":
+            return -self.rng.uniform(0.0, t)
+        if self.offset_mode == "advance":
+            return self.rng.uniform(0.0, t)
+        if self.offset_mode == "random":
+            return self.rng.uniform(-t, t)
+        return 0.0
+
+    def _slot(self, stamp: int, truth: UAVTruth, vsi) -> None:
+        t0 = time.perf_counter()
+        dt = self._offset_s()
+        pos = np.asarray(truth.position_enu_m) + dt * np.asarray(truth.velocity_enu_mps)
+        target = EchoTarget.from_enu(pos, truth.velocity_enu_mps)
+
+        def illuminate(beam):
+            return self.sim.dwell(target, beam, self.rng, stamp_ns=stamp)
+
+        lost = self.echo_loss_rate > 0 and self.rng.random() < self.echo_loss_rate
+        out = self.tracker.step(stamp, vsi, illuminate, echo_lost=lost)
+        self.last_slot_stamp = stamp
+        self.pubs[topics.ESI.name].publish(convert.esi_to_msg(out.esi))
+        self.pubs[topics.MSI.name].publish(convert.msi_to_msg(out.msi))
+        self.pubs[topics.RESOURCES.name].publish(convert.resources_to_msg(out.resources))
+        self.pubs[topics.BEAM.name].publish(convert.beam_to_msg(out.beam))
+        self.diag.count("slots")
+        self.diag.count("published", 4)
+        self.diag.count("beams", out.beam.beams_scanned)
+        if out.msi.fallback:
+            self.diag.count("fallbacks")
+        if lost:
+            self.diag.count("echo_lost")
+        self.diag.latency("slot", time.perf_counter() - t0)
+
+
+#: The node class, for running several nodes in one process (ccisac-launch --single-process).
+NODE_CLASS = BsNode
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    argv = list(sys.argv if argv is None else argv)
+    from rclpy.utilities import remove_ros_args
+
+    argparse.ArgumentParser(
+        prog="bs_node",
+        description="CC-ISAC base station: vision-guided beam search, MMFE tracking, echo processing. "
+        "Parameters (see share/ccisac_bs/config/bs_node.yaml) via --ros-args -p name:=value.",
+    ).parse_args(remove_ros_args(argv)[1:])
+    return run_node(lambda _rest: BsNode(), argv, name="bs_node")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,158 @@
+"""``v2eda_node``: detection + crop of a frame -> the visual sensing information (VSI), paper Sec. IV.
+
+Wiring only; the model is :class:`ccisac_bs.models.v2eda.V2EDA` with the shipped weights.
+Pairs ``/ccisac/camera/detection`` and ``/ccisac/camera/crop`` by header stamp (the frame's
+capture time) and publishes ``/ccisac/vsi`` with the same stamp:
+
+* detected and its crop here -> V2EDA -> VSI(valid, theta, phi, score of the detection);
+* "no detection" -> VSI(valid = False) at once (the BS then tracks Echo-only);
+* detected but its crop not here within ``crop_wait_s`` -> VSI(valid = False), counted.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+from rclpy.node import Node
+
+from ccisac_msgs_py import convert, topics
+from ccisac_msgs_py.node_runtime import (
+    Diagnostics,
+    Param,
+    ParameterError,
+    RateLimitedLog,
+    declare_parameters,
+    node_defaults,
+    run_node,
+)
+from ccisac_msgs_py.types import VSI, ContractError
+
+PARAMS = (
+    Param("model", "V2EDA variant to run", choices=("v2eda", "v2eda-nocrop", "v2eda-concat", "v2eda-single-token")),
+    Param("weights_dir", "directory of the model weights ('' = the shipped ones)"),
+    Param("crop_wait_s", "bounded wait for the crop of a detected frame [s]", lo=0.0, hi=1.0),
+    Param("buffer_frames", "frames kept while pairing detections and crops", lo=2, hi=10_000),
+)
+
+
+class V2edaNode(Node):
+    """Pairs detections with crops and publishes the VSI of each frame."""
+
+    def __init__(self, overrides: dict | None = None, **node_kwargs):
+        super().__init__("v2eda_node", **node_kwargs)
+        p = declare_parameters(self, PARAMS, {**node_defaults("ccisac_bs", "v2eda_node"), **(overrides or {})})
+        import torch
+
+        from .models.weights import load_weights
+
+        torch.set_num_threads(1)
+        try:
+            self.model, _meta = load_weights(p["model"], p["weights_dir"] or None)
+        except (FileNotFoundError, ValueError, KeyError) as exc:
+            raise ParameterError(f"parameter 'model'/'weights_dir': cannot load {p['model']}: {exc}") from None
+        self.model.eval()
+        self.uses_crop = p["model"] != "v2eda-nocrop"
+        self.crop_wait_s = float(p["crop_wait_s"])
+        self.buffer = int(p["buffer_frames"])
+        self.detections: dict[int, tuple[object, float]] = {}
+        self.crops: dict[int, object] = {}
+        self.done_stamp = -1
+        self.diag = Diagnostics(self)
+        self.rlog = RateLimitedLog(self.get_logger())
+        self.pub = self.create_publisher(topics.VSI.msg_class, topics.VSI.name, topics.VSI.qos.to_rclpy())
+        self.create_subscription(
+            topics.DETECTION.msg_class, topics.DETECTION.name, self._on_detection, topics.DETECTION.qos.to_rclpy()
+        )
+        self.create_subscription(topics.CROP.msg_class, topics.CROP.name, self._on_crop, topics.CROP.qos.to_rclpy())
+        self.create_timer(0.005, self._expire)
+
+    def _reject(self, topic: str, exc: Exception) -> None:
+        self.diag.count("rejected")
+        self.rlog.warn(topic, f"{topic}: rejected: {exc}")
+
+    def _on_detection(self, msg) -> None:
+        self.diag.count("received")
+        try:
+            det = convert.detection_from_msg(msg)
+        except ContractError as exc:
+            self._reject(topics.DETECTION.name, exc)
+            return
+        if det.stamp_ns <= self.done_stamp or det.stamp_ns in self.detections:
+            self.diag.count("stale_or_duplicate")
+            return
+        if not det.detected:
+            self._publish(VSI(det.stamp_ns, False))
+            return
+        self.detections[det.stamp_ns] = (det, time.monotonic())
+        self._trim(self.detections)
+        self._try(det.stamp_ns)
+
+    def _on_crop(self, msg) -> None:
+        self.diag.count("received")
+        try:
+            crop = convert.crop_from_msg(msg)
+        except ContractError as exc:
+            self._reject(topics.CROP.name, exc)
+            return
+        if crop.stamp_ns <= self.done_stamp:
+            self.diag.count("stale_or_duplicate")
+            return
+        self.crops[crop.stamp_ns] = crop
+        self._trim(self.crops)
+        self._try(crop.stamp_ns)
+
+    def _trim(self, d: dict) -> None:
+        while len(d) > self.buffer:
+            del d[min(d)]
+            self.diag.count("buffer_overflow")
+
+    def _try(self, stamp: int) -> None:
+        if stamp not in self.detections or (self.uses_crop and stamp not in self.crops):
+            return
+        det, _ = self.detections.pop(stamp)
+        crop = self.crops.pop(stamp, None)
+        t0 = time.perf_counter()
+        theta, phi = self.model.predict_angles(
+            np.array([det.box_xywh]), None if not self.uses_crop else crop.image[None]
+        )
+        self.diag.latency("v2eda", time.perf_counter() - t0)
+        self._publish(VSI(stamp, True, float(theta[0]), float(phi[0]), det.score))
+
+    def _expire(self) -> None:
+        now = time.monotonic()
+        for stamp in sorted(self.detections):
+            if now - self.detections[stamp][1] >= self.crop_wait_s:
+                del self.detections[stamp]
+                self.diag.count("crop_missing")
+                self._publish(VSI(stamp, False))
+
+    def _publish(self, vsi: VSI) -> None:
+        self.done_stamp = max(self.done_stamp, vsi.stamp_ns)
+        self.pub.publish(convert.vsi_to_msg(vsi))
+        self.diag.count("published")
+        if not vsi.valid:
+            self.diag.count("invalid_vsi")
+
+
+#: The node class, for running several nodes in one process (ccisac-launch --single-process).
+NODE_CLASS = V2edaNode
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    argv = list(sys.argv if argv is None else argv)
+    from rclpy.utilities import remove_ros_args
+
+    argparse.ArgumentParser(
+        prog="v2eda_node",
+        description="V2EDA: detection + crop -> VSI (BS azimuth/elevation from vision). "
+        "Parameters (share/ccisac_bs/config/v2eda_node.yaml) via --ros-args -p name:=value.",
+    ).parse_args(remove_ros_args(argv)[1:])
+    return run_node(lambda _rest: V2edaNode(), argv, name="v2eda_node")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
