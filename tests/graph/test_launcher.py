@@ -108,3 +108,14 @@ def test_stop_escalates_to_sigkill_for_a_node_that_ignores_sigint(tmp_path, monk
     lau.running["stubborn"] = launch.Running(launch.NodeSpec("stubborn", "x", "x"), stubborn, Path("/dev/null"))
     codes = lau.stop()
     assert codes["stubborn"] == -signal.SIGKILL
+
+
+@pytest.mark.slow
+def test_single_process_runs_the_whole_graph_on_one_executor(tmp_path):
+    out = tmp_path / "sp"
+    r = run_launch("--single-process", "--duration", "2", "--fps", "10", "--out", str(out), timeout=120)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["frames"] == 20  # the flight ended the run, not the clock
+    assert summary["topics"]["/ccisac/bs/beam"] == 20
+    assert "flight over" in (out / "launch.log").read_text()

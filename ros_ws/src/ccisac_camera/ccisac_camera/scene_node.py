@@ -50,6 +50,9 @@ class SceneNode(Node):
         self.k = int(p["start_frame"])
         self.n_frames = int(round(float(p["duration_s"]) * cfg.fps)) or None
         self.published = 0
+        self.finished = False
+        #: Exit the process when the flight is over (False when several nodes share a process).
+        self.exit_when_done = True
         self.diag = Diagnostics(self)
         self.pub_odom = self.create_publisher(topics.TRUTH.msg_class, topics.TRUTH.name, topics.TRUTH.qos.to_rclpy())
         self.pub_cam = self.create_publisher(
@@ -66,7 +69,12 @@ class SceneNode(Node):
                 return
             self.wait_for = 0
         if self.n_frames is not None and self.published >= self.n_frames:
-            raise SystemExit(0)
+            if not self.finished:
+                self.finished = True
+                self.get_logger().info(f"flight over after {self.published} frames")
+            if self.exit_when_done:
+                raise SystemExit(0)
+            return
         t0 = time.perf_counter()
         truth = self.scene.truth(self.k)
         stamp = time.time_ns()

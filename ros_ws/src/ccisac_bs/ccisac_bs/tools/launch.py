@@ -44,6 +44,8 @@ RECORDER_DRAIN_S = 0.5
 #: Discovery timeout [s]: every node must be on the graph by then.
 DISCOVERY_TIMEOUT_S = 30.0
 MAX_RESPAWNS = 3
+#: Time [s] the graph keeps running after the flight's last frame, so it flows through every node.
+FLIGHT_DRAIN_S = 1.0
 #: Longest wait [s] for scene_node to start the flight and end it after --duration.
 FLIGHT_START_MARGIN_S = 15.0
 #: Each node is one process on a small machine: numeric libraries get one thread each, so
@@ -297,17 +299,30 @@ def run_single_process(params: dict, duration_s: float | None, graph=GRAPH, log=
     try:
         for spec in graph:
             cls = importlib.import_module(spec.module).NODE_CLASS
-            nodes.append(cls(params.get(spec.name, {})))
+            node = cls(params.get(spec.name, {}))
+            if hasattr(node, "exit_when_done"):
+                node.exit_when_done = False  # the flight's end stops the loop below, not the process
+            nodes.append(node)
             log(f"created {spec.name} in-process")
         ex = MultiThreadedExecutor(num_threads=max(2, len(nodes)))
         for n in nodes:
             ex.add_node(n)
-        t_end = time.monotonic() + (duration_s if duration_s else math.inf)
+        margin = FLIGHT_START_MARGIN_S if any(s.name == FLIGHT_NODE for s in graph) else 0.0
+        t_end = time.monotonic() + (duration_s + margin if duration_s else math.inf)
         try:
             while rclpy.ok() and time.monotonic() < t_end:
                 ex.spin_once(timeout_sec=0.1)
+                if any(getattr(n, "finished", False) for n in nodes):
+                    log("flight over")
+                    t_drain = time.monotonic() + FLIGHT_DRAIN_S
+                    while time.monotonic() < t_drain:
+                        ex.spin_once(timeout_sec=0.05)
+                    break
         except KeyboardInterrupt:
             pass
+        for n in nodes:
+            ex.remove_node(n)
+        ex.shutdown(timeout_sec=2.0)
         return {spec.name: 0 for spec in graph}
     finally:
         for n in reversed(nodes):
@@ -423,6 +438,7 @@ def main(argv: list[str] | None = None) -> int:
                         failed = True
                         break
                     if state == "flight_over":
+                        time.sleep(FLIGHT_DRAIN_S)  # the last frames flow through the graph
                         break
                     time.sleep(0.1)
         except KeyboardInterrupt:
