@@ -59,7 +59,14 @@ def test_camera_node_detects_the_uav_of_the_truth_it_receives(ros_context, spin,
     dets, crops = Collector(src, topics.DETECTION), Collector(src, topics.CROP)
     spin(src)
     proc = processes.start(
-        exe("ccisac_camera", "camera_node"), "--ros-args", "-p", "seed:=3", "-p", "publish_image:=none"
+        exe("ccisac_camera", "camera_node"),
+        "--ros-args",
+        "-p",
+        "seed:=3",
+        "-p",
+        "publish_image:=none",
+        "-p",
+        "max_frame_age_s:=0.0",
     )
     assert wait_for_subscribers(pub_c, timeout_s=30.0), processes.output(proc)
     scene = Scene(SceneConfig.from_yaml(seed=3))
