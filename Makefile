@@ -42,7 +42,7 @@ test-reliability: setup
 	$(VENV)/bin/python -m pytest -m reliability $(PYTEST_ARGS)
 
 demo: setup
-	@$(VENV)/bin/python tools/demo.py
+	@$(VENV)/bin/python tools/demo.py $(ARGS)
 
 lock: setup
 	$(VENV)/bin/python -m pip freeze --exclude-editable | tools/filter_lock.sh > requirements.lock.new

@@ -79,3 +79,65 @@ def test_iou_and_average_precision():
     # a false positive ranked first halves the precision at full recall of a single object
     assert evaluate.average_precision([0.9, 0.8], [False, True], 1) == pytest.approx(0.5)
     assert evaluate.average_precision([0.9], [True], 2) == pytest.approx(0.5)
+
+
+def test_finetune_from_init_weights_is_deterministic(tmp_path):
+    """Fine-tuning (init weights, extra positives, hard examples, warm-up) is seeded and starts from --init."""
+    torch.set_num_threads(1)
+    from ccisac_camera.scene import SceneConfig
+
+    torch.manual_seed(3)
+    init = model.TwoStageDetector()
+    torch.save(init.state_dict(), tmp_path / "init.pt")
+    sc = SceneConfig(frames_per_flight=30)
+    cfg = train.TrainConfig(seed=2, steps=2, frames_per_step=2, seed_first=1, seed_last=1,
+                            init=str(tmp_path / "init.pt"), positives_per_frame=3, hard_share=1.0,
+                            iou_loss_start=0, warmup_steps=2)
+    outs = []
+    for name in ("a.pt", "b.pt"):
+        train.train(cfg, tmp_path / name, scene_config=sc, progress=False, checkpoint_every=1)
+        outs.append(torch.load(tmp_path / name, weights_only=True))
+    for k in outs[0]:
+        assert torch.equal(outs[0][k], outs[1][k]), k
+    fresh = model.TwoStageDetector().state_dict()
+    w = "refine.mlp.3.weight"
+    # started from the init weights (small steps away from them), not from a fresh random init
+    assert (outs[0][w] - init.state_dict()[w]).abs().max() < (outs[0][w] - fresh[w]).abs().max()
+
+
+def test_refine_samples_extra_positives_and_hardness():
+    rng = np.random.default_rng(0)
+    rgb = np.zeros((540, 960, 3), np.uint8)
+
+    class _T:
+        frame_index = 0
+        in_view = True
+        visible_fraction = 1.0
+        box_xywh = (0.5, 0.5, 20 / 960, 6 / 540)
+
+    class _S:
+        birds = ()
+
+    box = train.gt_box_px(_T, 960, 540)
+    patches, labels, targets = train.refine_samples(rng, rgb, _T, _S, box, [], positives=3)
+    assert labels[:3] == [1.0, 1.0, 1.0] and 0.0 in labels[3:]
+    for t in targets[:3]:
+        assert t[2] == pytest.approx(20 / model.BOX_UNIT_PX) and t[3] == pytest.approx(6 / model.BOX_UNIT_PX)
+        assert max(abs(t[0]), abs(t[1])) * model.BOX_UNIT_PX <= train.POSITIVE_JITTER_PX + 0.5
+    assert all(p.shape == (model.PATCH_PX, model.PATCH_PX, 3) for p in patches)
+    # a flat, partly hidden UAV is harder than a large clean one; a mostly hidden one is no UAV to find
+    flat = type("F", (_T,), {"visible_fraction": 0.6})
+    big = type("B", (_T,), {"box_xywh": (0.5, 0.5, 60 / 960, 50 / 540)})
+    hidden = type("H", (_T,), {"visible_fraction": 0.1})
+    assert train.hardness(flat, 960, 540) > train.hardness(big, 960, 540) > train.hardness(hidden, 960, 540)
+
+
+def test_summarise_size_and_visibility_breakdown():
+    row = {"gt": True, "difficult": False, "score": 0.9, "has_cand": True, "cand_iou": 0.7, "det": True,
+           "det_iou": 0.7, "cats": ["clean"], "short_px": 8.0, "visible": 1.0}
+    miss = {**row, "det_iou": 0.2, "cand_iou": 0.2, "short_px": 30.0, "visible": 0.5}
+    res = evaluate.summarise([row, miss])
+    assert set(res["by_short_side_px"]) == {"6-10", "20-40"}
+    assert res["by_short_side_px"]["6-10"]["recall"] == 1.0 and res["by_short_side_px"]["20-40"]["recall"] == 0.0
+    assert set(res["by_visible_fraction"]) == {"0.99-1", "0.3-0.6"}
+    assert res["by_visible_fraction"]["0.3-0.6"]["median_iou"] == pytest.approx(0.2)

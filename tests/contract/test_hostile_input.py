@@ -11,6 +11,8 @@ from sensor_msgs.msg import CompressedImage, Image, JointState
 from ccisac_msgs_py import convert
 from ccisac_msgs_py.types import ContractError
 
+pytestmark = pytest.mark.reliability
+
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 names_for = {kind: list(fields) for kind, fields in convert.RECORD_FIELDS.items()}
 RECORD_TOPICS = {

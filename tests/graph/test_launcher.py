@@ -48,6 +48,7 @@ def test_subset_run_writes_mcap_summary_and_log(tmp_path):
     assert (out / "logs" / "echo_node.log").is_file()
 
 
+@pytest.mark.reliability
 def test_a_failing_node_fails_the_run_and_is_reported(tmp_path):
     cfg = tmp_path / "bad.yaml"
     cfg.write_text("echo_node:\n  ros__parameters:\n    max_messages: -3\n")
@@ -60,6 +61,7 @@ def test_a_failing_node_fails_the_run_and_is_reported(tmp_path):
     assert "max_messages" in (out / "logs" / "echo_node.log").read_text()
 
 
+@pytest.mark.reliability
 def test_sigkilled_node_is_respawned(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.Popen(

@@ -8,6 +8,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from rosbags.highlevel import AnyReader
 
 from ccisac_msgs_py import convert, mcap_io, topics
@@ -67,6 +68,7 @@ def test_recorded_counts_equal_published_and_rosbags_decodes_all(ros_context, sp
     assert "wrote" in processes.output(rec)
 
 
+@pytest.mark.reliability
 def test_sigkill_leaves_a_file_readable_up_to_its_last_chunk(ros_context, spin, processes, tmp_path):
     from rclpy.node import Node
 
@@ -115,6 +117,7 @@ def test_replay_republishes_in_order_with_recorded_timing(ros_context, spin, pro
     assert time.monotonic() - t0 >= 0.475
 
 
+@pytest.mark.reliability
 def test_replay_refuses_damaged_or_foreign_files(tmp_path):
     good = tmp_path / "g.mcap"
     with mcap_io.McapWriter(good) as w:
