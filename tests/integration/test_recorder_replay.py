@@ -8,11 +8,12 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from rosbags.highlevel import AnyReader
 
 from ccisac_msgs_py import convert, mcap_io, topics
-from ccisac_msgs_py.types import ESI, VSI, Detection
+from ccisac_msgs_py.types import ESI, VSI, Crop, Detection
 from ros_harness import Collector, wait_for
 
 LIB = Path(sys.prefix) / "lib" / "ccisac_msgs_py"
@@ -134,3 +135,47 @@ def test_replay_refuses_damaged_or_foreign_files(tmp_path):
         assert str(bad) in r.stderr and what in r.stderr and "byte offset" in r.stderr
     r = subprocess.run([str(LIB / "replay"), str(tmp_path / "missing.mcap")], capture_output=True, text=True)
     assert r.returncode == 2 and "no such file" in r.stderr
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """A 96 KiB tmpfs (root only): the recorder's disk fills up mid-run."""
+    import os
+    import shutil
+
+    if os.geteuid() != 0 or shutil.which("mount") is None:
+        pytest.skip("needs root and mount(8) for a size-limited tmpfs")
+    mnt = tmp_path / "disk"
+    mnt.mkdir()
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=96k", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    yield mnt
+    subprocess.run(["umount", "-l", str(mnt)], check=False)
+
+
+@pytest.mark.reliability
+def test_disk_full_gives_a_clear_error_and_a_readable_file(ros_context, spin, processes, small_disk):
+    from rclpy.node import Node
+
+    out = small_disk / "full.mcap"
+    rec = start_recorder(processes, out, "--ros-args", "-p", "flush_period_s:=0.1", "-p", "compression:=none",
+                         "-p", "chunk_size_bytes:=8192")
+    src = Node("test_source", context=ros_context)
+    pub = src.create_publisher(topics.CROP.msg_class, topics.CROP.name, topics.CROP.qos.to_rclpy())
+    spin(src)
+    assert wait_for(lambda: pub.get_subscription_count() >= 1, 20.0), processes.output(rec)
+    rng = np.random.default_rng(0)
+    for i in range(60):  # 60 incompressible 12 KiB crops: far more than 96 KiB
+        pub.publish(convert.crop_to_msg(Crop(1000 + i, rng.integers(0, 256, (64, 64, 3), dtype=np.uint8))))
+        time.sleep(0.02)
+        if rec.poll() is not None:
+            break
+    rec.wait(timeout=20)
+    log = processes.output(rec)
+    assert rec.returncode == 3, log
+    assert str(out) in log and "No space left on device" in log
+    report = mcap_io.ReadReport()
+    msgs = list(mcap_io.read_messages(out, [topics.CROP.name], allow_partial=True, report=report))
+    assert 1 <= len(msgs) < 60 and report.partial
+    assert all(convert.crop_from_msg(m.deserialize()).image.shape == (64, 64, 3) for m in msgs)
