@@ -13,12 +13,13 @@ export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
 export PATH := $(abspath $(VENV))/bin:$(PATH)
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: setup test test-reliability lint demo lock clean help
+.PHONY: setup test test-reliability lint demo bench lock clean help
 
 help:
 	@echo "make demo   - run the CC-ISAC graph (sets up .venv on first use)"
 	@echo "make test   - lint (ruff) and the full pytest suite"
 	@echo "make test-reliability - only the fault-injection / recovery tests"
+	@echo "make bench  - per-stage and end-to-end benchmarks (bench/results.json)"
 	@echo "make setup  - create .venv with the pinned requirements (idempotent)"
 	@echo "make lock   - rewrite requirements.lock from the working .venv"
 
@@ -43,6 +44,9 @@ test-reliability: setup
 
 demo: setup
 	@$(VENV)/bin/python tools/demo.py $(ARGS)
+
+bench: setup
+	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/python bench/run_bench.py $(ARGS)
 
 lock: setup
 	$(VENV)/bin/python -m pip freeze --exclude-editable | tools/filter_lock.sh > requirements.lock.new

@@ -130,6 +130,19 @@ class Running:
     log: Path
     respawns: int = 0
     exit_codes: list[int] = field(default_factory=list)
+    peak_rss_mb: float = 0.0
+    cpu_s: float = 0.0
+
+    def sample(self) -> None:
+        """Peak resident memory and CPU time so far, from /proc (Linux), while the process lives."""
+        try:
+            status = Path(f"/proc/{self.proc.pid}/status").read_text()
+            hwm = next(int(ln.split()[1]) for ln in status.splitlines() if ln.startswith("VmHWM:"))
+            self.peak_rss_mb = max(self.peak_rss_mb, hwm / 1024.0)
+            fields_ = Path(f"/proc/{self.proc.pid}/stat").read_text().rsplit(")", 1)[1].split()
+            self.cpu_s = (int(fields_[11]) + int(fields_[12])) / os.sysconf("SC_CLK_TCK")
+        except (OSError, StopIteration, ValueError, IndexError):
+            pass
 
 
 class Launcher:
@@ -164,6 +177,7 @@ class Launcher:
         for name, r in self.running.items():
             code = r.proc.poll()
             if code is None:
+                r.sample()
                 continue
             if name == FLIGHT_NODE and code == 0:
                 self.log(f"{name} finished the flight")
@@ -180,6 +194,8 @@ class Launcher:
 
     def stop(self) -> dict[str, int]:
         """Stop all nodes, recorder last; return each node's final exit code."""
+        for r in self.running.values():
+            r.sample()
         order = [n for n in self.running if n != "recorder_node"]
         self._stop_group(order)
         if "recorder_node" in self.running:
@@ -409,6 +425,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.single_process:
         codes = run_single_process(params, args.duration, graph, log=log)
         respawns: dict[str, int] = {}
+        resources: dict[str, dict] = {}
         failed = False
     else:
         launcher = Launcher(out.resolve(), params_file.resolve(), graph, respawn=args.respawn, log=log)
@@ -447,6 +464,8 @@ def main(argv: list[str] | None = None) -> int:
             progress.stop()
             codes = launcher.stop()
         respawns = {n: r.respawns for n, r in launcher.running.items() if r.respawns}
+        resources = {n: {"peak_rss_mb": round(r.peak_rss_mb, 1), "cpu_s": round(r.cpu_s, 2)}
+                     for n, r in launcher.running.items()}
         for name, r in launcher.running.items():
             if r.exit_codes and not args.respawn:
                 codes[name] = r.exit_codes[0]
@@ -457,7 +476,8 @@ def main(argv: list[str] | None = None) -> int:
         from ccisac_msgs_py.summary import summarise
 
         summary = summarise(mcap, allow_partial=True)
-    summary.update({"node_exit_codes": codes, "respawns": respawns, "wall_s": wall, "mcap": str(mcap)})
+    summary.update({"node_exit_codes": codes, "respawns": respawns, "wall_s": wall, "mcap": str(mcap),
+                    "node_resources": resources})
     if "bs_node" in params:
         from ccisac_msgs_py.node_runtime import node_defaults
 

@@ -1,0 +1,194 @@
+#!/usr/bin/env python3
+"""`make bench`: per-stage costs and end-to-end runs of the graph, printed beside their budgets.
+
+Writes ``bench/results.json``:
+
+* ``stage_ms`` -> stage -> {median, p99} [ms], batch 1, one thread, after warm-up:
+  render, detect, crop, v2eda, dwell (echo synthesis + range-Doppler + CFAR + MUSIC of an
+  on-target beam), dwell_miss (an off-target beam), music, mmfe, echo_only, kf,
+  slot_track (tracking slot, predicted beam right), slot_search_s6 (a full diffusive
+  search of 25 beams + hierarchical fallback at s = 6, UAV not found), mcap_write;
+* ``e2e`` -> fps30 / fps60 -> {p50_ms, p99_ms, max_ms, dropped_frames, camera_dropped,
+  peak_rss_mb_total, cpu_s per node} from a run of the whole graph as processes;
+* ``machine``: cores and CPU model.
+
+Timings on a shared machine are noisy: each stage is measured over many calls and the
+median quoted; compare figures only within one run of this script.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+#: Budgets [ms] (issue 8: the paper's Table 1 halved for the models; a dwell and MUSIC <= 1 ms;
+#: a slot inside one frame period at 30 fps).
+BUDGET_MS = {
+    "render": None, "detect": None, "crop": None, "v2eda": 0.45, "dwell": 1.0, "dwell_miss": 1.0, "music": 1.0,
+    "mmfe": 0.35, "echo_only": None, "kf": None, "slot_track": None, "slot_search_s6": 1000.0 / 30.0,
+    "mcap_write": None,
+}
+
+
+def timeit(fn, n: int, warmup: int = 5) -> dict:
+    for _ in range(warmup):
+        fn()
+    t = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        fn()
+        t.append(time.perf_counter() - t0)
+    t = np.array(t) * 1e3
+    return {"median": float(np.median(t)), "p99": float(np.percentile(t, 99)), "calls": n}
+
+
+def stage_timings(n: int) -> dict:
+    import torch
+
+    torch.set_num_threads(1)
+    from ccisac_bs.codebook import Beam
+    from ccisac_bs.echo import EchoTarget
+    from ccisac_bs.models.robust import Predictor, Window
+    from ccisac_bs.models.weights import load_weights
+    from ccisac_bs.physics_config import load_physics_config, replace
+    from ccisac_bs.radar import EchoSimulator
+    from ccisac_bs.scanning import scan_around_angles
+    from ccisac_camera.crops import make_crop
+    from ccisac_camera.detector.infer import Detector
+    from ccisac_camera.render import Renderer
+    from ccisac_camera.scene import Scene, SceneConfig
+    from ccisac_msgs_py import convert, mcap_io, topics
+    from ccisac_msgs_py.types import ESI, VSI, Method
+
+    out = {}
+    scene = Scene(SceneConfig.from_yaml(seed=9000))
+    renderer = Renderer(scene)
+    truths = [scene.truth(k) for k in range(30, 90)]
+    renderer.render(truths[0])
+    i = iter(range(10**9))
+    out["render"] = timeit(lambda: renderer.render(truths[next(i) % len(truths)]), n)
+    frames_ = [renderer.render(t) for t in truths[:10]]
+    det = Detector(num_threads=1)
+    j = iter(range(10**9))
+    out["detect"] = timeit(lambda: det.detect(frames_[next(j) % 10], 0), n)
+    d0, _ = next((d, c) for d, c in (det.detect(f, 0) for f in frames_) if d.detected)
+    out["crop"] = timeit(lambda: make_crop(frames_[0], d0), n)
+    v2eda, _ = load_weights("v2eda")
+    v2eda.eval()
+    crop = make_crop(frames_[0], d0)
+    box = np.array([d0.box_xywh])
+    out["v2eda"] = timeit(lambda: v2eda.predict_angles(box, crop.image[None]), n)
+
+    cfg = load_physics_config()
+    sim = EchoSimulator(cfg)
+    rng = np.random.default_rng(0)
+    theta, phi = math.radians(130.0), math.radians(40.0)
+    target = EchoTarget.from_angles(theta, phi, 150.0, 3.0)
+    beam = Beam.from_angles(theta, phi, cfg.codebook.level)
+    out["dwell"] = timeit(lambda: sim.dwell(target, beam, rng), n)
+    far = Beam(beam.level, 1, 1)
+    out["dwell_miss"] = timeit(lambda: sim.dwell(target, far, rng), n)
+    rd = sim.rd_data(target, beam, rng)
+    from ccisac_bs.radar import cfar_detect
+
+    peak = cfar_detect(rd, cfg)
+    snaps = rd.snapshots(peak.k)
+    out["music"] = timeit(lambda: sim.music.estimate(snaps, init_psi=beam.center_psi), n)
+
+    vh = [VSI(k, True, theta, phi, 0.9) for k in range(6)]
+    eh = [ESI(k, True, theta, phi, 3.0, 150.0, 20.0) for k in range(6)]
+    now = VSI(6, True, theta, phi, 0.9)
+    for name, method in (("mmfe", Method.MMFE), ("echo_only", Method.ECHO_ONLY), ("kf", Method.KF)):
+        pred = Predictor.from_weights(method)
+        w = Window.from_messages(vh, eh, now)
+        out[name] = timeit(lambda pred=pred, w=w: pred.predict(w), n)
+    out["slot_track"] = timeit(
+        lambda: scan_around_angles(theta, phi, cfg.codebook.level, lambda b: sim.dwell(target, b, rng)), max(10, n // 5)
+    )
+    cfg6 = replace(cfg, codebook={"level": 6})
+    sim6 = EchoSimulator(cfg6)
+    gone = EchoTarget.from_angles(math.radians(95.0), math.radians(85.0), 150.0, 0.0)  # nowhere near the VSI's beam
+    out["slot_search_s6"] = timeit(
+        lambda: scan_around_angles(theta, phi, 6, lambda b: sim6.dwell(gone, b, rng)), max(5, n // 20), warmup=1
+    )
+    with tempfile.TemporaryDirectory() as tmp, mcap_io.McapWriter(Path(tmp) / "b.mcap") as wr:
+        msg = convert.vsi_to_msg(now)
+        k = iter(range(10**9))
+        out["mcap_write"] = timeit(lambda: wr.write(topics.VSI, msg, next(k)), n * 10)
+    return out
+
+
+def e2e(fps: float, seconds: float, out_dir: Path) -> dict:
+    run = out_dir / f"fps{int(fps)}"
+    cmd = [sys.executable, "-m", "ccisac_bs.tools.launch", "--duration", str(seconds), "--fps", str(fps),
+           "--out", str(run)]
+    subprocess.run(cmd, check=False, capture_output=True, timeout=seconds + 120)
+    s = json.loads((run / "summary.json").read_text())
+    from ccisac_msgs_py import mcap_io, topics
+
+    camera_dropped = 0
+    for rec in mcap_io.read_messages(run / "graph.mcap", [topics.DIAGNOSTICS_TOPIC.name]):
+        for st in rec.deserialize().status:
+            if st.name.endswith("camera_node"):
+                camera_dropped = int(next((kv.value for kv in st.values if kv.key == "dropped_frames"), camera_dropped))
+    res = s.get("node_resources", {})
+    return {
+        "p50_ms": s["latency_ms"]["p50"], "p99_ms": s["latency_ms"]["p99"], "max_ms": s["latency_ms"]["max"],
+        "frames": s["frames"], "dropped_frames": s["dropped_frames"], "camera_dropped": camera_dropped,
+        "detections": s["detections"], "peak_rss_mb_total": round(sum(r["peak_rss_mb"] for r in res.values()), 1),
+        "nodes": res, "exit_codes": s["node_exit_codes"],
+    }
+
+
+def machine() -> dict:
+    cpu = "unknown"
+    try:
+        cpu = next(ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                   if ln.startswith("model name"))
+    except (OSError, StopIteration):
+        pass
+    return {"cores": os.cpu_count(), "cpu": cpu, "python": platform.python_version(),
+            "load_avg_at_start": os.getloadavg()}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--calls", type=int, default=200, help="calls per stage (default 200)")
+    ap.add_argument("--e2e-seconds", type=float, default=60.0, help="length of each end-to-end run (default 60)")
+    ap.add_argument("--skip-e2e", action="store_true")
+    ap.add_argument("--out", type=Path, default=HERE / "results.json")
+    args = ap.parse_args(argv)
+    results = {"machine": machine(), "stage_ms": stage_timings(args.calls), "e2e": {}}
+    print(f"machine: {results['machine']}")
+    print(f"{'stage':<16}{'median ms':>10}{'p99 ms':>10}{'budget ms':>11}")
+    for k, v in results["stage_ms"].items():
+        b = BUDGET_MS.get(k)
+        print(f"{k:<16}{v['median']:>10.3f}{v['p99']:>10.3f}{('-' if b is None else f'{b:.2f}'):>11}")
+    if not args.skip_e2e:
+        with tempfile.TemporaryDirectory() as tmp:
+            for fps in (30.0, 60.0):
+                r = e2e(fps, args.e2e_seconds, Path(tmp))
+                results["e2e"][f"fps{int(fps)}"] = r
+                budget = 1000.0 / fps
+                print(f"e2e {fps:.0f} fps: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms (budget {budget:.1f}), "
+                      f"max {r['max_ms']:.1f} ms, dropped {r['dropped_frames']} slots / {r['camera_dropped']} camera "
+                      f"frames of {r['frames']}, peak RSS {r['peak_rss_mb_total']:.0f} MB (budget 2048)")
+    results["offline_x_realtime"] = None  # ccisac-paper does not exist yet (issue 7)
+    args.out.write_text(json.dumps(results, indent=2))
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
