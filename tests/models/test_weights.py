@@ -7,8 +7,8 @@ import socket
 import pytest
 import torch
 
-from ccisac_bs.models import build_model, example_inputs
-from ccisac_bs.models.weights import load_weights, read_metadata, save_weights
+from ccisac_bs.models import MODEL_NAMES, build_model, example_inputs
+from ccisac_bs.models.weights import SOURCE_WEIGHTS_DIR, load_weights, read_metadata, save_weights
 
 
 @pytest.mark.parametrize("name", ["v2eda", "mmfe"])
@@ -36,3 +36,19 @@ def test_corrupt_and_missing_files(tmp_path):
         read_metadata("mmfe", tmp_path)
     with pytest.raises(ValueError, match="name"):
         save_weights(build_model("mmfe"), "bogus", tmp_path)
+
+
+@pytest.mark.parametrize("name", MODEL_NAMES)
+def test_shipped_weights_load_offline_and_run(name, monkeypatch):
+    if not (SOURCE_WEIGHTS_DIR / f"{name}.json").is_file():
+        pytest.skip(f"no shipped weights for {name}")
+
+    def no_network(*a, **k):
+        raise AssertionError("loading weights must not open a socket")
+
+    monkeypatch.setattr(socket, "socket", no_network)
+    model, meta = load_weights(name, SOURCE_WEIGHTS_DIR)
+    assert meta["name"] == name and meta["training"]["split"] == "flight"
+    with torch.no_grad():
+        out = model(*example_inputs(name, batch=2))
+    assert out.shape == (2, 2) and torch.all((out >= 0) & (out <= 1))

@@ -34,6 +34,9 @@ setup(
             "ccisac-echo-plots = ccisac_bs.tools.echo_plots:main",
             "ccisac-coherence = ccisac_bs.tools.coherence:main",
             "ccisac-echo-check = ccisac_bs.tools.echo_check:main",
+            "ccisac-train = ccisac_bs.training.train:main",
+            "ccisac-simulate-data = ccisac_bs.training.simulate:main",
+            "ccisac-complexity = ccisac_bs.tools.complexity:main",
         ],
     },
 )

@@ -1,0 +1,1 @@
+"""Training of the learning modules: data sets from MCAP logs or the simulator, ``ccisac-train``."""
