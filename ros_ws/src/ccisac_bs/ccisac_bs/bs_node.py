@@ -18,7 +18,6 @@ Subscribes ``/ccisac/truth``, ``/ccisac/vsi``; publishes ``/ccisac/bs/esi``, ``m
 
 from __future__ import annotations
 
-import sys
 import time
 from collections import OrderedDict
 
@@ -33,7 +32,7 @@ from ccisac_msgs_py.node_runtime import (
     RateLimitedLog,
     declare_parameters,
     node_defaults,
-    run_node,
+    node_main,
 )
 from ccisac_msgs_py.types import ContractError, Method, UAVTruth
 
@@ -202,17 +201,9 @@ NODE_CLASS = BsNode
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    argv = list(sys.argv if argv is None else argv)
-    from rclpy.utilities import remove_ros_args
-
-    argparse.ArgumentParser(
-        prog="bs_node",
-        description="CC-ISAC base station: vision-guided beam search, MMFE tracking, echo processing. "
-        "Parameters (see share/ccisac_bs/config/bs_node.yaml) via --ros-args -p name:=value.",
-    ).parse_args(remove_ros_args(argv)[1:])
-    return run_node(lambda _rest: BsNode(), argv, name="bs_node")
+    return node_main(
+        BsNode, "bs_node", "CC-ISAC base station: vision-guided beam search, MMFE tracking, echo processing.", argv
+    )
 
 
 if __name__ == "__main__":

@@ -11,7 +11,6 @@ capture time) and publishes ``/ccisac/vsi`` with the same stamp:
 
 from __future__ import annotations
 
-import sys
 import time
 
 import numpy as np
@@ -25,7 +24,7 @@ from ccisac_msgs_py.node_runtime import (
     RateLimitedLog,
     declare_parameters,
     node_defaults,
-    run_node,
+    node_main,
 )
 from ccisac_msgs_py.types import VSI, ContractError
 
@@ -141,17 +140,9 @@ NODE_CLASS = V2edaNode
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    argv = list(sys.argv if argv is None else argv)
-    from rclpy.utilities import remove_ros_args
-
-    argparse.ArgumentParser(
-        prog="v2eda_node",
-        description="V2EDA: detection + crop -> VSI (BS azimuth/elevation from vision). "
-        "Parameters (share/ccisac_bs/config/v2eda_node.yaml) via --ros-args -p name:=value.",
-    ).parse_args(remove_ros_args(argv)[1:])
-    return run_node(lambda _rest: V2edaNode(), argv, name="v2eda_node")
+    return node_main(
+        V2edaNode, "v2eda_node", "V2EDA: detection + crop -> VSI (BS azimuth/elevation from vision).", argv
+    )
 
 
 if __name__ == "__main__":

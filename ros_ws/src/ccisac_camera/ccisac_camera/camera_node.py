@@ -23,7 +23,6 @@ so ``seed`` must match scene_node's (the launcher sets both).
 
 from __future__ import annotations
 
-import sys
 import time
 
 import cv2
@@ -38,7 +37,7 @@ from ccisac_msgs_py.node_runtime import (
     RateLimitedLog,
     declare_parameters,
     node_defaults,
-    run_node,
+    node_main,
 )
 from ccisac_msgs_py.types import ContractError
 
@@ -51,8 +50,9 @@ NODE_PARAMS = (
     Param("publish_image", "full frames on the graph", choices=("none", "compressed", "raw")),
     Param("image_every_n", "publish every n-th full frame", lo=1, hi=10_000),
     Param("jpeg_quality", "JPEG quality of compressed frames", lo=1, hi=100),
-    Param("max_frame_age_s", "drop a truth instant older than this when its turn comes [s] (0 = never)",
-          lo=0.0, hi=60.0),
+    Param(
+        "max_frame_age_s", "drop a truth instant older than this when its turn comes [s] (0 = never)", lo=0.0, hi=60.0
+    ),
 )
 
 
@@ -162,17 +162,12 @@ NODE_CLASS = CameraNode
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    argv = list(sys.argv if argv is None else argv)
-    from rclpy.utilities import remove_ros_args
-
-    argparse.ArgumentParser(
-        prog="camera_node",
-        description="Task A camera: renders each truth instant, detects the UAV, publishes box, crop and frames. "
-        "Parameters (share/ccisac_camera/config/camera_node.yaml) via --ros-args -p name:=value.",
-    ).parse_args(remove_ros_args(argv)[1:])
-    return run_node(lambda _rest: CameraNode(), argv, name="camera_node")
+    return node_main(
+        CameraNode,
+        "camera_node",
+        "Task A camera: renders each truth instant, detects the UAV, publishes box, crop and frames.",
+        argv,
+    )
 
 
 if __name__ == "__main__":

@@ -15,13 +15,12 @@ number of truth consumers in the graph, so the recording starts at frame 0), or 
 from __future__ import annotations
 
 import dataclasses
-import sys
 import time
 
 from rclpy.node import Node
 
 from ccisac_msgs_py import convert, topics
-from ccisac_msgs_py.node_runtime import Diagnostics, Param, ParameterError, declare_parameters, node_defaults, run_node
+from ccisac_msgs_py.node_runtime import Diagnostics, Param, ParameterError, declare_parameters, node_defaults, node_main
 
 from .scene import Scene, SceneConfig
 
@@ -92,20 +91,9 @@ NODE_CLASS = SceneNode
 
 
 def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    argv = list(sys.argv if argv is None else argv)
-    from rclpy.utilities import remove_ros_args
-
-    argparse.ArgumentParser(
-        prog="scene_node",
-        description="The synthetic airspace: publishes UAV ground truth per camera frame. "
-        "Parameters (share/ccisac_camera/config/scene_node.yaml) via --ros-args -p name:=value.",
-    ).parse_args(remove_ros_args(argv)[1:])
-    try:
-        return run_node(lambda _rest: SceneNode(), argv, name="scene_node")
-    except SystemExit as exc:
-        return int(exc.code or 0)
+    return node_main(
+        SceneNode, "scene_node", "The synthetic airspace: publishes UAV ground truth per camera frame.", argv
+    )
 
 
 if __name__ == "__main__":

@@ -11,7 +11,8 @@
   ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` once a second.
 * :class:`RateLimitedLog`: one log line per key per interval, with the count of what
   was suppressed, so hostile input cannot flood the log.
-* :func:`run_node`: init, construct, spin, clean shutdown on SIGINT/SIGTERM.
+* :func:`run_node`: init, construct, spin, clean shutdown on SIGINT/SIGTERM;
+  :func:`node_main`: the whole ``main()`` of a node without flags of its own.
 """
 
 from __future__ import annotations
@@ -228,3 +229,24 @@ def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, 
                 close()
             node.destroy_node()
         rclpy.try_shutdown()
+
+
+def node_main(node_class, name: str, description: str, argv: Sequence[str] | None = None) -> int:
+    """``main()`` of a node configured only by ROS parameters: ``--help``, then :func:`run_node`.
+
+    A node that ends its own run raises ``SystemExit(code)`` from a callback; that code is returned.
+    """
+    import argparse
+
+    from rclpy.utilities import remove_ros_args
+
+    argv = list(sys.argv if argv is None else argv)
+    argparse.ArgumentParser(
+        prog=name,
+        description=f"{description} Parameters: share/<package>/config/{name}.yaml, overridden with "
+        "--ros-args -p name:=value or --params-file FILE.",
+    ).parse_args(remove_ros_args(argv)[1:])
+    try:
+        return run_node(lambda _rest: node_class(), argv, name=name)
+    except SystemExit as exc:
+        return int(exc.code or 0)
