@@ -16,7 +16,11 @@ camera_node:
     train_lr: 0.002
     train_seed_first: 1000       # training scene seeds (evaluation uses 9000.. by default)
     train_seed_last: 1999
-    # fine-tuning stage of the shipped weights (ccisac-train-detector --finetune --init STAGE1.pt)
+    # fine-tuning stages of the shipped weights (docs/camera.md section 5):
+    #   ccisac-train-detector --out /tmp/stage1.pt                                  (the train_* keys)
+    #   ccisac-train-detector --finetune --init /tmp/stage1.pt --out /tmp/stage2.pt (the finetune_* keys)
+    #   ccisac-train-detector --finetune --init /tmp/stage2.pt --out detector.pt \
+    #       --seed 2 --steps 1200 --lr 0.0005 --hard-share 0.7                      (finetune_* keys + these)
     finetune_seed: 1
     finetune_steps: 1800
     finetune_lr: 0.001

@@ -37,6 +37,17 @@ SMALL_BOX_PX = 10.0
 BLUR_STREAK_PX = 3.0
 #: A bird closer than this to the UAV centre [px] is a "bird_near" distractor.
 BIRD_NEAR_PX = 120.0
+#: Bins of the extra breakdowns (frames with a UAV to find): the short box side [px], the visible fraction.
+SHORT_SIDE_BINS_PX = (0.0, 6.0, 10.0, 20.0, 40.0, math.inf)
+VISIBLE_BINS = (MIN_VISIBLE_FRACTION, 0.6, 0.9, 0.99, 1.0)
+
+
+def _bin_label(value: float, edges, fmt: str = "{:g}") -> str:
+    """``"lo-hi"`` of the bin [lo, hi) holding ``value`` (the last bin also holds its upper edge)."""
+    for j, (lo, hi) in enumerate(zip(edges[:-1], edges[1:])):
+        if lo <= value < hi or (j == len(edges) - 2 and value == hi):
+            return f"{fmt.format(lo)}-{fmt.format(hi)}" if math.isfinite(hi) else f">={fmt.format(lo)}"
+    return "other"
 
 
 def iou(a, b) -> float:
@@ -133,6 +144,8 @@ def evaluate(detector: Detector, seeds: range, frames_per_seed: int, scene_confi
                 "has_cand": box is not None, "cand_iou": cand_iou,
                 "det": det.detected, "det_iou": iou(det_box, gt) if (det_box and gt) else 0.0,
                 "cats": frame_categories(truth, setup, cam, gt) if gt is not None else _no_uav_category(truth, setup),
+                "short_px": min(gt[2] - gt[0], gt[3] - gt[1]) if gt is not None else None,
+                "visible": float(truth.visible_fraction) if gt is not None else None,
             })
             bar.update(1)
     bar.close()
@@ -163,6 +176,23 @@ def summarise(rows: list[dict]) -> dict:
         if not c.startswith("no_uav"):
             entry["recall"] = d["tp"] / d["frames"]
         breakdown[c] = entry
+    by_size, by_visible = {}, {}
+    for r in rows:
+        if not r["gt"] or r.get("short_px") is None:
+            continue
+        hit = int(r["det"] and r["det_iou"] >= IOU_TP)
+        iou_r = r["det_iou"] if r["det"] else 0.0
+        for table, label in ((by_size, _bin_label(r["short_px"], SHORT_SIDE_BINS_PX)),
+                             (by_visible, _bin_label(r["visible"], VISIBLE_BINS))):
+            d = table.setdefault(label, {"frames": 0, "tp": 0, "ious": []})
+            d["frames"] += 1
+            d["tp"] += hit
+            d["ious"].append(iou_r)
+
+    def _table(t):
+        return {k: {"frames": d["frames"], "recall": d["tp"] / d["frames"], "median_iou": float(np.median(d["ious"]))}
+                for k, d in sorted(t.items())}
+
     return {
         "frames": len(rows), "gt_frames": n_gt, "difficult_frames": sum(r["difficult"] for r in rows),
         "recall": tp / n_gt if n_gt else float("nan"),
@@ -171,6 +201,8 @@ def summarise(rows: list[dict]) -> dict:
         "median_iou": float(np.median(ious)) if ious else float("nan"),
         "fp_per_frame": fp / len(rows) if rows else float("nan"),
         "breakdown": breakdown,
+        "by_short_side_px": _table(by_size),
+        "by_visible_fraction": _table(by_visible),
     }
 
 
@@ -204,6 +236,10 @@ def main(argv: list[str] | None = None) -> int:
     for c, d in res["breakdown"].items():
         rec = f"{d['recall']:.4f}" if "recall" in d else "-"
         print(f"{c:<14}{d['frames']:>8}{rec:>10}{d['fp_per_frame']:>10.4f}")
+    for name, key in (("short side px", "by_short_side_px"), ("visible", "by_visible_fraction")):
+        print(f"{name:<14}{'frames':>8}{'recall':>10}{'med IoU':>10}")
+        for c, d in res[key].items():
+            print(f"{c:<14}{d['frames']:>8}{d['recall']:>10.4f}{d['median_iou']:>10.3f}")
     return 0
 
 

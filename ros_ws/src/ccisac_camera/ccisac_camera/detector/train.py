@@ -13,6 +13,11 @@ Recipe (defaults in ``config/camera_node.yaml``, key ``train_*``; the shipped we
       peaks (hard negatives). Loss: BCE on the score + smooth-L1 on the box of the positives, plus
       ``1 - IoU`` of the box from :data:`IOU_LOSS_START` on.
     * Adam, cosine learning-rate decay, ``torch.set_num_threads(1)``.
+    * Fine-tune (``--finetune --init STAGE1.pt``, keys ``finetune_*``; the second stage of the shipped
+      weights): from trained weights with a fresh Adam, a linear warm-up, the IoU loss from the first step,
+      ``positives_per_frame`` stage-2 positives per frame (re-centred ones as the refinement pass sees) and a
+      ``hard_share`` of the on-image frames drawn as the hardest of :data:`HARD_CANDIDATES` (:func:`hardness`:
+      tiny, flat, border-cut or occluded UAVs).
     * Seeded: the data of step ``i`` is drawn from ``numpy.random.default_rng((seed, i))``, so a run
       resumed from a checkpoint (``--resume``) continues with exactly the data it would have seen.
 """
@@ -53,6 +58,10 @@ MIN_VISIBLE_FRACTION = 0.3
 COARSE_CROP_HW = (136, 240)
 #: Heatmap Gaussian sigma [cells].
 HEATMAP_SIGMA_CELLS = 0.8
+#: Candidate frames per hard example (``TrainConfig.hard_share``).
+HARD_CANDIDATES = 4
+#: Jitter [px] of the extra positives (``positives_per_frame`` > 1): re-centred patches as in pass 2.
+RECENTRED_JITTER_PX = 4
 
 
 @dataclass
@@ -63,6 +72,16 @@ class TrainConfig:
     lr: float = 2e-3
     seed_first: int = 1000
     seed_last: int = 1999
+    #: Weights (.pt) to start from instead of a random initialisation (fine-tuning); "" = from scratch.
+    init: str = ""
+    #: Stage-2 positive patches per frame (1: the peak/jittered one; more add re-centred ones, as pass 2 sees).
+    positives_per_frame: int = 1
+    #: Share of the on-image frames drawn as hard examples (the hardest of HARD_CANDIDATES frames).
+    hard_share: float = 0.0
+    #: Step from which the IoU box loss is on (see IOU_LOSS_START).
+    iou_loss_start: int = IOU_LOSS_START
+    #: Linear learning-rate warm-up [steps] (useful when fine-tuning with a fresh optimiser).
+    warmup_steps: int = 0
 
     @classmethod
     def from_yaml(cls, path=None) -> TrainConfig:
@@ -70,6 +89,19 @@ class TrainConfig:
         return cls(seed=int(p.get("train_seed", 0)), steps=int(p.get("train_steps", 2000)),
                    frames_per_step=int(p.get("train_frames_per_step", 8)), lr=float(p.get("train_lr", 2e-3)),
                    seed_first=int(p.get("train_seed_first", 1000)), seed_last=int(p.get("train_seed_last", 1999)))
+
+    @classmethod
+    def finetune_from_yaml(cls, path=None) -> TrainConfig:
+        """The fine-tuning stage of the shipped weights (keys ``finetune_*``; the rest as :meth:`from_yaml`)."""
+        base = cls.from_yaml(path)
+        p = read_node_params(path or default_config_path("camera_node.yaml"), "camera_node")
+        return cls(seed=int(p.get("finetune_seed", 1)), steps=int(p.get("finetune_steps", 2000)),
+                   frames_per_step=int(p.get("finetune_frames_per_step", base.frames_per_step)),
+                   lr=float(p.get("finetune_lr", 1e-3)), seed_first=base.seed_first, seed_last=base.seed_last,
+                   positives_per_frame=int(p.get("finetune_positives_per_frame", 3)),
+                   hard_share=float(p.get("finetune_hard_share", 0.5)),
+                   iou_loss_start=int(p.get("finetune_iou_loss_start", 0)),
+                   warmup_steps=int(p.get("finetune_warmup_steps", 50)))
 
 
 def gt_box_px(truth, width_px: int, height_px: int):
@@ -98,8 +130,12 @@ class FrameSource:
             self._cache[seed] = (sc, Renderer(sc, noise_seed=seed))
         return self._cache[seed]
 
-    def frames(self, rng: np.random.Generator, n: int, on_image_share: float = 0.75):
-        """``n`` (rgb, truth, setup) triples from two random flights."""
+    def frames(self, rng: np.random.Generator, n: int, on_image_share: float = 0.75, hard_share: float = 0.0):
+        """``n`` (rgb, truth, setup) triples from two random flights.
+
+        With ``hard_share`` > 0, that share of the on-image frames is the hardest of :data:`HARD_CANDIDATES`
+        random on-image frames (:func:`hardness`: small, flat, border-cut or occluded UAVs).
+        """
         out = []
         for j in range(2):
             seed = int(rng.integers(self.seed_first, self.seed_last + 1))
@@ -111,12 +147,30 @@ class FrameSource:
             m = n // 2 if j == 0 else n - n // 2
             for _ in range(m):
                 if len(on) and rng.random() < on_image_share:
+                    if hard_share > 0 and rng.random() < hard_share:
+                        cands = [sc.truth(fid * sc.frames_per_flight + int(rng.choice(on)))
+                                 for _ in range(HARD_CANDIDATES)]
+                        truth = max(cands, key=lambda t: hardness(t, sc.camera.width_px, sc.camera.height_px))
+                        out.append((rd.render(truth), truth, setup))
+                        continue
                     i = int(rng.choice(on))
                 else:
                     i = int(rng.integers(0, sc.frames_per_flight))
                 truth = sc.truth(fid * sc.frames_per_flight + i)
                 out.append((rd.render(truth), truth, setup))
         return out
+
+
+def hardness(truth, width_px: int, height_px: int) -> float:
+    """How hard a frame's UAV is to localise (higher = harder; -1 when it is no UAV to find).
+
+    Small and flat boxes (the short side in px), border-cut and partly occluded UAVs (the hidden share).
+    """
+    if gt_box_px(truth, width_px, height_px) is None:
+        return -1.0
+    _, _, w, h = truth.box_xywh
+    short = min(w * width_px, h * height_px)
+    return 8.0 / max(short, 1.0) + 2.0 * (1.0 - truth.visible_fraction)
 
 
 def box_iou_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -169,8 +223,12 @@ def coarse_sample(rng, rgb, box):
     return x[:, oy:oy + ch, ox:ox + cw], target
 
 
-def refine_samples(rng, rgb, truth, setup, box, peaks):
-    """Stage-2 patches (n, 96, 96, 3) uint8, labels (n,), box targets (n, 4) for one frame."""
+def refine_samples(rng, rgb, truth, setup, box, peaks, positives: int = 1):
+    """Stage-2 patches (n, 96, 96, 3) uint8, labels (n,), box targets (n, 4) for one frame.
+
+    ``positives`` > 1 adds positives around the true centre: alternately jittered by up to
+    :data:`RECENTRED_JITTER_PX` (what the refinement pass sees) and by up to :data:`POSITIVE_JITTER_PX`.
+    """
     H, W = rgb.shape[:2]
     patches, labels, targets = [], [], []
     centre = None
@@ -181,11 +239,16 @@ def refine_samples(rng, rgb, truth, setup, box, peaks):
             near = min(peaks, key=lambda p: np.hypot(p[0] - centre[0], p[1] - centre[1]))
             if np.hypot(near[0] - centre[0], near[1] - centre[1]) <= POSITIVE_JITTER_PX and rng.random() < 0.7:
                 c = np.array(near, dtype=float)
-        c = np.round(c)
-        patches.append(TwoStageDetector.patch_at(rgb, c[0], c[1]))
-        labels.append(1.0)
-        targets.append([(centre[0] - c[0]) / BOX_UNIT_PX, (centre[1] - c[1]) / BOX_UNIT_PX,
-                        (box[2] - box[0]) / BOX_UNIT_PX, (box[3] - box[1]) / BOX_UNIT_PX])
+        cs = [c]
+        for j in range(1, positives):
+            r = RECENTRED_JITTER_PX if j % 2 else POSITIVE_JITTER_PX
+            cs.append(centre + rng.uniform(-r, r, 2))
+        for c in cs:
+            c = np.round(c)
+            patches.append(TwoStageDetector.patch_at(rgb, c[0], c[1]))
+            labels.append(1.0)
+            targets.append([(centre[0] - c[0]) / BOX_UNIT_PX, (centre[1] - c[1]) / BOX_UNIT_PX,
+                            (box[2] - box[0]) / BOX_UNIT_PX, (box[3] - box[1]) / BOX_UNIT_PX])
     negs = [p for p in peaks if centre is None or np.hypot(p[0] - centre[0], p[1] - centre[1]) > NEGATIVE_MIN_DIST_PX]
     negs = negs[:2]
     k = truth.frame_index
@@ -229,9 +292,13 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, scene_config:
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed)
     model = TwoStageDetector()
+    if cfg.init:
+        model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=True))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    warm = max(0, cfg.warmup_steps)
     sched = torch.optim.lr_scheduler.LambdaLR(
-        opt, lambda s: 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
+        opt, lambda s: min(1.0, (s + 1) / warm if warm else 1.0)
+        * 0.5 * (1 + math.cos(math.pi * min(s, cfg.steps) / cfg.steps)))
     start = 0
     ckpt_path = out.with_suffix(".ckpt")
     if resume is not None:
@@ -248,15 +315,15 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, scene_config:
     history = {}
     for step in bar:
         rng = np.random.default_rng((cfg.seed, step))
-        frames = source.frames(rng, cfg.frames_per_step)
+        frames = source.frames(rng, cfg.frames_per_step, hard_share=cfg.hard_share)
         xs, ys, patches, labels, targets = [], [], [], [], []
         for rgb, truth, setup in frames:
             box = gt_box_px(truth, rgb.shape[1], rgb.shape[0])
             x, y = coarse_sample(rng, rgb, box)
             xs.append(x)
             ys.append(y)
-            peaks = coarse_peaks(model, rgb) if step >= HARD_MINING_START else []
-            p, lab, tgt = refine_samples(rng, rgb, truth, setup, box, peaks)
+            peaks = coarse_peaks(model, rgb) if (step >= HARD_MINING_START or cfg.init) else []
+            p, lab, tgt = refine_samples(rng, rgb, truth, setup, box, peaks, positives=cfg.positives_per_frame)
             patches += p
             labels += lab
             targets += tgt
@@ -271,7 +338,7 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, scene_config:
         loss_b = nn.functional.smooth_l1_loss(box_pred[pos], tgt[pos], beta=0.1) if pos.any() else score.sum() * 0
         loss = loss1 + loss_s + BOX_L1_WEIGHT * loss_b
         loss_iou = torch.zeros(())
-        if step >= IOU_LOSS_START and pos.any():
+        if step >= cfg.iou_loss_start and pos.any():
             loss_iou = box_iou_loss(box_pred[pos], tgt[pos])
             loss = loss + BOX_IOU_WEIGHT * loss_iou
         opt.zero_grad()
@@ -292,22 +359,38 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, scene_config:
 
 
 def main(argv: list[str] | None = None) -> int:
-    defaults = TrainConfig.from_yaml()
+    import sys
+
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    finetune = "--finetune" in args_in
+    defaults = TrainConfig.finetune_from_yaml() if finetune else TrainConfig.from_yaml()
     ap = argparse.ArgumentParser(prog="ccisac-train-detector", description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path("detector_weights.pt"), help="weights file to write")
+    ap.add_argument("--finetune", action="store_true",
+                    help="stage 2 of the recipe: defaults from the finetune_* keys of camera_node.yaml (needs --init)")
+    ap.add_argument("--init", default=defaults.init, help="weights (.pt) to start from (fine-tuning)")
     ap.add_argument("--steps", type=int, default=defaults.steps)
     ap.add_argument("--seed", type=int, default=defaults.seed)
     ap.add_argument("--frames-per-step", type=int, default=defaults.frames_per_step)
     ap.add_argument("--lr", type=float, default=defaults.lr)
+    ap.add_argument("--positives-per-frame", type=int, default=defaults.positives_per_frame)
+    ap.add_argument("--hard-share", type=float, default=defaults.hard_share)
+    ap.add_argument("--iou-loss-start", type=int, default=defaults.iou_loss_start)
+    ap.add_argument("--warmup-steps", type=int, default=defaults.warmup_steps)
     ap.add_argument("--seeds", default=f"{defaults.seed_first}:{defaults.seed_last}",
                     help="training scene seeds FIRST:LAST (inclusive; keep disjoint from the evaluation seeds)")
     ap.add_argument("--resume", type=Path, default=None, help="checkpoint (.ckpt) to continue from")
+    ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps of this call")
     ap.add_argument("--no-progress", action="store_true")
-    args = ap.parse_args(argv)
+    args = ap.parse_args(args_in)
+    if args.finetune and not args.init and args.resume is None:
+        raise SystemExit("--finetune: expected --init WEIGHTS (the stage-1 weights) or --resume CKPT")
     first, last = _parse_seeds(args.seeds)
     cfg = TrainConfig(seed=args.seed, steps=args.steps, frames_per_step=args.frames_per_step, lr=args.lr,
-                      seed_first=first, seed_last=last)
-    hist = train(cfg, args.out, resume=args.resume, progress=not args.no_progress)
+                      seed_first=first, seed_last=last, init=str(args.init or ""),
+                      positives_per_frame=args.positives_per_frame, hard_share=args.hard_share,
+                      iou_loss_start=args.iou_loss_start, warmup_steps=args.warmup_steps)
+    hist = train(cfg, args.out, resume=args.resume, progress=not args.no_progress, max_steps=args.max_steps)
     print(f"wrote {args.out} after {hist.get('step')} steps ({hist.get('wall_s', 0):.0f} s)")
     return 0
 
