@@ -117,6 +117,9 @@ def test_bs_node_tracks_a_uav_given_truth_and_vsi(ros_context, spin, processes):
     proc = processes.start(exe("ccisac_bs", "bs_node"), "--ros-args", "-p", "codebook.level:=4")
     assert wait_for_subscribers(pub_v, timeout_s=30.0), processes.output(proc)
     theta, phi, d = math.radians(128.0), math.radians(42.0), 140.0
+    bad = convert.vsi_to_msg(VSI(5, True, theta, phi, 0.9))
+    bad.position[1] = float("nan")
+    pub_v.publish(bad)  # hostile input: counted as rejected, the node carries on
     for k in range(15):
         stamp = 1_000_000_000 + k * 33_333_333
         th = theta + 0.002 * k

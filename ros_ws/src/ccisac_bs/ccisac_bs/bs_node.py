@@ -27,14 +27,14 @@ from rclpy.node import Node
 from ccisac_msgs_py import convert, topics
 from ccisac_msgs_py.node_runtime import (
     Diagnostics,
+    InputGuard,
     Param,
     ParameterError,
-    RateLimitedLog,
     declare_parameters,
     node_defaults,
     node_main,
 )
-from ccisac_msgs_py.types import ContractError, Method, UAVTruth
+from ccisac_msgs_py.types import Method, UAVTruth
 
 from .echo import EchoTarget
 from .physics_config import physics_config_from_parameters
@@ -95,7 +95,7 @@ class BsNode(Node):
         self.vsi: dict[int, object] = {}
         self.last_slot_stamp = -1
         self.diag = Diagnostics(self)
-        self.rlog = RateLimitedLog(self.get_logger())
+        self.guard = InputGuard(self.diag, self.get_logger())
         self.pubs = {
             t.name: self.create_publisher(t.msg_class, t.name, t.qos.to_rclpy())
             for t in (topics.ESI, topics.MSI, topics.BEAM, topics.RESOURCES)
@@ -106,16 +106,9 @@ class BsNode(Node):
         self.get_logger().info(f"bs_node: level s={self.physics.codebook.level}, method {self.method.cli_name}")
 
     # --- inputs ---------------------------------------------------------------------------------
-    def _reject(self, what: str, exc: Exception) -> None:
-        self.diag.count("rejected")
-        self.rlog.warn(what, f"{what}: rejected: {exc}")
-
     def _on_truth(self, msg) -> None:
-        self.diag.count("received_truth")
-        try:
-            truth = convert.truth_from_odometry(msg)
-        except ContractError as exc:
-            self._reject(topics.TRUTH.name, exc)
+        truth = self.guard.decode(topics.TRUTH, msg, "received_truth")
+        if truth is None:
             return
         if truth.stamp_ns <= self.last_slot_stamp or truth.stamp_ns in self.pending:
             self.diag.count("stale_or_duplicate_truth")
@@ -127,11 +120,8 @@ class BsNode(Node):
         self._run_ready()
 
     def _on_vsi(self, msg) -> None:
-        self.diag.count("received_vsi")
-        try:
-            vsi = convert.vsi_from_msg(msg)
-        except ContractError as exc:
-            self._reject(topics.VSI.name, exc)
+        vsi = self.guard.decode(topics.VSI, msg, "received_vsi")
+        if vsi is None:
             return
         if vsi.stamp_ns <= self.last_slot_stamp:
             self.diag.count("late_vsi")

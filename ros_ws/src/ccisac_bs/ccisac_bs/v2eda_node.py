@@ -19,14 +19,14 @@ from rclpy.node import Node
 from ccisac_msgs_py import convert, topics
 from ccisac_msgs_py.node_runtime import (
     Diagnostics,
+    InputGuard,
     Param,
     ParameterError,
-    RateLimitedLog,
     declare_parameters,
     node_defaults,
     node_main,
 )
-from ccisac_msgs_py.types import VSI, ContractError
+from ccisac_msgs_py.types import VSI
 
 PARAMS = (
     Param("model", "V2EDA variant to run", choices=("v2eda", "v2eda-nocrop", "v2eda-concat", "v2eda-single-token")),
@@ -59,7 +59,7 @@ class V2edaNode(Node):
         self.crops: dict[int, object] = {}
         self.done_stamp = -1
         self.diag = Diagnostics(self)
-        self.rlog = RateLimitedLog(self.get_logger())
+        self.guard = InputGuard(self.diag, self.get_logger())
         self.pub = self.create_publisher(topics.VSI.msg_class, topics.VSI.name, topics.VSI.qos.to_rclpy())
         self.create_subscription(
             topics.DETECTION.msg_class, topics.DETECTION.name, self._on_detection, topics.DETECTION.qos.to_rclpy()
@@ -67,16 +67,9 @@ class V2edaNode(Node):
         self.create_subscription(topics.CROP.msg_class, topics.CROP.name, self._on_crop, topics.CROP.qos.to_rclpy())
         self.create_timer(0.005, self._expire)
 
-    def _reject(self, topic: str, exc: Exception) -> None:
-        self.diag.count("rejected")
-        self.rlog.warn(topic, f"{topic}: rejected: {exc}")
-
     def _on_detection(self, msg) -> None:
-        self.diag.count("received")
-        try:
-            det = convert.detection_from_msg(msg)
-        except ContractError as exc:
-            self._reject(topics.DETECTION.name, exc)
+        det = self.guard.decode(topics.DETECTION, msg)
+        if det is None:
             return
         if det.stamp_ns <= self.done_stamp or det.stamp_ns in self.detections:
             self.diag.count("stale_or_duplicate")
@@ -89,11 +82,8 @@ class V2edaNode(Node):
         self._try(det.stamp_ns)
 
     def _on_crop(self, msg) -> None:
-        self.diag.count("received")
-        try:
-            crop = convert.crop_from_msg(msg)
-        except ContractError as exc:
-            self._reject(topics.CROP.name, exc)
+        crop = self.guard.decode(topics.CROP, msg)
+        if crop is None:
             return
         if crop.stamp_ns <= self.done_stamp:
             self.diag.count("stale_or_duplicate")

@@ -137,6 +137,29 @@ class RateLimitedLog:
             self._suppressed[key] += 1
 
 
+class InputGuard:
+    """Every input of a node goes through here: decoded by its topic's contract decoder
+    (``convert.DECODERS``), counted in ``received``; a message that violates the contract is
+    counted in ``rejected`` with a rate-limited log line naming the topic and the problem, and
+    ``None`` is returned: one bad message never stops the node."""
+
+    def __init__(self, diag: Diagnostics, logger, interval_s: float = 5.0):
+        self.diag = diag
+        self.rlog = RateLimitedLog(logger, interval_s)
+
+    def decode(self, topic: topics.Topic, msg, counter: str = "received"):
+        from .convert import DECODERS
+        from .types import ContractError
+
+        self.diag.count(counter)
+        try:
+            return DECODERS[topic.name](msg)
+        except ContractError as exc:
+            self.diag.count("rejected")
+            self.rlog.warn(topic.name, f"{topic.name}: rejected: {exc}")
+            return None
+
+
 class Diagnostics:
     """Counters and stage latencies of one node, published on ``/diagnostics`` at 1 Hz."""
 
