@@ -26,9 +26,11 @@ RUN for p in ${PIP_RUNTIME}; do grep -i "^${p}==" requirements.lock || { echo "$
  && python3 -m pip install --ignore-installed -r /tmp/runtime.txt -c /tmp/constraints.txt
 
 COPY ros_ws/src /ws/src
+# rosdep resolves the ROS keys of the package.xml files; the Python keys that pip already
+# satisfied from the pins are skipped so that one version of each library is installed.
 RUN source /opt/ros/jazzy/setup.bash \
  && apt-get update \
- && rosdep install --from-paths src --ignore-src -y --skip-keys "python3-pytest" \
+ && rosdep install --from-paths src --ignore-src -y --skip-keys "python3-pytest python3-numpy python3-scipy python3-opencv python3-matplotlib python3-tqdm" \
  && rm -rf /var/lib/apt/lists/* \
  && colcon build --base-paths src
 
