@@ -8,6 +8,8 @@
   <license>Apache-2.0</license>
 
   <exec_depend>ccisac_msgs_py</exec_depend>
+  <!-- the simulator's training data (training/simulate.py) and the launcher's graph use the camera package -->
+  <exec_depend>ccisac_camera</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>std_msgs</exec_depend>
