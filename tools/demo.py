@@ -45,6 +45,21 @@ def main() -> int:
         print("make demo: no summary was written; see", out / "launch.log")
         return rc or 1
     print_summary(json.loads(summary_path.read_text()), out)
+    evaluate = PREFIX / "lib" / "ccisac_bs" / "ccisac-eval"
+    if rc == 0 and os.access(evaluate, os.X_OK):
+        ev = subprocess.run([str(evaluate), str(out / "graph.mcap"), "--out", str(out / "eval")],
+                            capture_output=True, text=True)
+        metrics = out / "eval" / "metrics.json"
+        if ev.returncode == 0 and metrics.is_file():
+            rmse = json.loads(metrics.read_text()).get("rmse_deg", {})
+            print("  angle RMSE [deg] of each tracker re-run offline on this recording (ccisac-eval):")
+            for method, r in rmse.items():
+                az, el = r.get("az"), r.get("el")
+                if az is not None and el is not None:
+                    print(f"    {method:<14} azimuth {az:.3f}  elevation {el:.3f}")
+            print(f"  full report: {out / 'eval' / 'report.md'}")
+        else:
+            print(f"  ccisac-eval failed: {ev.stderr.strip()[-300:]}")
     return rc
 
 

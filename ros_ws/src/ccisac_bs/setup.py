@@ -37,6 +37,7 @@ setup(
             "ccisac-train = ccisac_bs.training.train:main",
             "ccisac-simulate-data = ccisac_bs.training.simulate:main",
             "ccisac-complexity = ccisac_bs.tools.complexity:main",
+            "ccisac-eval = ccisac_bs.tools.evaluate:main",
         ],
     },
 )

@@ -1,0 +1,511 @@
+"""``ccisac-eval FILE.mcap [...] --out DIR``: offline evaluation of recorded runs (paper Sec. VI).
+
+What it does
+    * Reads the recordings (the contract topics) into one :class:`~ccisac_bs.training.datasets.FrameTable`
+      in a single pass per file, the same pairing by header stamp as ``datasets.table_from_mcap``
+      (done here because that function cannot read a damaged file partially), plus the beam decisions
+      (latency, live beam counts) and the camera truth box (detection quality). Flight ids of the
+      k-th file are offset by ``k * FLIGHT_ID_STRIDE`` so flights of different files never merge.
+    * Re-runs, on the recorded inputs: every tracking estimator (``Predictor.from_weights``) on the
+      recorded VSI/ESI windows (``mmfe_windows(complete=False)``: the robustness paths included);
+      V2EDA and its ablations on the recorded (detection box, crop); the geometric scan of every
+      method's prediction and of the recorded VSI at each codebook level (``evaluation``).
+    * Writes ``DIR/metrics.json`` (no NaN: null), ``DIR/report.md`` (the paper's numbers of
+      REFERENCE.md section 1 beside ours) and the PNG figures fig7, fig8, fig10, fig11, latency.
+
+``source``: ``"deepsense"`` when every truth stamp of every file is below one day in nanoseconds
+(the DeepSense importer stamps rows with the time of day since 00:00 UTC; the live graph stamps
+with the wall clock since 1970), else ``"synthetic"``.
+
+Exit status: 0 done; 2 a file is missing, truncated or corrupt (the message names the file and the
+byte offset; nothing is written), unless ``--allow-partial``: then what is readable is evaluated and
+``metrics.json`` / ``report.md`` say partial.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+#: Offset between the flight ids of successive input files.
+FLIGHT_ID_STRIDE = 1_000_000
+#: One day [ns]: truth stamps below it are the DeepSense importer's time of day (module docstring).
+DAY_NS = 86_400 * 1_000_000_000
+METHODS = ("vision-only", "echo-only", "kf", "mmfe", "mmfe-nofuse")
+V2EDA_MODELS = ("v2eda", "v2eda-nocrop", "v2eda-concat", "v2eda-single-token")
+DEFAULT_LEVELS = (2, 3, 4, 5, 6)
+
+# REFERENCE.md section 1 (the paper's numbers).
+PAPER_STEERING = {2: 1.2908, 3: 1.4634, 4: 2.0048, 5: 3.4936, 6: 7.2173}
+PAPER_TRACKING = {
+    "echo-only": {2: 1.1308, 3: 1.1668, 4: 1.4478, 5: 1.9738, 6: 3.2682},
+    "kf": {2: 1.2418, 3: 1.3325, 4: 1.6288, 5: 2.3809, 6: 4.7797},
+    "mmfe": {2: 1.1003, 3: 1.1297, 4: 1.3680, 5: 1.8767, 6: 2.9875},
+}
+PAPER_RMSE_SNR0 = {"mmfe": (0.3806, 0.7396), "echo-only": (0.5236, 0.7648), "kf": (0.8405, 0.9369),
+                   "mmfe-nofuse": (0.4459, None), "vision-only": (0.5051, 1.6321)}
+#: Fig. 10 as quoted in REFERENCE.md: (I1, top3 = I1..I3, top4 = I1..I4, miss), None where not quoted.
+PAPER_FIG10 = {2: (0.89, 1.0, 1.0, 0.0), 3: (0.84, None, 1.0, 0.0), 4: (None, None, 0.995, 0.005),
+               5: (None, None, 0.995, 0.005), 6: (None, None, 0.924, 0.076)}
+
+
+class EvalInputError(Exception):
+    """A recording that cannot be read (message names the file and the offset)."""
+
+
+# --- reading -----------------------------------------------------------------------------------
+
+def read_recording(path: Path, allow_partial: bool, flight_offset: int = 0) -> dict:
+    """One pass over ``path``: the FrameTable plus beams, truth boxes and the read report."""
+    from ccisac_msgs_py import topics
+    from ccisac_msgs_py.convert import DECODERS
+    from ccisac_msgs_py.mcap_io import McapReadError, ReadReport, read_messages
+    from ccisac_msgs_py.types import CROP_SIZE_PX, ContractError
+
+    from ..training.datasets import FrameTable
+
+    wanted = [topics.TRUTH, topics.TRUTH_CAMERA, topics.DETECTION, topics.CROP, topics.VSI, topics.ESI, topics.BEAM]
+    by_topic: dict[str, dict[int, object]] = {t.name: {} for t in wanted}
+    beams: list[tuple[int, int, int, int]] = []  # (stamp, log_time, beams_scanned, phase)
+    snr_db: list[float] = []  # of the valid ESI
+    rejected = 0
+    report = ReadReport()
+    if not path.is_file():
+        raise EvalInputError(f"{path}: no such file")
+    try:
+        for rec in read_messages(path, [t.name for t in wanted], allow_partial=allow_partial, report=report):
+            try:
+                value = DECODERS[rec.topic](rec.deserialize())
+            except (ContractError, KeyError, ValueError):
+                rejected += 1
+                continue
+            if rec.topic == topics.TRUTH_CAMERA.name:
+                stamp, value = value
+            else:
+                stamp = value.stamp_ns
+            if rec.topic == topics.BEAM.name:
+                beams.append((stamp, rec.log_time_ns, int(value.beams_scanned), int(value.phase)))
+            elif rec.topic == topics.ESI.name and value.valid:
+                snr_db.append(float(value.snr_db))
+            by_topic[rec.topic][stamp] = value
+    except McapReadError as exc:
+        raise EvalInputError(str(exc)) from None
+    truth, cam = by_topic[topics.TRUTH.name], by_topic[topics.TRUTH_CAMERA.name]
+    stamps = sorted(s for s in truth if s in cam)
+    n = len(stamps)
+    arr = dict(
+        stamp_ns=np.array(stamps, dtype=np.int64), flight_id=np.zeros(n, np.int64), frame_index=np.zeros(n, np.int64),
+        truth=np.zeros((n, 3)), det_valid=np.zeros(n, bool), box=np.zeros((n, 4)), score=np.zeros(n),
+        crop=np.zeros((n, CROP_SIZE_PX, CROP_SIZE_PX, 3), np.uint8), crop_valid=np.zeros(n, bool),
+        vsi=np.zeros((n, 2)), vsi_valid=np.zeros(n, bool), esi=np.zeros((n, 4)), esi_valid=np.zeros(n, bool),
+    )
+    truth_box = np.zeros((n, 4))
+    in_view = np.zeros(n, bool)
+    dets, crops = by_topic[topics.DETECTION.name], by_topic[topics.CROP.name]
+    vsis, esis = by_topic[topics.VSI.name], by_topic[topics.ESI.name]
+    for i, s in enumerate(stamps):
+        u, c = truth[s], cam[s]
+        arr["flight_id"][i], arr["frame_index"][i] = int(c["flight_id"]) + flight_offset, int(c["frame_index"])
+        arr["truth"][i] = (u.theta_rad, u.phi_rad, u.range_m)
+        in_view[i], truth_box[i] = bool(c["in_view"] > 0.5), (c["x_c"], c["y_c"], c["w"], c["h"])
+        if s in dets and dets[s].detected:
+            arr["det_valid"][i], arr["box"][i], arr["score"][i] = True, dets[s].box_xywh, dets[s].score
+        if s in crops:
+            arr["crop_valid"][i], arr["crop"][i] = True, crops[s].image
+        if s in vsis and vsis[s].valid:
+            arr["vsi_valid"][i], arr["vsi"][i] = True, (vsis[s].theta_rad, vsis[s].phi_rad)
+        if s in esis and esis[s].valid:
+            e = esis[s]
+            arr["esi_valid"][i], arr["esi"][i] = True, (e.theta_rad, e.phi_rad, e.radial_velocity_mps, e.range_m)
+    # FrameTable re-sorts by (flight, frame): carry the extra columns through the same order
+    order = np.lexsort((arr["frame_index"], arr["flight_id"]))
+    table = FrameTable(**{k: v[order] for k, v in arr.items()})
+    return {"table": table, "truth_box": truth_box[order], "in_view": in_view[order], "beams": beams, "snr_db": snr_db,
+            "partial": report.partial, "error": report.error, "rejected": rejected, "frames": n}
+
+
+def read_all(paths: list[Path], allow_partial: bool) -> dict:
+    from ..training.datasets import FrameTable
+
+    parts = [read_recording(p, allow_partial, k * FLIGHT_ID_STRIDE) for k, p in enumerate(paths)]
+    parts = [p for p in parts if p["frames"]] or parts[:1]
+    table = FrameTable.concatenate([p["table"] for p in parts])
+    return {
+        "table": table,
+        "truth_box": np.concatenate([p["truth_box"] for p in parts]),
+        "in_view": np.concatenate([p["in_view"] for p in parts]),
+        "beams": [b for p in parts for b in p["beams"]],
+        "snr_db": [x for p in parts for x in p["snr_db"]],
+        "partial": any(p["partial"] for p in parts),
+        "errors": [p["error"] for p in parts if p["error"]],
+        "rejected": sum(p["rejected"] for p in parts),
+    }
+
+
+# --- metrics -----------------------------------------------------------------------------------
+
+def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of (N, 4) centre-size boxes."""
+    a0, a1 = a[:, :2] - a[:, 2:] / 2, a[:, :2] + a[:, 2:] / 2
+    b0, b1 = b[:, :2] - b[:, 2:] / 2, b[:, :2] + b[:, 2:] / 2
+    inter = np.prod(np.clip(np.minimum(a1, b1) - np.maximum(a0, b0), 0, None), axis=1)
+    union = np.prod(a[:, 2:], axis=1) + np.prod(b[:, 2:], axis=1) - inter
+    return np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
+
+
+def _pct(values, q):
+    return float(np.percentile(values, q)) if len(values) else None
+
+
+def evaluate(data: dict, levels: tuple[int, ...]) -> tuple[dict, dict]:
+    """(metrics for metrics.json, raw arrays for the figures)."""
+    import torch
+
+    from ccisac_msgs_py import frames
+    from ccisac_msgs_py.types import Method
+
+    from .. import evaluation
+    from ..models.robust import Predictor
+    from ..models.weights import load_weights
+    from ..training.datasets import mmfe_windows, v2eda_samples
+
+    torch.set_num_threads(1)
+    table = data["table"]
+    tt, tp = table.truth[:, 0], table.truth[:, 1]
+    m: dict = {"frames": len(table), "rmse_deg": {}, "tracking_overhead": {}, "tracking_samples": {},
+               "tracking_fallback_fraction": {}}
+    raw: dict = {"track_err": {}, "v2eda": {}, "levels": levels}
+
+    # tracking estimators on the recorded windows
+    win = mmfe_windows(table, complete=False)
+    now = win["rows"][:, -1] if len(win["rows"]) else np.zeros(0, np.int64)
+    preds = {}
+    for name in METHODS:
+        if not len(now):
+            preds[name] = (np.zeros(0), np.zeros(0), np.zeros(0, bool))
+            continue
+        p = Predictor.from_weights(Method.from_cli_name(name)).predict(win["window"])
+        preds[name] = (p.theta_rad, p.phi_rad, p.valid)
+        m["tracking_fallback_fraction"][name] = float(np.mean(p.fallback)) if len(p.fallback) else None
+    for name, (th, ph, ok) in preds.items():
+        r = now[ok]
+        m["rmse_deg"][name] = evaluation.rmse_deg(th[ok], ph[ok], tt[r], tp[r])
+        m["tracking_samples"][name] = int(ok.sum())
+        raw["track_err"][name] = (np.degrees(np.angle(np.exp(1j * (th[ok] - tt[r])))), np.degrees(ph[ok] - tp[r]))
+        m["tracking_overhead"][name] = {}
+    m["rmse_deg"]["vsi-recorded"] = evaluation.rmse_deg(
+        table.vsi[table.vsi_valid, 0], table.vsi[table.vsi_valid, 1], tt[table.vsi_valid], tp[table.vsi_valid])
+
+    # V2EDA and its ablations on the recorded (box, crop)
+    smp = v2eda_samples(table)
+    rows = smp["row"]
+    m["v2eda_samples"] = int(len(rows))
+    for name in V2EDA_MODELS:
+        if not len(rows):
+            m["rmse_deg"][name] = {"az": None, "el": None, "n": 0}
+            continue
+        model, _ = load_weights(name)
+        with torch.inference_mode():
+            th, ph = model.predict_angles(smp["box"], None if name == "v2eda-nocrop" else smp["crop"])
+        m["rmse_deg"][name] = evaluation.rmse_deg(th, ph, tt[rows], tp[rows])
+        raw["v2eda"][name] = (np.asarray(th), np.asarray(ph))
+    raw["v2eda_truth"] = (tt[rows], tp[rows])
+
+    # steering (recorded VSI) and tracking scans per level
+    sv = np.flatnonzero(table.vsi_valid)
+    m.update({"steering_overhead": {}, "v2eda_paper_eq": {}, "v2eda_authors_eq": {}, "hit_rates": {}, "top_k": {},
+              "comm_time_ms": {}})
+    for s in levels:
+        key = f"s{s}"
+        comm = {}
+        if len(sv):
+            res = evaluation.geometric_scans(table.vsi[sv, 0], table.vsi[sv, 1], tt[sv], tp[sv], s)
+            st = evaluation.scan_statistics(res)
+            m["steering_overhead"][key] = {"hierarchical": st["hierarchical_baseline"],
+                                           "v2eda": st["overhead"]["simulation"]}
+            m["v2eda_paper_eq"][key] = st["overhead"]["paper_eq"]
+            m["v2eda_authors_eq"][key] = st["overhead"]["authors_eq"]
+            m["hit_rates"][key], m["top_k"][key] = st["hit_rates"], st["top_k"]
+            comm["steering"] = evaluation.comm_time_ms([r.beams_scanned for r in res])
+        else:
+            m["steering_overhead"][key] = {"hierarchical": evaluation.HIERARCHICAL_SCANS_PER_LEVEL * s, "v2eda": None}
+            m["v2eda_paper_eq"][key] = m["v2eda_authors_eq"][key] = None
+            m["hit_rates"][key] = {k: None for k in ("I1", "I2", "I3", "I4", "miss")}
+        for name, (th, ph, ok) in preds.items():
+            r = now[ok]
+            if not len(r):
+                m["tracking_overhead"][name][key] = None
+                continue
+            res = evaluation.geometric_scans(th[ok], ph[ok], tt[r], tp[r], s)
+            m["tracking_overhead"][name][key] = evaluation.scan_statistics(res)["overhead"]["simulation"]
+            if name == "mmfe":
+                comm["tracking_mmfe"] = evaluation.comm_time_ms([x.beams_scanned for x in res])
+        m["comm_time_ms"][key] = comm
+
+    # live beams, latency, detection quality
+    beams = data["beams"]
+    lat = np.array([(log - st) / 1e6 for st, log, _, _ in beams])
+    raw["latency_ms"] = lat
+    m["latency_ms"] = {"n": int(len(lat)), "p50": _pct(lat, 50), "p90": _pct(lat, 90), "p99": _pct(lat, 99),
+                       "max": float(lat.max()) if len(lat) else None,
+                       "mean": float(lat.mean()) if len(lat) else None}
+    snr = np.array(data["snr_db"])
+    m["esi_snr_db"] = {"median": _pct(snr, 50), "p10": _pct(snr, 10), "p90": _pct(snr, 90)}
+    m["live_comm_time_ms"] = evaluation.comm_time_ms([b[2] for b in beams]) if beams else None
+    m["live_mean_beams_per_slot"] = float(np.mean([b[2] for b in beams])) if beams else None
+    iv, det = data["in_view"], table.det_valid
+    both = iv & det
+    iou = box_iou(table.box[both], data["truth_box"][both]) if both.any() else np.zeros(0)
+    tp50 = int(np.sum(iou >= 0.5))
+    m["detection"] = {"in_view_frames": int(iv.sum()), "detections": int(det.sum()),
+                      "recall_iou50": tp50 / int(iv.sum()) if iv.any() else None,
+                      "precision_iou50": tp50 / int(det.sum()) if det.any() else None,
+                      "median_iou": float(np.median(iou)) if len(iou) else None}
+    stamps_ok = len(table) and bool(np.all(table.stamp_ns < DAY_NS))
+    m["source"] = "deepsense" if stamps_ok else "synthetic"
+    m["fov_fraction"] = float(np.mean(frames.FOV_WINDOW.contains(tt, tp))) if len(table) else None
+    return m, raw
+
+
+def clean(x):
+    """NaN / inf -> None, numpy scalars -> Python, recursively."""
+    if isinstance(x, dict):
+        return {str(k): clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [clean(v) for v in x]
+    if isinstance(x, (np.integer, np.bool_)):
+        return x.item()
+    if isinstance(x, (float, np.floating)):
+        return float(x) if math.isfinite(x) else None
+    return x
+
+
+# --- report ------------------------------------------------------------------------------------
+
+def _f(v, nd=4):
+    return "–" if v is None else f"{v:.{nd}f}"
+
+
+def _d(ours, paper):
+    if ours is None or paper is None:
+        return "–"
+    return f"{ours - paper:+.4f}" + (f" ({100 * (ours - paper) / paper:+.1f} %)" if paper else "")
+
+
+def write_report(m: dict, out: Path, inputs: list[Path], partial: bool, errors: list[str]) -> None:
+    levels = [k for k in m["steering_overhead"]]
+    L = ["# ccisac-eval report", "", f"Inputs: {', '.join(str(p) for p in inputs)}", "",
+         f"Frames: {m['frames']}; source: {m['source']}; frames with truth in the FoV window: "
+         f"{_f(m['fov_fraction'], 3)}; V2EDA samples: {m['v2eda_samples']}.", ""]
+    if partial:
+        L += ["**PARTIAL: at least one recording is truncated or corrupt; only its readable part was "
+              "evaluated.**", ""] + [f"- {e}" for e in errors] + [""]
+    snr = m["esi_snr_db"]
+    L += [f"Recorded ESI detection SNR (CFAR peak, after the processing gain) [dB]: median "
+          f"{_f(snr['median'], 1)} (p10 {_f(snr['p10'], 1)}, p90 {_f(snr['p90'], 1)})."
+          " The paper's 0 dB is the transmit SNR p/sigma^2, another quantity.", ""]
+    L += ["## Beam steering (Table 2): mean beams scanned", "",
+          "| s | hierarchical | paper V2EDA | ours (simulation) | delta | ours eq.(over) | ours authors' eq. |",
+          "|---|---|---|---|---|---|---|"]
+    for k in levels:
+        s, so = int(k[1:]), m["steering_overhead"][k]
+        L.append(f"| {s} | {so['hierarchical']:.1f} | {_f(PAPER_STEERING.get(s))} | {_f(so['v2eda'])} | "
+                 f"{_d(so['v2eda'], PAPER_STEERING.get(s))} | {_f(m['v2eda_paper_eq'][k])} | "
+                 f"{_f(m['v2eda_authors_eq'][k])} |")
+    L += ["", "## Hit rates of the recorded VSI (Fig. 10)", "",
+          "| s | I1 (paper) | I2 | I3 | I4 | miss (paper) | top3 (paper) | top4 (paper) |",
+          "|---|---|---|---|---|---|---|---|"]
+    for k in levels:
+        s, h, tk = int(k[1:]), m["hit_rates"][k], m["top_k"].get(k, {})
+        p = PAPER_FIG10.get(s, (None,) * 4)
+        L.append(f"| {s} | {_f(h['I1'], 3)} ({_f(p[0], 3)}) | {_f(h['I2'], 3)} | {_f(h['I3'], 3)} | "
+                 f"{_f(h['I4'], 3)} | {_f(h['miss'], 3)} ({_f(p[3], 3)}) | {_f(tk.get('top3'), 3)} "
+                 f"({_f(p[1], 3)}) | {_f(tk.get('top4'), 3)} ({_f(p[2], 3)}) |")
+    L += ["", "## Tracking (Table 3, paper at SNR 0 dB): mean beams scanned", "",
+          "| method | " + " | ".join(f"{k} ours (paper, delta)" for k in levels) + " |",
+          "|---|" + "---|" * len(levels)]
+    for name, row in m["tracking_overhead"].items():
+        pap = PAPER_TRACKING.get(name, {})
+        L.append(f"| {name} | " + " | ".join(
+            f"{_f(row.get(k))} ({_f(pap.get(int(k[1:])))}, {_d(row.get(k), pap.get(int(k[1:])))})"
+            for k in levels) + " |")
+    L += ["", "## Angle RMSE [deg] (paper: authors' logged results, SNR 0 dB)", "",
+          "| estimator | n | az ours | az paper | az delta | el ours | el paper | el delta |",
+          "|---|---|---|---|---|---|---|---|"]
+    for name, r in m["rmse_deg"].items():
+        p = PAPER_RMSE_SNR0.get(name, (None, None))
+        L.append(f"| {name} | {r.get('n', 0)} | {_f(r['az'])} | {_f(p[0])} | {_d(r['az'], p[0])} | {_f(r['el'])} | "
+                 f"{_f(p[1])} | {_d(r['el'], p[1])} |")
+    d, lat = m["detection"], m["latency_ms"]
+    L += ["", "## Detection, latency, T_comm", "",
+          f"Detection vs the truth box: recall@IoU0.5 {_f(d['recall_iou50'], 3)}, precision@IoU0.5 "
+          f"{_f(d['precision_iou50'], 3)}, median IoU {_f(d['median_iou'], 3)} ({d['in_view_frames']} frames in view, "
+          f"{d['detections']} detections).", "",
+          f"Live latency capture -> beam decision (recorder receive time, {lat['n']} decisions): p50 "
+          f"{_f(lat['p50'], 1)} ms, p90 {_f(lat['p90'], 1)} ms, p99 {_f(lat['p99'], 1)} ms, "
+          f"max {_f(lat['max'], 1)} ms.",
+          "", "| s | T_comm steering paper / FR2 [ms] | T_comm MMFE tracking paper / FR2 [ms] |", "|---|---|---|"]
+    for k in levels:
+        c = m["comm_time_ms"][k]
+        f2 = lambda x: f"{_f(x['paper']['t_comm_ms'], 3)} / {_f(x['fr2']['t_comm_ms'], 3)}" if x else "–"  # noqa: E731
+        L.append(f"| {k[1:]} | {f2(c.get('steering'))} | {f2(c.get('tracking_mmfe'))} |")
+    L += ["", "## What matches and what does not", "", _verdict(m), ""]
+    (out / "report.md").write_text("\n".join(L) + "\n")
+
+
+def _verdict(m: dict) -> str:
+    so, to = m["steering_overhead"], m["tracking_overhead"]
+    keys = list(so)
+    below = [k for k in keys if so[k]["v2eda"] is not None and so[k]["v2eda"] < so[k]["hierarchical"]]
+    grows = all(so[a]["v2eda"] is not None and so[b]["v2eda"] is not None and so[a]["v2eda"] <= so[b]["v2eda"] + 1e-9
+                for a, b in zip(keys, keys[1:]))
+    mm, eo, kf = to.get("mmfe", {}), to.get("echo-only", {}), to.get("kf", {})
+    mm_best = [k for k in keys if None not in (mm.get(k), eo.get(k), kf.get(k)) and mm[k] <= min(eo[k], kf[k])]
+    txt = (f"V2EDA-guided steering scans fewer beams than the hierarchical baseline at {len(below)} of {len(keys)} "
+           f"levels, and its cost {'grows' if grows else 'does not grow monotonically'} with s, as in Table 2. "
+           f"MMFE is the cheapest tracker (<= Echo-only and KF) at {len(mm_best)} of {len(keys)} levels (paper: all). "
+           "Absolute values are not expected to match: this is our synthetic world (source "
+           f"'{m['source']}', {m['frames']} frames), with our detector, our echo simulator at the recorded SNR and "
+           "our trained weights, not the authors' DeepSense data; short recordings give wide error bars. "
+           "The paper's Table 3 is at transmit SNR 0 dB; ours is whatever echo configuration the recorded run had "
+           "(see the ESI SNR above). "
+           "Steering uses the VSI the live V2EDA node published; tracking re-runs the estimators offline on the "
+           "recorded windows (robustness paths included), not the live BS's closed loop.")
+    return txt
+
+
+# --- figures -----------------------------------------------------------------------------------
+
+def write_figures(m: dict, raw: dict, out: Path) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = []
+
+    def save(fig, name):
+        fig.tight_layout()
+        fig.savefig(out / name, dpi=80)
+        plt.close(fig)
+        names.append(name)
+
+    # fig7: V2EDA vs truth, error histograms with the ablations
+    fig, ax = plt.subplots(2, 2, figsize=(9, 7))
+    t_th, t_ph = (np.degrees(a) for a in raw["v2eda_truth"])
+    if "v2eda" in raw["v2eda"]:
+        th, ph = (np.degrees(a) for a in raw["v2eda"]["v2eda"])
+        for a, x, y, lab in ((ax[0, 0], t_th, th, "azimuth"), (ax[0, 1], t_ph, ph, "elevation")):
+            a.plot(x, y, ".", ms=3)
+            lim = [min(x.min(), y.min()), max(x.max(), y.max())]
+            a.plot(lim, lim, "k--", lw=0.8)
+            a.set(xlabel=f"true {lab} [deg]", ylabel=f"V2EDA {lab} [deg]")
+    for name, (th, ph) in raw["v2eda"].items():
+        ax[1, 0].hist(np.degrees(th) - t_th, bins=30, histtype="step", label=name)
+        ax[1, 1].hist(np.degrees(ph) - t_ph, bins=30, histtype="step", label=name)
+    ax[1, 0].set(xlabel="azimuth error [deg]", ylabel="frames")
+    ax[1, 1].set(xlabel="elevation error [deg]")
+    ax[1, 0].legend(fontsize=7)
+    save(fig, "fig7_v2eda.png")
+
+    # fig8: angle-error boxplots and CDFs per method
+    fig, ax = plt.subplots(2, 2, figsize=(10, 7))
+    err = {k: v for k, v in raw["track_err"].items() if len(v[0])}
+    for j, lab in enumerate(("azimuth", "elevation")):
+        if err:
+            ax[0, j].boxplot([np.abs(v[j]) for v in err.values()], showfliers=False)
+            ax[0, j].set_xticks(range(1, len(err) + 1), list(err), fontsize=7)
+        ax[0, j].set(ylabel=f"|{lab} error| [deg]")
+        for name, v in err.items():
+            e = np.sort(np.abs(v[j]))
+            ax[1, j].plot(e, np.arange(1, len(e) + 1) / len(e), label=name)
+        ax[1, j].set(xlabel=f"|{lab} error| [deg]", ylabel="CDF")
+    ax[1, 0].legend(fontsize=7)
+    save(fig, "fig8_tracking_errors.png")
+
+    # fig10: hit rates per set and cumulative top-k per level
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    sets = ("I1", "I2", "I3", "I4", "miss")
+    keys = [k for k in m["hit_rates"] if m["hit_rates"][k]["I1"] is not None]
+    for i, k in enumerate(keys):
+        ax[0].bar(np.arange(5) + i * 0.8 / max(len(keys), 1), [m["hit_rates"][k][s] for s in sets],
+                  0.8 / max(len(keys), 1), label=k)
+        ax[1].plot(range(1, 5), [m["top_k"][k][f"top{j}"] for j in range(1, 5)], "o-", label=k)
+    ax[0].set_xticks(np.arange(5) + 0.3, sets)
+    ax[0].set(ylabel="hit rate")
+    ax[1].set(xlabel="k", ylabel="cumulative hit rate (top-k)", xticks=range(1, 5))
+    ax[0].legend(fontsize=7)
+    save(fig, "fig10_hit_rates.png")
+
+    # fig11: T_comm per half-frame, both numerologies
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    lv = list(m["comm_time_ms"])
+    for j, num in enumerate(("paper", "fr2")):
+        for i, phase in enumerate(("steering", "tracking_mmfe")):
+            vals = [(m["comm_time_ms"][k].get(phase) or {}).get(num, {}).get("t_comm_ms") for k in lv]
+            ax[j].bar(np.arange(len(lv)) + 0.4 * i, [np.nan if v is None else v for v in vals], 0.4, label=phase)
+        ax[j].set_xticks(np.arange(len(lv)) + 0.2, lv)
+        ax[j].set(title=f"{num} numerology", ylabel="T_comm per 5 ms half-frame [ms]")
+    ax[0].legend(fontsize=7)
+    save(fig, "fig11_comm_time.png")
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    if len(raw["latency_ms"]):
+        ax.hist(raw["latency_ms"], bins=30)
+    ax.set(xlabel="capture -> beam decision [ms]", ylabel="slots", title="live latency")
+    save(fig, "latency.png")
+    return names
+
+
+# --- CLI ---------------------------------------------------------------------------------------
+
+def parse_levels(text: str) -> tuple[int, ...]:
+    try:
+        levels = tuple(sorted({int(x) for x in text.split(",") if x.strip()}))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not levels or any(not 2 <= s <= 6 for s in levels):
+        raise argparse.ArgumentTypeError(f"expected codebook levels in 2..6, got {text!r}")
+    return levels
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="ccisac-eval", description=__doc__.split("\n")[0])
+    ap.add_argument("inputs", nargs="+", type=Path, help="MCAP recordings of the contract topics")
+    ap.add_argument("--out", type=Path, required=True, help="output directory")
+    ap.add_argument("--allow-partial", action="store_true", help="evaluate the readable part of damaged files")
+    ap.add_argument("--levels", type=parse_levels, default=DEFAULT_LEVELS, help="codebook levels, e.g. 2,3,4,5,6")
+    args = ap.parse_args(argv)
+    try:
+        data = read_all(args.inputs, args.allow_partial)
+    except EvalInputError as exc:
+        print(f"ccisac-eval: {exc}", file=sys.stderr)
+        return 2
+    if len(data["table"]) == 0:
+        print(f"ccisac-eval: no frame with both truth topics in {', '.join(map(str, args.inputs))}", file=sys.stderr)
+        return 2
+    metrics, raw = evaluate(data, args.levels)
+    metrics.update({"partial": data["partial"], "read_errors": data["errors"], "rejected_messages": data["rejected"],
+                    "inputs": [str(p) for p in args.inputs]})
+    args.out.mkdir(parents=True, exist_ok=True)
+    metrics = clean(metrics)
+    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+    write_report(metrics, args.out, args.inputs, data["partial"], data["errors"])
+    figs = write_figures(metrics, raw, args.out)
+    so = metrics["steering_overhead"]
+    print(f"ccisac-eval: {metrics['frames']} frames{' (PARTIAL)' if data['partial'] else ''} -> {args.out}: "
+          f"metrics.json, report.md, {', '.join(figs)}; steering " +
+          ", ".join(f"{k} {_f(v['v2eda'], 3)} vs {v['hierarchical']}" for k, v in so.items()))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
+
+
+__all__ = ["main", "evaluate", "read_recording", "read_all", "box_iou", "clean"]

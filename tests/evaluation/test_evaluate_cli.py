@@ -1,0 +1,144 @@
+"""``ccisac-eval`` on a constructed recording (written with McapWriter and the contract converters).
+
+The recording is one flight of 40 frames inside the camera's FoV window with a *perfect* VSI and
+ESI (equal to the truth), a detection equal to the truth box and beam decisions with known
+latency: steering then costs one beam with an I1 hit at every level.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from ccisac_bs.codebook import Beam
+from ccisac_bs.tools import evaluate
+from ccisac_msgs_py import convert, frames, topics
+from ccisac_msgs_py.mcap_io import McapWriter
+from ccisac_msgs_py.types import ESI, VSI, BeamDecision, Crop, Detection, Phase, ScanStage, UAVTruth
+
+N_FRAMES = 40
+T0_NS = 1_700_000_000 * 1_000_000_000  # wall-clock stamps: "synthetic"
+DT_NS = 100_000_000
+LATENCY_NS = 20_000_000
+FIGURES = ("fig7_v2eda.png", "fig8_tracking_errors.png", "fig10_hit_rates.png", "fig11_comm_time.png",
+           "latency.png")
+LEVEL_KEYS = [f"s{s}" for s in range(2, 7)]
+
+
+def write_recording(path, n=N_FRAMES, chunk_size=16 * 1024, t0_ns=T0_NS):
+    rng = np.random.default_rng(3)
+    theta = math.radians(125.0) + np.cumsum(rng.normal(0, 0.003, n))
+    phi = math.radians(40.0) + np.cumsum(rng.normal(0, 0.003, n))
+    with McapWriter(path, chunk_size=chunk_size) as w:
+        for i in range(n):
+            stamp = t0_ns + i * DT_NS
+            pos = tuple(float(c) for c in frames.bs_polar_to_enu(theta[i], phi[i], 150.0))
+            box = (0.5, 0.5, 0.05, 0.08)
+            truth = UAVTruth(stamp_ns=stamp, position_enu_m=pos, velocity_enu_mps=(1.0, 0.0, 0.0), in_view=True,
+                             box_xywh=box, visible_fraction=1.0, flight_id=0, frame_index=i)
+            odom, cam = convert.truth_to_msgs(truth)
+            w.write(topics.TRUTH, odom, stamp)
+            w.write(topics.TRUTH_CAMERA, cam, stamp)
+            w.write(topics.DETECTION, convert.detection_to_msg(Detection(stamp, True, *box, score=0.9)), stamp)
+            crop = Crop(stamp_ns=stamp, image=rng.integers(0, 255, (64, 64, 3), dtype=np.uint8))
+            w.write(topics.CROP, convert.crop_to_msg(crop), stamp)
+            th, ph = truth.theta_rad, truth.phi_rad
+            w.write(topics.VSI, convert.vsi_to_msg(VSI(stamp, True, th, ph, 0.9)), stamp)
+            w.write(topics.ESI, convert.esi_to_msg(ESI(stamp, True, th, ph, 0.0, truth.range_m, 20.0)), stamp)
+            b = Beam.from_angles(th, ph, 4)
+            beam = BeamDecision(stamp_ns=stamp, level=4, m_h=b.m_h, m_v=b.m_v, beams_scanned=1, phase=Phase.TRACK,
+                                hit=True, stage=ScanStage.I1)
+            w.write(topics.BEAM, convert.beam_to_msg(beam), stamp + LATENCY_NS)
+            w.flush()
+    return path
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    return write_recording(tmp_path_factory.mktemp("rec") / "perfect.mcap")
+
+
+@pytest.fixture(scope="module")
+def evaluated(recording, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval") / "out"
+    assert evaluate.main([str(recording), "--out", str(out)]) == 0
+    return out, json.loads((out / "metrics.json").read_text(), parse_constant=lambda c: pytest.fail(f"JSON {c}"))
+
+
+def test_writes_every_key_the_report_and_the_figures(evaluated):
+    out, m = evaluated
+    assert m["frames"] == N_FRAMES and m["source"] == "synthetic" and m["partial"] is False
+    for method in evaluate.METHODS + evaluate.V2EDA_MODELS:
+        assert set(m["rmse_deg"][method]) >= {"az", "el"}
+    for key in ("steering_overhead",):
+        assert list(m[key]) == LEVEL_KEYS
+        assert all(set(v) == {"hierarchical", "v2eda"} for v in m[key].values())
+    assert list(m["v2eda_paper_eq"]) == LEVEL_KEYS and list(m["v2eda_authors_eq"]) == LEVEL_KEYS
+    for method in evaluate.METHODS:
+        assert list(m["tracking_overhead"][method]) == LEVEL_KEYS
+        assert all(v is not None and v >= 1.0 for v in m["tracking_overhead"][method].values())
+    assert all(set(v) == {"I1", "I2", "I3", "I4", "miss"} for v in m["hit_rates"].values())
+    assert m["latency_ms"]["p50"] == pytest.approx(LATENCY_NS / 1e6)
+    assert m["detection"]["recall_iou50"] == 1.0 and m["detection"]["median_iou"] == pytest.approx(1.0)
+    report = (out / "report.md").read_text()
+    assert "Table 2" in report and "1.2908" in report and "PARTIAL" not in report
+    for name in FIGURES:
+        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_perfect_vsi_steers_with_one_beam_and_hits_i1_at_every_level(evaluated):
+    _, m = evaluated
+    for s, key in zip(range(2, 7), LEVEL_KEYS):
+        assert m["steering_overhead"][key] == {"hierarchical": 2.5 * s, "v2eda": 1.0}
+        assert m["v2eda_paper_eq"][key] == 1.0 and m["v2eda_authors_eq"][key] == 1.0
+        assert m["hit_rates"][key] == {"I1": 1.0, "I2": 0.0, "I3": 0.0, "I4": 0.0, "miss": 0.0}
+    assert m["rmse_deg"]["vision-only"]["az"] == pytest.approx(0.0, abs=1e-4)  # float32 model units
+    assert m["rmse_deg"]["vsi-recorded"]["el"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_levels_option_selects_the_keys(recording, tmp_path):
+    assert evaluate.main([str(recording), "--out", str(tmp_path / "o"), "--levels", "3,5"]) == 0
+    m = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert list(m["steering_overhead"]) == ["s3", "s5"] and list(m["tracking_overhead"]["mmfe"]) == ["s3", "s5"]
+
+
+def test_two_recordings_make_separate_flights_and_day_stamps_mean_deepsense(recording, tmp_path):
+    day = write_recording(tmp_path / "day.mcap", n=10, t0_ns=12 * 3600 * 10**9)  # time-of-day stamps
+    assert evaluate.main([str(day), "--out", str(tmp_path / "d"), "--levels", "4"]) == 0
+    assert json.loads((tmp_path / "d" / "metrics.json").read_text())["source"] == "deepsense"
+    data = evaluate.read_all([recording, recording], allow_partial=False)
+    assert len(data["table"]) == 2 * N_FRAMES
+    assert set(data["table"].flight_id.tolist()) == {0, evaluate.FLIGHT_ID_STRIDE}
+
+
+@pytest.fixture(scope="module")
+def truncated(recording, tmp_path_factory):
+    data = recording.read_bytes()
+    path = tmp_path_factory.mktemp("cut") / "cut.mcap"
+    path.write_bytes(data[: int(len(data) * 0.6)])
+    return path
+
+
+def test_a_truncated_file_exits_2_naming_file_and_offset_and_writes_nothing(truncated, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert evaluate.main([str(truncated), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert str(truncated) in err and "byte offset" in err
+    assert not out.exists()
+
+
+def test_allow_partial_evaluates_the_readable_part_and_says_so(truncated, tmp_path):
+    out = tmp_path / "out"
+    assert evaluate.main([str(truncated), "--out", str(out), "--allow-partial"]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["partial"] is True and 0 < m["frames"] < N_FRAMES and m["read_errors"]
+    assert "PARTIAL" in (out / "report.md").read_text()
+    assert m["steering_overhead"]["s4"]["v2eda"] == 1.0
+
+
+def test_a_missing_file_exits_2(tmp_path, capsys):
+    assert evaluate.main([str(tmp_path / "nope.mcap"), "--out", str(tmp_path / "o")]) == 2
+    assert "nope.mcap" in capsys.readouterr().err and not (tmp_path / "o").exists()
