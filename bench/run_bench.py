@@ -84,8 +84,10 @@ def stage_timings(n: int) -> dict:
     out["detect"] = timeit(lambda: det.detect(frames_[next(j) % 10], 0), n)
     d0, _ = next((d, c) for d, c in (det.detect(f, 0) for f in frames_) if d.detected)
     out["crop"] = timeit(lambda: make_crop(frames_[0], d0), n)
-    v2eda, _ = load_weights("v2eda")
-    v2eda.eval()
+    from ccisac_bs.models.inference import FrozenV2EDA
+
+    v2eda_model, _ = load_weights("v2eda")
+    v2eda = FrozenV2EDA(v2eda_model.eval(), "v2eda")  # what v2eda_node runs
     crop = make_crop(frames_[0], d0)
     box = np.array([d0.box_xywh])
     out["v2eda"] = timeit(lambda: v2eda.predict_angles(box, crop.image[None]), n)

@@ -44,14 +44,15 @@ class V2edaNode(Node):
         p = declare_parameters(self, PARAMS, {**node_defaults("ccisac_bs", "v2eda_node"), **(overrides or {})})
         import torch
 
+        from .models.inference import FrozenV2EDA
         from .models.weights import load_weights
 
         torch.set_num_threads(1)
         try:
-            self.model, _meta = load_weights(p["model"], p["weights_dir"] or None)
+            model, _meta = load_weights(p["model"], p["weights_dir"] or None)
         except (FileNotFoundError, ValueError, KeyError) as exc:
             raise ParameterError(f"parameter 'model'/'weights_dir': cannot load {p['model']}: {exc}") from None
-        self.model.eval()
+        self.model = FrozenV2EDA(model.eval(), p["model"])  # batch-1 frozen program (models/inference.py)
         self.uses_crop = p["model"] != "v2eda-nocrop"
         self.crop_wait_s = float(p["crop_wait_s"])
         self.buffer = int(p["buffer_frames"])

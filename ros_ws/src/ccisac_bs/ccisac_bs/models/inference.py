@@ -25,3 +25,31 @@ def freeze_for_inference(model: torch.nn.Module, name: str, batch: int = 1) -> t
         warnings.simplefilter("ignore", DeprecationWarning)
         traced = torch.jit.trace(model, example_inputs(name, batch=batch), check_trace=False)
         return torch.jit.freeze(traced)
+
+
+class FrozenV2EDA:
+    """V2EDA for one detection at a time (the live v2eda_node): the frozen batch-1 program of
+    :func:`freeze_for_inference` behind the same ``predict_angles`` as :meth:`V2EDA.predict_angles`.
+
+    ``box`` (1, 4) normalised [x_c, y_c, w, h], ``crop`` (1, 64, 64, 3) uint8 (ignored by the box-only
+    ablation) -> ``(theta, phi)`` [rad], arrays of shape (1,), eqs. (26)-(27).
+    """
+
+    def __init__(self, model: torch.nn.Module, name: str):
+        from ccisac_msgs_py import frames
+
+        self.uses_crop = model.config.variant != "nocrop"
+        self.window = frames.FOV_WINDOW
+        self._fn = freeze_for_inference(model, name, batch=1)
+
+    def predict_angles(self, box, crop=None):
+        from ccisac_msgs_py import frames
+
+        from .v2eda import as_tensors
+
+        b, c = as_tensors(box, crop if self.uses_crop else None)
+        if b.shape[0] != 1:
+            raise ValueError(f"FrozenV2EDA: expected one box (batch 1), got {b.shape[0]}")
+        with torch.inference_mode():
+            out = (self._fn(b, c) if self.uses_crop else self._fn(b)).numpy()
+        return frames.denormalise_angles(out[:, 0], out[:, 1], self.window)
