@@ -2,8 +2,8 @@
 
 What it does
     * Reads the recordings (the contract topics) into one :class:`~ccisac_bs.training.datasets.FrameTable`
-      in a single pass per file, the same pairing by header stamp as ``datasets.table_from_mcap``
-      (done here because that function cannot read a damaged file partially), plus the beam decisions
+      in a single pass per file, through the reader and pairing of ``datasets`` (``decode_recording``
+      non-strict and damage-tolerant, ``pair_frames``), plus the beam decisions
       (latency, live beam counts) and the camera truth box (detection quality). Flight ids of the
       k-th file are offset by ``k * FLIGHT_ID_STRIDE`` so flights of different files never merge.
     * Re-runs, on the recorded inputs: every tracking estimator (``Predictor.from_weights``) on the
@@ -61,72 +61,34 @@ class EvalInputError(Exception):
 # --- reading -----------------------------------------------------------------------------------
 
 def read_recording(path: Path, allow_partial: bool, flight_offset: int = 0) -> dict:
-    """One pass over ``path``: the FrameTable plus beams, truth boxes and the read report."""
+    """One pass over ``path`` (``datasets.decode_recording``): the FrameTable plus beams, truth boxes
+    and the read report."""
     from ccisac_msgs_py import topics
-    from ccisac_msgs_py.convert import DECODERS
-    from ccisac_msgs_py.mcap_io import McapReadError, ReadReport, read_messages
-    from ccisac_msgs_py.types import CROP_SIZE_PX, ContractError
+    from ccisac_msgs_py.mcap_io import McapReadError, ReadReport
 
-    from ..training.datasets import FrameTable
+    from ..training.datasets import decode_recording, pair_frames
 
-    wanted = [topics.TRUTH, topics.TRUTH_CAMERA, topics.DETECTION, topics.CROP, topics.VSI, topics.ESI, topics.BEAM]
-    by_topic: dict[str, dict[int, object]] = {t.name: {} for t in wanted}
     beams: list[tuple[int, int, int, int]] = []  # (stamp, log_time, beams_scanned, phase)
     snr_db: list[float] = []  # of the valid ESI
-    rejected = 0
+
+    def collect(rec, value) -> None:
+        if rec.topic == topics.BEAM.name:
+            beams.append((value.stamp_ns, rec.log_time_ns, int(value.beams_scanned), int(value.phase)))
+        elif rec.topic == topics.ESI.name and value.valid:
+            snr_db.append(float(value.snr_db))
+
     report = ReadReport()
     if not path.is_file():
         raise EvalInputError(f"{path}: no such file")
     try:
-        for rec in read_messages(path, [t.name for t in wanted], allow_partial=allow_partial, report=report):
-            try:
-                value = DECODERS[rec.topic](rec.deserialize())
-            except (ContractError, KeyError, ValueError):
-                rejected += 1
-                continue
-            if rec.topic == topics.TRUTH_CAMERA.name:
-                stamp, value = value
-            else:
-                stamp = value.stamp_ns
-            if rec.topic == topics.BEAM.name:
-                beams.append((stamp, rec.log_time_ns, int(value.beams_scanned), int(value.phase)))
-            elif rec.topic == topics.ESI.name and value.valid:
-                snr_db.append(float(value.snr_db))
-            by_topic[rec.topic][stamp] = value
+        by_topic, rejected = decode_recording(path, (topics.BEAM,), strict=False, allow_partial=allow_partial,
+                                              report=report, on_message=collect)
     except McapReadError as exc:
         raise EvalInputError(str(exc)) from None
-    truth, cam = by_topic[topics.TRUTH.name], by_topic[topics.TRUTH_CAMERA.name]
-    stamps = sorted(s for s in truth if s in cam)
-    n = len(stamps)
-    arr = dict(
-        stamp_ns=np.array(stamps, dtype=np.int64), flight_id=np.zeros(n, np.int64), frame_index=np.zeros(n, np.int64),
-        truth=np.zeros((n, 3)), det_valid=np.zeros(n, bool), box=np.zeros((n, 4)), score=np.zeros(n),
-        crop=np.zeros((n, CROP_SIZE_PX, CROP_SIZE_PX, 3), np.uint8), crop_valid=np.zeros(n, bool),
-        vsi=np.zeros((n, 2)), vsi_valid=np.zeros(n, bool), esi=np.zeros((n, 4)), esi_valid=np.zeros(n, bool),
-    )
-    truth_box = np.zeros((n, 4))
-    in_view = np.zeros(n, bool)
-    dets, crops = by_topic[topics.DETECTION.name], by_topic[topics.CROP.name]
-    vsis, esis = by_topic[topics.VSI.name], by_topic[topics.ESI.name]
-    for i, s in enumerate(stamps):
-        u, c = truth[s], cam[s]
-        arr["flight_id"][i], arr["frame_index"][i] = int(c["flight_id"]) + flight_offset, int(c["frame_index"])
-        arr["truth"][i] = (u.theta_rad, u.phi_rad, u.range_m)
-        in_view[i], truth_box[i] = bool(c["in_view"] > 0.5), (c["x_c"], c["y_c"], c["w"], c["h"])
-        if s in dets and dets[s].detected:
-            arr["det_valid"][i], arr["box"][i], arr["score"][i] = True, dets[s].box_xywh, dets[s].score
-        if s in crops:
-            arr["crop_valid"][i], arr["crop"][i] = True, crops[s].image
-        if s in vsis and vsis[s].valid:
-            arr["vsi_valid"][i], arr["vsi"][i] = True, (vsis[s].theta_rad, vsis[s].phi_rad)
-        if s in esis and esis[s].valid:
-            e = esis[s]
-            arr["esi_valid"][i], arr["esi"][i] = True, (e.theta_rad, e.phi_rad, e.radial_velocity_mps, e.range_m)
-    # FrameTable re-sorts by (flight, frame): carry the extra columns through the same order
-    order = np.lexsort((arr["frame_index"], arr["flight_id"]))
-    table = FrameTable(**{k: v[order] for k, v in arr.items()})
-    return {"table": table, "truth_box": truth_box[order], "in_view": in_view[order], "beams": beams, "snr_db": snr_db,
-            "partial": report.partial, "error": report.error, "rejected": rejected, "frames": n}
+    table, extra = pair_frames(by_topic, flight_offset)
+    return {"table": table, "truth_box": extra["truth_box"], "in_view": extra["in_view"], "beams": beams,
+            "snr_db": snr_db, "partial": report.partial, "error": report.error, "rejected": rejected,
+            "frames": len(table)}
 
 
 def read_all(paths: list[Path], allow_partial: bool) -> dict:

@@ -104,53 +104,90 @@ def load_table(path: str | Path) -> FrameTable:
 
 # --- MCAP logs -----------------------------------------------------------------------------
 
-def table_from_mcap(path: str | Path) -> FrameTable:
-    """A table from an MCAP log with the contract topics, paired by header stamp.
+def decode_recording(path: str | Path, extra_topics=(), *, strict: bool = True, allow_partial: bool = False,
+                     report=None, on_message=None) -> tuple[dict[str, dict[int, object]], int]:
+    """One pass over an MCAP log: contract topic -> {header stamp: decoded object}, and the rejected count.
 
-    One row per TRUTH message that has its TRUTH_CAMERA twin (flight id and frame index); a frame
-    without a DETECTION / CROP / VSI / ESI message gets that part marked invalid.
+    Reads the frame topics (TRUTH, TRUTH_CAMERA, DETECTION, CROP, VSI, ESI) and ``extra_topics``;
+    TRUTH_CAMERA decodes to its field dict. ``strict``: a message that violates the contract raises
+    (``ContractError`` is a ``ValueError``); otherwise it is counted and skipped. ``allow_partial``/``report`` as in
+    ``mcap_io.read_messages``. ``on_message(rec, value)`` sees every decoded message (e.g. log times).
     """
     from ccisac_msgs_py import topics
     from ccisac_msgs_py.convert import DECODERS
     from ccisac_msgs_py.mcap_io import read_messages
 
-    wanted = [topics.TRUTH, topics.TRUTH_CAMERA, topics.DETECTION, topics.CROP, topics.VSI, topics.ESI]
+    wanted = [topics.TRUTH, topics.TRUTH_CAMERA, topics.DETECTION, topics.CROP, topics.VSI, topics.ESI,
+              *extra_topics]
     by_topic: dict[str, dict[int, object]] = {t.name: {} for t in wanted}
-    for rec in read_messages(path, [t.name for t in wanted]):
-        value = DECODERS[rec.topic](rec.deserialize())
+    rejected = 0
+    for rec in read_messages(path, [t.name for t in wanted], allow_partial=allow_partial, report=report):
+        try:
+            value = DECODERS[rec.topic](rec.deserialize())
+        except ValueError:  # ContractError, or CDR that does not deserialise
+            if strict:
+                raise
+            rejected += 1
+            continue
         if rec.topic == topics.TRUTH_CAMERA.name:
             stamp, value = value
         else:
             stamp = value.stamp_ns
+        if on_message is not None:
+            on_message(rec, value)
         by_topic[rec.topic][stamp] = value
-    truth = by_topic[topics.TRUTH.name]
-    cam = by_topic[topics.TRUTH_CAMERA.name]
+    return by_topic, rejected
+
+
+def pair_frames(by_topic: dict[str, dict[int, object]], flight_offset: int = 0) -> tuple[FrameTable, dict]:
+    """Rows paired by header stamp, one per TRUTH message with its TRUTH_CAMERA twin.
+
+    A frame without a DETECTION / CROP / VSI / ESI message gets that part marked invalid. Returns the
+    table (sorted by flight, frame) and, in the same row order, the camera-side truth the table does not
+    keep: ``truth_box`` (N, 4) normalised and ``in_view`` (N,). ``flight_offset`` is added to the flight
+    ids (several recordings in one table).
+    """
+    from ccisac_msgs_py import topics
+
+    truth, cam = by_topic[topics.TRUTH.name], by_topic[topics.TRUTH_CAMERA.name]
     stamps = sorted(s for s in truth if s in cam)
-    if not stamps:
-        raise ValueError(f"{path}: no frame has both {topics.TRUTH.name} and {topics.TRUTH_CAMERA.name}")
     n = len(stamps)
-    t = FrameTable(
+    arr = dict(
         stamp_ns=np.array(stamps, dtype=np.int64), flight_id=np.zeros(n, np.int64), frame_index=np.zeros(n, np.int64),
         truth=np.zeros((n, 3)), det_valid=np.zeros(n, bool), box=np.zeros((n, 4)), score=np.zeros(n),
         crop=np.zeros((n, CROP_SIZE_PX, CROP_SIZE_PX, 3), np.uint8), crop_valid=np.zeros(n, bool),
         vsi=np.zeros((n, 2)), vsi_valid=np.zeros(n, bool), esi=np.zeros((n, 4)), esi_valid=np.zeros(n, bool),
     )
+    truth_box, in_view = np.zeros((n, 4)), np.zeros(n, bool)
     dets, crops = by_topic[topics.DETECTION.name], by_topic[topics.CROP.name]
     vsis, esis = by_topic[topics.VSI.name], by_topic[topics.ESI.name]
     for i, s in enumerate(stamps):
-        u = truth[s]
-        t.flight_id[i], t.frame_index[i] = int(cam[s]["flight_id"]), int(cam[s]["frame_index"])
-        t.truth[i] = (u.theta_rad, u.phi_rad, u.range_m)
+        u, c = truth[s], cam[s]
+        arr["flight_id"][i], arr["frame_index"][i] = int(c["flight_id"]) + flight_offset, int(c["frame_index"])
+        arr["truth"][i] = (u.theta_rad, u.phi_rad, u.range_m)
+        in_view[i], truth_box[i] = bool(c["in_view"] > 0.5), (c["x_c"], c["y_c"], c["w"], c["h"])
         if s in dets and dets[s].detected:
-            t.det_valid[i], t.box[i], t.score[i] = True, dets[s].box_xywh, dets[s].score
+            arr["det_valid"][i], arr["box"][i], arr["score"][i] = True, dets[s].box_xywh, dets[s].score
         if s in crops:
-            t.crop_valid[i], t.crop[i] = True, crops[s].image
+            arr["crop_valid"][i], arr["crop"][i] = True, crops[s].image
         if s in vsis and vsis[s].valid:
-            t.vsi_valid[i], t.vsi[i] = True, (vsis[s].theta_rad, vsis[s].phi_rad)
+            arr["vsi_valid"][i], arr["vsi"][i] = True, (vsis[s].theta_rad, vsis[s].phi_rad)
         if s in esis and esis[s].valid:
             e = esis[s]
-            t.esi_valid[i], t.esi[i] = True, (e.theta_rad, e.phi_rad, e.radial_velocity_mps, e.range_m)
-    return FrameTable(**{f.name: getattr(t, f.name) for f in fields(t)})  # re-sort by flight
+            arr["esi_valid"][i], arr["esi"][i] = True, (e.theta_rad, e.phi_rad, e.radial_velocity_mps, e.range_m)
+    order = np.lexsort((arr["frame_index"], arr["flight_id"]))  # FrameTable's order, applied to the extras too
+    table = FrameTable(**{k: v[order] for k, v in arr.items()})
+    return table, {"truth_box": truth_box[order], "in_view": in_view[order]}
+
+
+def table_from_mcap(path: str | Path) -> FrameTable:
+    """A table from an MCAP log with the contract topics (:func:`decode_recording`, :func:`pair_frames`)."""
+    from ccisac_msgs_py import topics
+
+    table, _ = pair_frames(decode_recording(path)[0])
+    if len(table) == 0:
+        raise ValueError(f"{path}: no frame has both {topics.TRUTH.name} and {topics.TRUTH_CAMERA.name}")
+    return table
 
 
 def load_any(path: str | Path) -> FrameTable:
