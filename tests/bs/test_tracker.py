@@ -115,3 +115,18 @@ def test_reset_forgets_the_track():
     tr.step(1, vsi(1), illuminator(THETA, PHI))
     tr.reset()
     assert tr.phase is Phase.IDLE and not tr.history
+
+
+def test_sync_offsets_lie_in_their_intervals():
+    import numpy as np
+    import pytest
+
+    from ccisac_bs.tracker import sync_offset_s
+
+    rng = np.random.default_rng(0)
+    t = 1 / 60
+    for mode, lo, hi in (("delay", -t, 0.0), ("advance", 0.0, t), ("random", -t, t), ("none", 0.0, 0.0)):
+        d = [sync_offset_s(mode, t, rng) for _ in range(200)]
+        assert lo <= min(d) and max(d) <= hi
+    with pytest.raises(ValueError, match="sync offset mode"):
+        sync_offset_s("sideways", t, rng)

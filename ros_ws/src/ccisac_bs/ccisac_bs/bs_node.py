@@ -39,7 +39,7 @@ from ccisac_msgs_py.types import Method, UAVTruth
 from .echo import EchoTarget
 from .physics_config import physics_config_from_parameters
 from .radar import EchoSimulator
-from .tracker import CcIsacTracker, TrackerConfig
+from .tracker import SYNC_OFFSET_MODES, CcIsacTracker, TrackerConfig, sync_offset_s
 
 PHYSICS_PREFIXES = ("echo.", "radar.", "music.", "codebook.", "scan.")
 NODE_PARAMS = (
@@ -48,7 +48,7 @@ NODE_PARAMS = (
     Param(
         "sync_offset_mode",
         "VSI/ESI time offset of the robustness study",
-        choices=("none", "delay", "random", "advance"),
+        choices=SYNC_OFFSET_MODES,
     ),
     Param("sync_offset_max_s", "largest VSI/ESI offset t [s] (paper: half a frame)", lo=0.0, hi=1.0),
     Param("echo_loss_rate", "probability that a slot's echo is lost (fault injection)", lo=0.0, hi=1.0),
@@ -150,19 +150,9 @@ class BsNode(Node):
                 self.diag.count("vsi_missing")
             self._slot(stamp, truth, vsi)
 
-    def _offset_s(self) -> float:
-        t = self.offset_max_s
-        if self.offset_mode == "delay":
-            return -self.rng.uniform(0.0, t)
-        if self.offset_mode == "advance":
-            return self.rng.uniform(0.0, t)
-        if self.offset_mode == "random":
-            return self.rng.uniform(-t, t)
-        return 0.0
-
     def _slot(self, stamp: int, truth: UAVTruth, vsi) -> None:
         t0 = time.perf_counter()
-        dt = self._offset_s()
+        dt = sync_offset_s(self.offset_mode, self.offset_max_s, self.rng)
         pos = np.asarray(truth.position_enu_m) + dt * np.asarray(truth.velocity_enu_mps)
         target = EchoTarget.from_enu(pos, truth.velocity_enu_mps)
 

@@ -37,6 +37,24 @@ from .scanning import ScanResult, scan_around_angles
 DEFAULT_LOST_SLOTS_BEFORE_IDLE = 3
 
 
+#: VSI/ESI synchronisation offsets of the robustness study (paper Sec. VI-B, REFERENCE.md section 2).
+SYNC_OFFSET_MODES = ("none", "delay", "random", "advance")
+
+
+def sync_offset_s(mode: str, max_offset_s: float, rng) -> float:
+    """Echo instant minus frame instant [s]: delay [-t, 0], random [-t, t], advance [0, t], none 0."""
+    t = float(max_offset_s)
+    if mode == "delay":
+        return -rng.uniform(0.0, t)
+    if mode == "advance":
+        return rng.uniform(0.0, t)
+    if mode == "random":
+        return rng.uniform(-t, t)
+    if mode == "none":
+        return 0.0
+    raise ValueError(f"sync offset mode: expected one of {SYNC_OFFSET_MODES}, got {mode!r}")
+
+
 @dataclass(frozen=True)
 class TrackerConfig:
     """Level s of the codebook, history length P, and the tracking predictor's method."""
