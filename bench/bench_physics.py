@@ -1,5 +1,6 @@
 #!/usr/bin/env python3
-"""Timing of the BS physics cores, and the echo-check figures at SNR 0/-1/-2 dB and two ranges.
+"""Timing of the BS physics cores, and the echo-check figures at SNR 0/-1/-2 dB and two ranges
+(60 and 150 m: the default scenario's BS ranges).
 
     AMENT_PREFIX_PATH=$PWD/.venv .venv/bin/python bench/bench_physics.py [--trials N] [--json]
 
@@ -63,7 +64,7 @@ def main() -> int:
     timings["music"] = timeit(lambda: sim.music.estimate(snaps, init_psi=on.center_psi), 500)
     timings["dwell_full_time_domain"] = timeit(lambda: sim.dwell(target, on, rng, fast=False), 5)
 
-    far = EchoTarget.from_angles(math.radians(112.0), math.radians(75.0), 300.0, 6.0)
+    far = EchoTarget.from_angles(math.radians(112.0), math.radians(75.0), 90.0, 6.0)  # inside the default coverage
     vsi = Beam.from_angles(math.radians(148.0), math.radians(12.0), 6)
     counts = []
 
@@ -72,7 +73,7 @@ def main() -> int:
         counts.append((res.beams_scanned, res.stage.name))
 
     timings["scan_s6_vsi_far_off"] = timeit(worst_scan, 30)
-    checks = [echo_check(cfg, snr, d, args.trials, seed=1) for d in (100.0, 600.0) for snr in (0.0, -1.0, -2.0)]
+    checks = [echo_check(cfg, snr, d, args.trials, seed=1) for d in (60.0, 150.0) for snr in (0.0, -1.0, -2.0)]
     if args.json:
         print(json.dumps({"timings_ms": timings, "scan_beams": counts[-1], "echo_check": checks}, indent=1))
         return 0

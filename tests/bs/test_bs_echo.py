@@ -108,12 +108,20 @@ def test_fast_path_is_statistically_indistinguishable_from_the_full_time_domain_
     assert 0.7 < med_fast / med_full < 1.4
 
 
-@pytest.mark.parametrize("range_m", [30.0, 600.0])
+#: (link gain [dB], range [m]) pairs the link budget covers at every level's cell corners at SNR 0 dB
+#: (docs/physics.md section 3): the default 20 dB (the authors' p100) to 60 m, where the level-1 corner
+#: is the limit (the default scenario's BS ranges are ~30-150 m, mostly ~70-110 m; narrower beams reach
+#: further), and the 60 dB calibration of the paper's 30..400 m altitude option to 600 m.
+CORNER_COVERAGE = [(None, 30.0), (None, 60.0), (60.0, 30.0), (60.0, 600.0)]
+
+
+@pytest.mark.parametrize(("link_gain_db", "range_m"), CORNER_COVERAGE)
 @pytest.mark.parametrize("level", [1, 2, 4, 6])
-def test_defaults_detect_on_target_at_cell_corners_and_reject_off_target(range_m, level):
+def test_link_budget_detects_on_target_at_cell_corners_and_rejects_off_target(link_gain_db, range_m, level):
     # Worst case of the tiling: the UAV at a cell corner (tx gain (2/pi)^2 per axis), SNR 0 dB,
     # in the cell of a direction of the camera's FoV window.
-    sim = EchoSimulator(CFG)
+    cfg = CFG if link_gain_db is None else replace(CFG, echo={"link_gain_db": link_gain_db})
+    sim = EchoSimulator(cfg)
     rng = np.random.default_rng(4)
     beam = Beam.from_angles(math.radians(130.0), math.radians(45.0), level)
     w = beam.width_psi
@@ -131,10 +139,24 @@ def test_defaults_detect_on_target_at_cell_corners_and_reject_off_target(range_m
     assert off_hits / n <= 0.02
 
 
+def test_default_link_gain_misses_level1_corners_beyond_its_coverage():
+    # The other side of the budget: a level-1 (widest) beam does not reach a corner UAV at 120 m with
+    # the default link gain (post-SNR ~8 dB), while the level-6 beam of its cell still does (~28 dB on axis).
+    sim = EchoSimulator(CFG)
+    rng = np.random.default_rng(6)
+    wide = Beam.from_angles(math.radians(130.0), math.radians(45.0), 1)
+    ch, cv = wide.center_psi
+    w6 = Beam.from_psi(ch, cv, 6).width_psi  # the UAV at the centre of the level-6 cell in the level-1 corner
+    corner = EchoTarget(ch - 0.5 * wide.width_psi + 0.5 * w6, cv - 0.5 * wide.width_psi + 0.5 * w6, 120.0, 5.0)
+    narrow = Beam.from_psi(corner.psi_h_rad, corner.psi_v_rad, 6)
+    assert sum(sim.dwell(corner, wide, rng).hit for _ in range(40)) <= 4
+    assert sum(sim.dwell(corner, narrow, rng).hit for _ in range(40)) >= 38
+
+
 def test_link_budget_matches_the_measured_detection_snr():
     sim = EchoSimulator(CFG)
     rng = np.random.default_rng(5)
-    for d in (100.0, 400.0):
+    for d in (60.0, 150.0):  # on axis: ~40 and ~24 dB with the default link gain
         target = EchoTarget.from_angles(math.radians(130), math.radians(40), d, 0.0)
         beam = Beam.from_psi(target.psi_h_rad, target.psi_v_rad, 4)
         tx2 = abs(complex(beam.gain(target.psi_h_rad, target.psi_v_rad))) ** 2
@@ -145,7 +167,7 @@ def test_link_budget_matches_the_measured_detection_snr():
 
 
 def test_dwell_accepts_a_uav_truth_and_returns_a_contract_esi():
-    truth = types.UAVTruth(stamp_ns=5, position_enu_m=(60.0, -120.0, 90.0), velocity_enu_mps=(1.0, 2.0, 0.5))
+    truth = types.UAVTruth(stamp_ns=5, position_enu_m=(40.0, -60.0, 50.0), velocity_enu_mps=(1.0, 2.0, 0.5))
     target = EchoTarget.from_truth(truth)
     assert target.range_m == pytest.approx(truth.range_m)
     assert target.radial_velocity_mps == pytest.approx(truth.radial_velocity_mps)

@@ -114,14 +114,17 @@ def test_physical_criterion_finds_the_uav_around_a_predicted_angle():
     assert res.stage == ScanStage.I1
 
 
-def test_physical_hierarchical_fallback_finds_the_uav_over_the_range_envelope():
-    sim = EchoSimulator(load_physics_config())
+@pytest.mark.parametrize(("link_gain_db", "max_range_m"), [(20.0, 100.0), (60.0, 600.0)])
+def test_physical_hierarchical_fallback_finds_the_uav_over_the_range_envelope(link_gain_db, max_range_m):
+    # The default link gain (20 dB) covers the default scenario's ranges; the 60 dB calibration the
+    # paper's 30..400 m altitude option (docs/physics.md section 3).
+    sim = EchoSimulator(load_physics_config(echo__link_gain_db=link_gain_db))
     rng = np.random.default_rng(8)
     found = near = 0
     n = 40
     for _ in range(n):
         target = EchoTarget.from_angles(math.radians(rng.uniform(110, 150)), math.radians(rng.uniform(10, 80)),
-                                        rng.uniform(30, 600), rng.uniform(-20, 20))
+                                        rng.uniform(30, max_range_m), rng.uniform(-20, 20))
         beam, ill, payload = scanning.hierarchical_search(4, scanning.physical_illuminator(sim, target, rng))
         assert len(ill) <= 8 * 4
         if beam is not None:

@@ -38,7 +38,7 @@ class EchoConfig:
     rx_elements_h: int = 8
     rx_elements_v: int = 8
     snr_db: float = 0.0
-    link_gain_db: float = 60.0
+    link_gain_db: float = 20.0
     fast_path: bool = True
 
     def __post_init__(self) -> None:

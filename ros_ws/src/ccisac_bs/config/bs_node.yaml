@@ -17,7 +17,7 @@ bs_node:
     echo.rx_elements_h: 8                # N_r = 8x8 receive UPA (range-Doppler, MUSIC)
     echo.rx_elements_v: 8
     echo.snr_db: 0.0                     # transmit SNR label p/sigma^2 of the paper: 0, -1, -2 dB
-    echo.link_gain_db: 60.0              # calibration of p against eq. (1)'s beta (docs/physics.md, link budget)
+    echo.link_gain_db: 20.0              # calibration of p against eq. (1)'s beta: the authors' "p100" (docs/physics.md, link budget)
     echo.fast_path: true                 # synthesise only what the detector consumes (tested equivalent)
     # --- range-Doppler processing and CFAR ------------------------------------------------
     radar.cfar: "ca"                     # "ca" (cell averaging) or "os" (ordered statistic)

@@ -37,10 +37,13 @@ from .world import PinholeCamera, design_camera
 
 NS_PER_S = 1_000_000_000
 
-#: UAV spans [m] (motor-to-motor diagonal) and body colours of the default scenario. Documented choice:
-#: Phantom-class (0.5 m), Inspire/M300-class (0.7, 0.9 m), a heavy-lift hexa-size frame (1.2 m);
-#: white, grey, black and red shells.
-DEFAULT_SPANS_M = (0.5, 0.7, 0.9, 1.2)
+#: UAV span [m] (motor-to-motor diagonal) of the default scenario: one Matrice-300-class airframe (0.9 m),
+#: as DeepSense 6G scenario 23 flies one drone. A fleet of sizes (MIXED_SPANS_M: Phantom-class 0.5 m,
+#: Inspire-class 0.7 m, M300-class 0.9 m, a heavy-lift 1.2 m frame) is an option: drawn with the same
+#: proportions, the sizes make the monocular range, hence the BS elevation, ambiguous (docs/models.md).
+DEFAULT_SPANS_M = (0.9,)
+MIXED_SPANS_M = (0.5, 0.7, 0.9, 1.2)
+#: Body colours: white, grey, black and red shells.
 BODY_COLOURS = ((0.9, 0.9, 0.9), (0.45, 0.46, 0.48), (0.12, 0.12, 0.13), (0.75, 0.15, 0.12))
 
 

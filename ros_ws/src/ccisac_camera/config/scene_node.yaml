@@ -14,7 +14,7 @@ scene_node:
     exit_rate: 0.25              # P(a non-straight flight dashes out of the view)
     occlusion_rate: 0.25         # P(a flight has a foreground object across the UAV's image path)
     bird_rate: 0.6               # mean number of birds per flight (Poisson)
-    uav_spans_m: [0.5, 0.7, 0.9, 1.2]  # motor-to-motor diagonals [m]
+    uav_spans_m: [0.9]           # motor-to-motor diagonal(s) [m]: one 0.9 m airframe (Matrice-300 class; DeepSense 23 flies one drone); several sizes make monocular range ambiguous (docs/models.md)
     reference_altitude_m: 60.0   # altitude at which the camera view spans the BS window in theta (world.py)
     # --- node (scene_node.py) ---
     duration_s: 0.0              # publish this long [s], then exit 0 = "flight over" (0 = until stopped)
