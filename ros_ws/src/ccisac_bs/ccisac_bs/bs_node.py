@@ -12,6 +12,13 @@ synchronisation offset of the robustness study (``sync_offset_mode``: none | del
 [-t, 0] | random [-t, t] | advance [0, t], t = ``sync_offset_max_s``), propagated at the
 truth's velocity.
 
+Fault injection (issue 9, ``ccisac_msgs_py.faults``; all off by default): ``fault.echo_loss_bursts``
+windows (every slot's echo lost, as ``echo_loss_rate`` = 1), ``fault.snr_steps`` (the transmit SNR
+changes during the flight), ``fault.clock_jitter_s`` (Gaussian jitter on the VSI/ESI offset). Times
+are flight time since frame 0 (``fault.t0_ns``, 0 = the first truth seen). A respawned bs_node
+starts with its history lost (IDLE, empty history). The configuration and the counts are in
+``/diagnostics`` (``fault.*`` keys).
+
 Subscribes ``/ccisac/truth``, ``/ccisac/vsi``; publishes ``/ccisac/bs/esi``, ``msi``,
 ``beam``, ``resources`` (stamp = the frame's capture time) and ``/diagnostics``.
 """
@@ -24,7 +31,7 @@ from collections import OrderedDict
 import numpy as np
 from rclpy.node import Node
 
-from ccisac_msgs_py import convert, topics
+from ccisac_msgs_py import convert, faults, topics
 from ccisac_msgs_py.node_runtime import (
     Diagnostics,
     InputGuard,
@@ -36,6 +43,7 @@ from ccisac_msgs_py.node_runtime import (
 )
 from ccisac_msgs_py.types import Method, UAVTruth
 
+from . import physics_config as pc
 from .echo import EchoTarget
 from .physics_config import physics_config_from_parameters
 from .radar import EchoSimulator
@@ -56,7 +64,15 @@ NODE_PARAMS = (
     Param("seed", "seed of the echo noise and the fault injection", lo=0, hi=2**31 - 1),
     Param("weights_dir", "directory of the model weights ('' = the shipped ones)"),
     Param("truth_buffer", "frames of truth kept while waiting for their VSI", lo=2, hi=10_000),
+    # fault injection (issue 9)
+    Param("fault.t0_ns", "stamp of the flight's frame 0 for fault windows [ns] (0 = first truth seen)", lo=0,
+          hi=2**63 - 1),
+    Param("fault.echo_loss_bursts", "windows 'START:END,...' [s of flight time] of lost echoes ('' = none)"),
+    Param("fault.snr_steps", "transmit SNR steps 'T:SNR_DB,...' [s, dB] ('' = none)"),
+    Param("fault.clock_jitter_s", "std of a Gaussian jitter on the VSI/ESI offset [s]", lo=0.0, hi=1.0),
 )
+#: Range [dB] of the SNR values a fault.snr_steps step may set.
+SNR_STEP_RANGE_DB = (-200.0, 100.0)
 
 
 class BsNode(Node):
@@ -91,6 +107,7 @@ class BsNode(Node):
         self.offset_max_s = float(p["sync_offset_max_s"])
         self.echo_loss_rate = float(p["echo_loss_rate"])
         self.truth_buffer = int(p["truth_buffer"])
+        self._init_faults(p)
         self.pending: OrderedDict[int, tuple[UAVTruth, float]] = OrderedDict()  # stamp -> (truth, arrival)
         self.vsi: dict[int, object] = {}
         self.last_slot_stamp = -1
@@ -104,6 +121,42 @@ class BsNode(Node):
         self.create_subscription(topics.VSI.msg_class, topics.VSI.name, self._on_vsi, topics.VSI.qos.to_rclpy())
         self.create_timer(0.002, self._on_timer)
         self.get_logger().info(f"bs_node: level s={self.physics.codebook.level}, method {self.method.cli_name}")
+
+    def _init_faults(self, p: dict) -> None:
+        try:
+            self.loss_bursts = faults.parse_windows("parameter 'fault.echo_loss_bursts'", p["fault.echo_loss_bursts"])
+            self.snr_steps = faults.parse_steps("parameter 'fault.snr_steps'", p["fault.snr_steps"], *SNR_STEP_RANGE_DB)
+        except ValueError as exc:
+            raise ParameterError(str(exc)) from None
+        self.clock_jitter_s = float(p["fault.clock_jitter_s"])
+        self.fault_clock = faults.FaultClock(int(p["fault.t0_ns"]))
+        self.base_snr_db = float(self.physics.echo.snr_db)
+        self.sims = {self.base_snr_db: self.sim}  # one echo simulator per SNR the steps visit
+        self.fault_config = {
+            **faults.window_keys(faults.ECHO_LOSS_BURST, self.loss_bursts),
+            **(faults.step_keys(faults.SNR_STEP, self.snr_steps, self.base_snr_db) if self.snr_steps else {}),
+        }
+        if self.clock_jitter_s > 0:
+            self.fault_config["fault.clock_jitter_s"] = self.clock_jitter_s
+        self.faults_on = bool(self.fault_config)
+
+    def _fault_state(self, stamp_ns: int) -> tuple[bool, EchoSimulator, float]:
+        """(echo lost by a burst, the echo simulator at this slot's SNR, offset jitter [s]) of a slot."""
+        t = self.fault_clock.t_s(stamp_ns)
+        if not self.faults_on:
+            return False, self.sim, 0.0
+        if faults.T0_KEY not in self.diag.counters:  # the configuration, once frame 0 is known
+            self.diag.counters.update(self.fault_config)
+            self.diag.counters[faults.T0_KEY] = self.fault_clock.t0_ns
+        burst = faults.in_windows(self.loss_bursts, t)
+        snr = faults.step_value(self.snr_steps, t, self.base_snr_db)
+        if snr not in self.sims:
+            self.sims[snr] = EchoSimulator(pc.replace(self.physics, echo={"snr_db": snr}))
+        if snr != self.base_snr_db:
+            self.diag.count("fault.snr_step_slots")
+        self.diag.counters["fault.snr_db_now"] = snr
+        jitter = float(self.rng.normal(0.0, self.clock_jitter_s)) if self.clock_jitter_s > 0 else 0.0
+        return burst, self.sims[snr], jitter
 
     # --- inputs ---------------------------------------------------------------------------------
     def _on_truth(self, msg) -> None:
@@ -152,14 +205,17 @@ class BsNode(Node):
 
     def _slot(self, stamp: int, truth: UAVTruth, vsi) -> None:
         t0 = time.perf_counter()
-        dt = sync_offset_s(self.offset_mode, self.offset_max_s, self.rng)
+        burst, sim, jitter = self._fault_state(stamp)
+        dt = sync_offset_s(self.offset_mode, self.offset_max_s, self.rng) + jitter
         pos = np.asarray(truth.position_enu_m) + dt * np.asarray(truth.velocity_enu_mps)
         target = EchoTarget.from_enu(pos, truth.velocity_enu_mps)
 
         def illuminate(beam):
-            return self.sim.dwell(target, beam, self.rng, stamp_ns=stamp)
+            return sim.dwell(target, beam, self.rng, stamp_ns=stamp)
 
-        lost = self.echo_loss_rate > 0 and self.rng.random() < self.echo_loss_rate
+        lost = burst or (self.echo_loss_rate > 0 and self.rng.random() < self.echo_loss_rate)
+        if burst:
+            self.diag.count("fault.echo_loss_burst_slots")
         out = self.tracker.step(stamp, vsi, illuminate, echo_lost=lost)
         self.last_slot_stamp = stamp
         self.pubs[topics.ESI.name].publish(convert.esi_to_msg(out.esi))

@@ -16,6 +16,14 @@ A camera that falls behind drops frames rather than lag: an instant whose turn c
 than ``max_frame_age_s`` after its capture is skipped (counted as ``dropped_frames``; the BS
 then runs that slot without VSI).
 
+Fault injection (issue 9, ``ccisac_msgs_py.faults``; all off by default): ``fault.camera_blackout``
+windows and ``fault.camera_blackout_period_s`` / ``_duration_s`` (the camera is blind: no render,
+the explicit "no detection", no frame), ``fault.occlusion`` windows (the UAV's box is painted over
+with the surrounding sky before detection), ``fault.detector_miss_rate`` (a detection is dropped
+with this probability). Windows are in flight time since frame 0 (``fault.t0_ns``, 0 = the first
+truth seen). The configuration and the counts of affected frames are in ``/diagnostics``
+(``fault.*`` keys).
+
 The camera renders the UAV where the truth says; the sky, occluders and birds of a flight
 come from the scenario of ``seed`` (``scene_node.yaml`` for the other scenario parameters),
 so ``seed`` must match scene_node's (the launcher sets both).
@@ -23,13 +31,14 @@ so ``seed`` must match scene_node's (the launcher sets both).
 
 from __future__ import annotations
 
+import math
 import time
 
 import cv2
 import numpy as np
 from rclpy.node import Node
 
-from ccisac_msgs_py import convert, topics
+from ccisac_msgs_py import convert, faults, topics
 from ccisac_msgs_py.node_runtime import (
     Diagnostics,
     Param,
@@ -39,7 +48,14 @@ from ccisac_msgs_py.node_runtime import (
     node_defaults,
     node_main,
 )
-from ccisac_msgs_py.types import ContractError
+from ccisac_msgs_py.types import ContractError, Detection
+
+#: Occlusion fault: the painted patch is the UAV's box grown by this fraction of its size on
+#: each side plus OCCLUSION_PAD_PX pixels (covers the anti-aliased edge and the shadow).
+OCCLUSION_GROW = 0.5
+OCCLUSION_PAD_PX = 2
+#: Stream id of the fault-injection random generator (independent of the scenario's draws).
+FAULT_RNG_STREAM = 9
 
 NODE_PARAMS = (
     Param("source", "where frames come from (render: the synthetic camera)", choices=("render",)),
@@ -53,6 +69,14 @@ NODE_PARAMS = (
     Param(
         "max_frame_age_s", "drop a truth instant older than this when its turn comes [s] (0 = never)", lo=0.0, hi=60.0
     ),
+    # fault injection (issue 9)
+    Param("fault.t0_ns", "stamp of the flight's frame 0 for fault windows [ns] (0 = first truth seen)", lo=0,
+          hi=2**63 - 1),
+    Param("fault.camera_blackout", "blackout windows 'START:END,...' [s of flight time] ('' = none)"),
+    Param("fault.camera_blackout_period_s", "periodic blackout: every period [s] (0 = off)", lo=0.0, hi=3600.0),
+    Param("fault.camera_blackout_duration_s", "periodic blackout: for this long [s]", lo=0.0, hi=3600.0),
+    Param("fault.occlusion", "occlusion bursts 'START:END,...' [s of flight time] ('' = none)"),
+    Param("fault.detector_miss_rate", "probability that a detection is dropped", lo=0.0, hi=1.0),
 )
 
 
@@ -63,6 +87,7 @@ class CameraNode(Node):
         super().__init__("camera_node", **node_kwargs)
         defaults = {**node_defaults("ccisac_camera", "camera_node"), **(overrides or {})}
         p = declare_parameters(self, NODE_PARAMS, defaults)
+        self._init_faults(p)  # before the weights load: a bad fault parameter fails fast
         from .detector.infer import Detector
         from .render import Renderer
         from .scene import Scene, SceneConfig
@@ -98,6 +123,40 @@ class CameraNode(Node):
             topics.TRUTH_CAMERA.msg_class, topics.TRUTH_CAMERA.name, self._on_cam, topics.TRUTH_CAMERA.qos.to_rclpy()
         )
 
+    def _init_faults(self, p: dict) -> None:
+        try:
+            self.blackout = faults.parse_windows("parameter 'fault.camera_blackout'", p["fault.camera_blackout"])
+            self.occlusion = faults.parse_windows("parameter 'fault.occlusion'", p["fault.occlusion"])
+        except ValueError as exc:
+            raise ParameterError(str(exc)) from None
+        self.blackout_period_s = float(p["fault.camera_blackout_period_s"])
+        self.blackout_duration_s = float(p["fault.camera_blackout_duration_s"])
+        if self.blackout_period_s > 0 and not 0 < self.blackout_duration_s < self.blackout_period_s:
+            raise ParameterError(
+                "parameter 'fault.camera_blackout_duration_s': expected 0 < duration < "
+                f"fault.camera_blackout_period_s = {self.blackout_period_s:g} s, got {self.blackout_duration_s:g}"
+            )
+        self.miss_rate = float(p["fault.detector_miss_rate"])
+        self.fault_clock = faults.FaultClock(int(p["fault.t0_ns"]))
+        self.fault_rng = np.random.default_rng([int(p["seed"]), FAULT_RNG_STREAM])
+        self.fault_config = {
+            **faults.window_keys(faults.CAMERA_BLACKOUT, self.blackout),
+            **faults.periodic_keys(f"{faults.CAMERA_BLACKOUT}_periodic", self.blackout_period_s,
+                                   self.blackout_duration_s),
+            **faults.window_keys(faults.OCCLUSION, self.occlusion),
+        }
+        if self.miss_rate > 0:
+            self.fault_config["fault.detector_miss_rate"] = self.miss_rate
+        self.faults_on = bool(self.fault_config)
+
+    def _fault_time(self, stamp_ns: int) -> float:
+        """Flight time [s] of a frame; records the fault configuration in the diagnostics once t0 is known."""
+        t = self.fault_clock.t_s(stamp_ns)
+        if self.faults_on and faults.T0_KEY not in self.diag.counters:
+            self.diag.counters.update(self.fault_config)
+            self.diag.counters[faults.T0_KEY] = self.fault_clock.t0_ns
+        return t
+
     def _on_odom(self, msg) -> None:
         self.diag.count("received")
         self.odom[convert.stamp_from_msg(msg.header.stamp)] = msg
@@ -124,13 +183,27 @@ class CameraNode(Node):
                 self.diag.count("unpaired")
 
     def _frame(self, truth) -> None:
+        t_s = self._fault_time(truth.stamp_ns)
         if self.max_age_ns and time.time_ns() - truth.stamp_ns > self.max_age_ns:
             self.diag.count("dropped_frames")
             return
+        if faults.in_windows(self.blackout, t_s) or faults.in_periodic(
+            self.blackout_period_s, self.blackout_duration_s, t_s
+        ):
+            self.pub_det.publish(convert.detection_to_msg(Detection.none(truth.stamp_ns)))
+            self.diag.count("fault.camera_blackout_frames")
+            self.diag.count("published")
+            return
         t0 = time.perf_counter()
         rgb = self.renderer.render(truth)
+        if truth.in_view and faults.in_windows(self.occlusion, t_s):
+            occlude(rgb, truth.box_xywh)
+            self.diag.count("fault.occluded_frames")
         t1 = time.perf_counter()
         det, crop = self.detector.detect(rgb, truth.stamp_ns)
+        if det.detected and self.miss_rate > 0 and self.fault_rng.random() < self.miss_rate:
+            det, crop = Detection.none(truth.stamp_ns), None
+            self.diag.count("fault.detector_misses")
         t2 = time.perf_counter()
         self.pub_det.publish(convert.detection_to_msg(det))
         if crop is not None:
@@ -155,6 +228,21 @@ class CameraNode(Node):
         msg.format = "jpeg"
         msg.data = buf.tobytes() if ok else b""
         return msg
+
+
+def occlude(rgb: np.ndarray, box_xywh) -> None:
+    """Occlusion fault: paint the normalised box ``[x_c, y_c, w, h]`` (grown by ``OCCLUSION_GROW``) of the
+    (H, W, 3) uint8 frame ``rgb`` in place with the mean colour of the patch's border (the sky around it)."""
+    h, w = rgb.shape[:2]
+    xc, yc, bw, bh = box_xywh
+    gx, gy = bw * w * (0.5 + OCCLUSION_GROW) + OCCLUSION_PAD_PX, bh * h * (0.5 + OCCLUSION_GROW) + OCCLUSION_PAD_PX
+    x0, x1 = max(0, int(xc * w - gx)), min(w, int(math.ceil(xc * w + gx)))
+    y0, y1 = max(0, int(yc * h - gy)), min(h, int(math.ceil(yc * h + gy)))
+    if x1 <= x0 or y1 <= y0:
+        return
+    patch = rgb[y0:y1, x0:x1]
+    border = np.concatenate([patch[0], patch[-1], patch[:, 0], patch[:, -1]]).reshape(-1, 3)
+    patch[:] = border.mean(axis=0).astype(np.uint8)
 
 
 #: The node class, for running several nodes in one process (ccisac-launch --single-process).

@@ -1,7 +1,7 @@
 """``ccisac-launch``: start the CC-ISAC graph, one OS process per node (as ``ros2 launch`` would).
 
     ccisac-launch [--config FILE] [--duration S] [--seed N] [--snr-db X] [--level S] [--method M]
-                  [--fps F] [--out DIR] [--respawn] [--single-process]
+                  [--fps F] [--out DIR] [--respawn] [--single-process] [--fault KIND=VALUE ...]
 
 1. Writes ``DIR/params.yaml``: every node's parameter overrides (the ``--config`` file, a
    ROS parameter YAML with sections per node, then the flags) and starts each node of
@@ -17,6 +17,15 @@
 
 ``--single-process`` runs all nodes in this process on one multi-threaded executor
 (each node module exposes ``NODE_CLASS``), which is convenient for profiling.
+
+Fault injection (issue 9, docs/reliability.md): ``--fault KIND=VALUE`` (repeatable) sets the
+fault parameters of the nodes (:data:`FAULT_FLAGS`), e.g. ``--fault camera-blackout=2:4
+--fault echo-loss-burst=3:5 --fault snr-step=4:-60 --fault detector-miss=0.3``; times are
+seconds of flight time since frame 0. ``--fault kill=bs_node@5`` SIGKILLs that node at
+t = 5 s (needs ``--respawn``): the launcher follows the flight on ``/ccisac/truth``, passes the
+flight's frame-0 stamp to the respawned node (``fault.t0_ns``) and records each kill and respawn
+on ``/diagnostics`` (``fault.kill.<node>.<i>.start_s`` / ``.end_s``) and in ``summary.json``
+(``faults``).
 """
 
 from __future__ import annotations
@@ -81,6 +90,9 @@ EXTRA_NODES: tuple[NodeSpec, ...] = (NodeSpec("echo_node", "ccisac_msgs_py", "cc
 #: The node whose clean exit means "the flight is over".
 FLIGHT_NODE = "scene_node"
 
+#: Nodes that declare the fault parameters (``fault.t0_ns`` is passed to them on respawn).
+FAULT_NODES = ("camera_node", "bs_node")
+
 #: Launcher flag -> (node, parameter) it sets.
 FLAG_PARAMS: dict[str, list[tuple[str, str]]] = {
     "seed": [("scene_node", "seed"), ("camera_node", "seed")],
@@ -90,6 +102,213 @@ FLAG_PARAMS: dict[str, list[tuple[str, str]]] = {
     "level": [("bs_node", "codebook.level")],
     "method": [("bs_node", "method")],
 }
+
+
+#: ``--fault KIND=VALUE`` -> (node, parameter, value syntax). Window kinds append to a list of
+#: windows, the others set a value (the last one given wins). ``kill`` is handled by the launcher.
+FAULT_FLAGS: dict[str, tuple[str, str, str]] = {
+    "camera-blackout": ("camera_node", "fault.camera_blackout", "windows"),
+    "camera-blackout-every": ("camera_node", "", "period"),
+    "occlusion": ("camera_node", "fault.occlusion", "windows"),
+    "detector-miss": ("camera_node", "fault.detector_miss_rate", "rate"),
+    "echo-loss-burst": ("bs_node", "fault.echo_loss_bursts", "windows"),
+    "echo-loss": ("bs_node", "echo_loss_rate", "rate"),
+    "snr-step": ("bs_node", "fault.snr_steps", "steps"),
+    "clock-jitter": ("bs_node", "fault.clock_jitter_s", "seconds"),
+    "sync-offset": ("bs_node", "", "offset"),
+    "kill": ("", "", "kill"),
+}
+#: Nodes ``--fault kill=`` may not name: the flight's clock and the recording restart from scratch.
+UNKILLABLE = ("scene_node", "recorder_node")
+#: The respawned node gets the flight's frame-0 stamp through this parameter.
+T0_PARAM = "fault.t0_ns"
+
+
+@dataclass(frozen=True)
+class KillFault:
+    node: str
+    t_s: float
+
+
+def parse_faults(values: list[str] | None) -> tuple[dict[str, dict], list[KillFault]]:
+    """``--fault`` values -> (per-node parameter overrides, kills); errors name the flag and the syntax."""
+    from ccisac_msgs_py import faults
+
+    params: dict[str, dict] = {}
+    kills: list[KillFault] = []
+    for raw in values or []:
+        flag = f"--fault {raw}"
+        kind, sep, value = raw.partition("=")
+        kind, value = kind.strip(), value.strip()
+        if not sep or kind not in FAULT_FLAGS:
+            raise ValueError(f"{flag}: expected KIND=VALUE with KIND one of {sorted(FAULT_FLAGS)}")
+        node, key, syntax = FAULT_FLAGS[kind]
+        section = params.setdefault(node, {}) if node else {}
+        if syntax in ("windows", "steps"):
+            parse = faults.parse_windows if syntax == "windows" else faults.parse_steps
+            merged = ",".join(x for x in (section.get(key, ""), value) if x)
+            parse(flag, merged)  # validates the value and the union (disjoint windows, increasing steps)
+            section[key] = merged
+        elif syntax == "rate":
+            x = _fault_number(flag, value, "a probability, e.g. 0.3")
+            if not 0.0 <= x <= 1.0:
+                raise ValueError(f"{flag}: expected a probability in [0, 1], got {value!r}")
+            section[key] = x
+        elif syntax == "seconds":
+            x = _fault_number(flag, value, "a time [s], e.g. 0.005")
+            if not 0.0 <= x <= 1.0:
+                raise ValueError(f"{flag}: expected a time in [0, 1] s, got {value!r}")
+            section[key] = x
+        elif syntax == "period":
+            bits = value.split(":")
+            if len(bits) != 2:
+                raise ValueError(f"{flag}: expected PERIOD:DURATION [s], e.g. camera-blackout-every=5:1")
+            period, duration = (_fault_number(flag, b, "PERIOD:DURATION [s]") for b in bits)
+            if not 0.0 < duration < period:
+                raise ValueError(f"{flag}: expected 0 < DURATION < PERIOD, got {value!r}")
+            section["fault.camera_blackout_period_s"] = period
+            section["fault.camera_blackout_duration_s"] = duration
+        elif syntax == "offset":
+            from ..tracker import SYNC_OFFSET_MODES
+
+            mode, _, t = value.partition(":")
+            if mode not in SYNC_OFFSET_MODES:
+                raise ValueError(f"{flag}: expected MODE[:MAX_S] with MODE one of {list(SYNC_OFFSET_MODES)}")
+            section["sync_offset_mode"] = mode
+            if t:
+                x = _fault_number(flag, t, "MAX_S [s]")
+                if not 0.0 <= x <= 1.0:
+                    raise ValueError(f"{flag}: expected MAX_S in [0, 1] s, got {t!r}")
+                section["sync_offset_max_s"] = x
+        else:  # kill
+            name, at, t = value.partition("@")
+            if not at or not name:
+                raise ValueError(f"{flag}: expected NODE@T (e.g. kill=bs_node@5)")
+            known = [s.name for s in GRAPH if s.name not in UNKILLABLE]
+            if name not in known:
+                raise ValueError(f"{flag}: expected a node of {known} ({', '.join(UNKILLABLE)} cannot be killed)")
+            x = _fault_number(flag, t, "T [s]")
+            if not 0.0 <= x <= faults.MAX_FAULT_TIME_S:
+                raise ValueError(f"{flag}: expected 0 <= T <= {faults.MAX_FAULT_TIME_S:g} s, got {t!r}")
+            kills.append(KillFault(name, x))
+    return params, sorted(kills, key=lambda k: k.t_s)
+
+
+def _fault_number(flag: str, text: str, what: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise ValueError(f"{flag}: expected {what}, got {text!r}") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{flag}: expected {what}, got {text!r}")
+    return x
+
+
+class FaultSupervisor:
+    """Follows the flight on ``/ccisac/truth`` (frame 0's stamp, the latest stamp), SIGKILLs nodes at
+    their kill times, and records kills and respawns on ``/diagnostics`` (flight time [s])."""
+
+    def __init__(self, kills: list[KillFault], log=print):
+        self.pending = list(kills)
+        self.log = log
+        self.t0_ns: int | None = None
+        self.last_ns: int | None = None
+        self.events: list[dict] = []  # {"node", "kill_s", "respawn_s"}
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._diag = None
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def flight_s(self) -> float | None:
+        with self._lock:
+            if self.t0_ns is None or self.last_ns is None:
+                return None
+            return (self.last_ns - self.t0_ns) / 1e9
+
+    def due(self) -> list[KillFault]:
+        """Kills whose time has come (removed from the pending list)."""
+        t = self.flight_s()
+        if t is None:
+            return []
+        out = [k for k in self.pending if k.t_s <= t]
+        self.pending = [k for k in self.pending if k.t_s > t]
+        return out
+
+    def killed(self, node: str) -> None:
+        t = self.flight_s()
+        with self._lock:
+            self.events.append({"node": node, "kill_s": t, "respawn_s": None})
+
+    def respawned(self, node: str) -> None:
+        t = self.flight_s()
+        with self._lock:
+            for ev in reversed(self.events):
+                if ev["node"] == node and ev["respawn_s"] is None:
+                    ev["respawn_s"] = t
+                    break
+
+    def _record(self) -> None:
+        """Kills and respawns into the diagnostics counters (on the spin thread, which also publishes them)."""
+        if self._diag is None:
+            return
+        from ccisac_msgs_py import faults
+
+        with self._lock:
+            events = [dict(ev) for ev in self.events]
+        per_node: dict[str, int] = {}
+        for ev in events:
+            i = per_node.get(ev["node"], 0)
+            per_node[ev["node"]] = i + 1
+            base = f"{faults.KEY_PREFIX}{faults.KILL}.{ev['node']}.{i}"
+            if ev["kill_s"] is not None:
+                self._diag.counters[f"{base}.start_s"] = round(ev["kill_s"], 6)
+            if ev["respawn_s"] is not None:
+                self._diag.counters[f"{base}.end_s"] = round(ev["respawn_s"], 6)
+        if self.t0_ns is not None:
+            self._diag.counters[faults.T0_KEY] = self.t0_ns
+
+    def _run(self) -> None:
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.node import Node
+
+        from ccisac_msgs_py import convert, topics
+        from ccisac_msgs_py.node_runtime import Diagnostics
+
+        ctx = rclpy.context.Context()
+        rclpy.init(context=ctx)
+        node = Node("ccisac_launch_faults", context=ctx)
+        self._diag = Diagnostics(node)
+
+        def on_truth(msg):
+            stamp = convert.stamp_from_msg(msg.header.stamp)
+            with self._lock:
+                if self.t0_ns is None:
+                    self.t0_ns = stamp
+                self.last_ns = max(stamp, self.last_ns or stamp)
+
+        node.create_subscription(topics.TRUTH.msg_class, topics.TRUTH.name, on_truth, topics.TRUTH.qos.to_rclpy())
+        ex = SingleThreadedExecutor(context=ctx)
+        ex.add_node(node)
+        while not self._stop.is_set():
+            ex.spin_once(timeout_sec=0.05)
+            self._record()
+        self._record()
+        self._diag.publish()  # the final record, before the recorder stops
+        t_end = time.monotonic() + 0.3
+        while time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.05)
+        node.destroy_node()
+        ctx.try_shutdown()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
 
 
 def build_params(config: Path | None, flags: dict, out_dir: Path, graph=GRAPH) -> dict:
@@ -106,16 +325,20 @@ def build_params(config: Path | None, flags: dict, out_dir: Path, graph=GRAPH) -
                 raise ValueError(f"{config}: node {node!r} needs a 'ros__parameters' mapping")
             params[node].update(section["ros__parameters"] or {})
     for flag, value in flags.items():
-        if value is None:
+        if value is None or flag in ("faults", "faults_watch"):
             continue
         for node, key in FLAG_PARAMS[flag]:
             if node in params:
                 params[node][key] = value
+    for node, section in (flags.get("faults") or {}).items():
+        if node in params:
+            params[node].update(section)
     if "recorder_node" in params:
         params["recorder_node"]["output"] = str(out_dir / "graph.mcap")
     if "scene_node" in params:  # start the flight when every truth consumer of the graph is subscribed
         consumers = [n for n in ("camera_node", "bs_node", "recorder_node") if n in params]
-        params["scene_node"].setdefault("wait_for_subscribers", len(consumers))
+        watchers = 1 if flags.get("faults_watch") else 0  # the FaultSupervisor must see frame 0 too
+        params["scene_node"].setdefault("wait_for_subscribers", len(consumers) + watchers)
     return params
 
 
@@ -148,7 +371,9 @@ class Running:
 class Launcher:
     """Process supervision of one run of the graph."""
 
-    def __init__(self, out_dir: Path, params_file: Path, graph=GRAPH, respawn: bool = False, log=print):
+    def __init__(self, out_dir: Path, params_file: Path, graph=GRAPH, respawn: bool = False, log=print,
+                 supervisor: FaultSupervisor | None = None):
+        self.supervisor = supervisor
         self.out_dir = out_dir
         self.params_file = params_file
         self.graph = graph
@@ -157,12 +382,14 @@ class Launcher:
         self.running: dict[str, Running] = {}
         (out_dir / "logs").mkdir(parents=True, exist_ok=True)
 
-    def _spawn(self, spec: NodeSpec) -> subprocess.Popen:
+    def _spawn(self, spec: NodeSpec, extra_params: dict | None = None) -> subprocess.Popen:
         if not os.access(spec.executable, os.X_OK):
             raise FileNotFoundError(f"{spec.executable}: not installed (run 'make setup')")
         log = self.out_dir / "logs" / f"{spec.name}.log"
         fh = open(log, "ab")  # noqa: SIM115 - the child owns it
         args = [str(spec.executable), "--ros-args", "--params-file", str(self.params_file)]
+        for k, v in (extra_params or {}).items():
+            args += ["-p", f"{k}:={v}"]
         env = {**os.environ, **{k: v for k, v in NODE_ENV.items() if k not in os.environ}}
         return subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env)
 
@@ -186,11 +413,28 @@ class Launcher:
             self.log(f"{name} exited with code {code}; see {r.log}")
             if self.respawn and r.respawns < MAX_RESPAWNS:
                 r.respawns += 1
-                r.proc = self._spawn(r.spec)
+                t0 = self.supervisor.t0_ns if self.supervisor is not None else None
+                r.proc = self._spawn(r.spec, {T0_PARAM: t0} if t0 and name in FAULT_NODES else None)
                 self.log(f"respawned {name} (pid {r.proc.pid}, respawn {r.respawns}/{MAX_RESPAWNS})")
+                if self.supervisor is not None:
+                    self.supervisor.respawned(name)
                 continue
             return "failed"
         return None
+
+    def inject_kills(self) -> None:
+        """SIGKILL the nodes whose ``--fault kill=`` time has come (the next poll respawns them)."""
+        if self.supervisor is None:
+            return
+        for k in self.supervisor.due():
+            r = self.running.get(k.node)
+            if r is None or r.proc.poll() is not None:
+                self.log(f"fault: kill={k.node}@{k.t_s:g}: {k.node} is not running")
+                continue
+            r.proc.send_signal(signal.SIGKILL)
+            r.proc.wait()
+            self.log(f"fault: SIGKILL {k.node} (pid {r.proc.pid}) at flight time {self.supervisor.flight_s():.2f} s")
+            self.supervisor.killed(k.node)
 
     def stop(self) -> dict[str, int]:
         """Stop all nodes, recorder last; return each node's final exit code."""
@@ -373,6 +617,15 @@ def parse_args(argv):
     parser.add_argument("--respawn", action="store_true", help="restart nodes that die")
     parser.add_argument("--single-process", action="store_true", help="all nodes in this process")
     parser.add_argument(
+        "--fault",
+        action="append",
+        metavar="KIND=VALUE",
+        help="inject a fault (repeatable; times in s of flight time): camera-blackout=2:4, "
+        "camera-blackout-every=5:1, occlusion=3:4, detector-miss=0.3, echo-loss-burst=3:5, echo-loss=0.2, "
+        "snr-step=4:-60, clock-jitter=0.005, sync-offset=random:0.0167, kill=bs_node@5 (needs --respawn); "
+        "see docs/reliability.md",
+    )
+    parser.add_argument(
         "--nodes",
         help="comma-separated subset of nodes to start, e.g. v2eda_node,bs_node,recorder_node to "
         "re-run the BS side on a replayed camera stream (default: the whole graph)",
@@ -415,12 +668,22 @@ def main(argv: list[str] | None = None) -> int:
     }
     try:
         graph = select_graph(args.nodes)
+        flags["faults"], kills = parse_faults(args.fault)
+        if kills and not args.respawn:
+            raise ValueError(f"--fault kill={kills[0].node}@{kills[0].t_s:g}: needs --respawn (to recover)")
+        if kills and args.single_process:
+            raise ValueError("--fault kill=...: not with --single-process (there is no process to kill)")
+        missing = sorted({k.node for k in kills} - {s.name for s in graph})
+        if missing:
+            raise ValueError(f"--fault kill={missing[0]}@...: {missing[0]} is not in the graph (--nodes)")
+        flags["faults_watch"] = bool(args.fault or args.respawn) and not args.single_process
         params = build_params(args.config, flags, out.resolve(), graph)
     except (ValueError, OSError) as exc:
         print(f"ccisac-launch: {exc}", file=sys.stderr)
         return 2
     params_file = out / "params.yaml"
     write_params_file(params, params_file)
+    faults_summary: dict | None = None
     t0 = time.monotonic()
     if args.single_process:
         codes = run_single_process(params, args.duration, graph, log=log)
@@ -428,12 +691,18 @@ def main(argv: list[str] | None = None) -> int:
         resources: dict[str, dict] = {}
         failed = False
     else:
-        launcher = Launcher(out.resolve(), params_file.resolve(), graph, respawn=args.respawn, log=log)
+        supervisor = FaultSupervisor(kills, log=log) if (args.fault or args.respawn) else None
+        launcher = Launcher(out.resolve(), params_file.resolve(), graph, respawn=args.respawn, log=log,
+                            supervisor=supervisor)
+        if supervisor is not None:
+            supervisor.start()  # subscribed before the flight starts: it sees frame 0
         try:
             launcher.start()
         except FileNotFoundError as exc:
             print(f"ccisac-launch: {exc}", file=sys.stderr)
             launcher.stop()
+            if supervisor is not None:
+                supervisor.stop()
             return 2
         progress = Progress(sys.stdout.isatty())
         failed = False
@@ -450,6 +719,7 @@ def main(argv: list[str] | None = None) -> int:
                 margin = FLIGHT_START_MARGIN_S if any(s.name == FLIGHT_NODE for s in graph) else 0.0
                 t_end = time.monotonic() + args.duration + margin
                 while time.monotonic() < t_end:
+                    launcher.inject_kills()
                     state = launcher.poll()
                     if state == "failed":
                         failed = True
@@ -462,8 +732,12 @@ def main(argv: list[str] | None = None) -> int:
             log("interrupted")
         finally:
             progress.stop()
+            if supervisor is not None:
+                supervisor.stop()
             codes = launcher.stop()
         respawns = {n: r.respawns for n, r in launcher.running.items() if r.respawns}
+        if supervisor is not None and args.fault:
+            faults_summary = {"flags": list(args.fault), "kills": supervisor.events, "t0_ns": supervisor.t0_ns}
         resources = {n: {"peak_rss_mb": round(r.peak_rss_mb, 1), "cpu_s": round(r.cpu_s, 2)}
                      for n, r in launcher.running.items()}
         for name, r in launcher.running.items():
@@ -478,6 +752,8 @@ def main(argv: list[str] | None = None) -> int:
         summary = summarise(mcap, allow_partial=True)
     summary.update({"node_exit_codes": codes, "respawns": respawns, "wall_s": wall, "mcap": str(mcap),
                     "node_resources": resources})
+    if args.fault:
+        summary["faults"] = faults_summary or {"flags": list(args.fault), "kills": [], "t0_ns": None}
     if "bs_node" in params:
         from ccisac_msgs_py.node_runtime import node_defaults
 

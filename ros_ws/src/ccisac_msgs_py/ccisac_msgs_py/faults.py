@@ -1,0 +1,233 @@
+"""Fault-injection schedules shared by the nodes and the launcher (issue 9; pure Python, no rclpy).
+
+A fault is active over *windows* of flight time ``t`` [s], the time since the flight's first
+truth instant: ``t = (stamp_ns - t0_ns) / 1e9`` with ``t0_ns`` the stamp of frame 0. A node
+learns ``t0_ns`` from the first truth it receives, or from its ``fault.t0_ns`` parameter
+(the launcher passes it to a respawned node, so its windows keep their place in the flight).
+
+Text forms (ROS string parameters and ``ccisac-launch --fault`` values):
+
+* windows ``"START:END[,START:END...]"`` [s], ``0 <= START < END <= MAX_FAULT_TIME_S``, sorted
+  and disjoint, e.g. ``"2:4,6:7"``; ``""`` = none;
+* steps ``"T:VALUE[,T:VALUE...]"`` (T [s] strictly increasing), e.g. ``"4:-60,6:0"``: from T on,
+  the value is VALUE (an SNR [dB]); before the first step the node's configured value holds.
+
+Every fault a node is configured with is written to its ``/diagnostics`` status (so the MCAP
+has it) under ``fault.<kind>.<i>.start_s`` / ``.end_s`` for windows, ``fault.<kind>.<i>.t_s`` /
+``.value`` for steps, ``fault.<kind>.period_s`` / ``.duration_s`` for periodic windows and
+``fault.t0_ns``; :func:`faults_from_diagnostics` reads them back (``ccisac_bs.recovery``).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+#: Latest fault time [s] accepted (a day: longer than any flight this graph runs).
+MAX_FAULT_TIME_S = 86_400.0
+#: The diagnostics key prefix of fault-injection records.
+KEY_PREFIX = "fault."
+T0_KEY = "fault.t0_ns"
+
+#: Window kinds (``fault.<kind>.<i>.start_s``) and step kinds the nodes record.
+CAMERA_BLACKOUT = "camera_blackout"
+OCCLUSION = "occlusion"
+ECHO_LOSS_BURST = "echo_loss_burst"
+SNR_STEP = "snr_step"
+KILL = "kill"  # fault.kill.<node>.<i>.start_s (SIGKILL) / .end_s (respawn), written by ccisac-launch
+
+
+def _number(name: str, text: str, what: str) -> float:
+    try:
+        x = float(text)
+    except ValueError:
+        raise ValueError(f"{name}: expected {what} as a number, got {text!r}") from None
+    if not math.isfinite(x):
+        raise ValueError(f"{name}: expected a finite {what}, got {text!r}")
+    return x
+
+
+def _text(name: str, text, example: str) -> str:
+    if text is None:
+        return ""
+    if not isinstance(text, str):  # e.g. YAML 1.1 reads an unquoted 2:4 as the base-60 integer 124
+        raise ValueError(f"{name}: expected a string like \"{example}\" (quote it in YAML), got {text!r}")
+    return text.strip()
+
+
+def parse_windows(name: str, text: str) -> tuple[tuple[float, float], ...]:
+    """``"2:4,6:7"`` -> ((2.0, 4.0), (6.0, 7.0)); ``name`` (the parameter or flag) heads every error."""
+    text = _text(name, text, "2:4")
+    if not text:
+        return ()
+    spans = []
+    for part in text.split(","):
+        bits = part.strip().split(":")
+        if len(bits) != 2:
+            raise ValueError(f"{name}: expected START:END [s] (e.g. 2:4), got {part.strip()!r}")
+        s, e = (_number(name, b, "time [s]") for b in bits)
+        if not 0.0 <= s < e <= MAX_FAULT_TIME_S:
+            raise ValueError(f"{name}: expected 0 <= START < END <= {MAX_FAULT_TIME_S:g} s, got {part.strip()!r}")
+        spans.append((s, e))
+    spans.sort()
+    for (s0, e0), (s1, e1) in zip(spans, spans[1:]):
+        if s1 < e0:
+            raise ValueError(f"{name}: windows {s0:g}:{e0:g} and {s1:g}:{e1:g} overlap")
+    return tuple(spans)
+
+
+def parse_steps(name: str, text: str, lo: float = -math.inf, hi: float = math.inf) -> tuple[tuple[float, float], ...]:
+    """``"4:-60,6:0"`` -> ((4.0, -60.0), (6.0, 0.0)); times strictly increasing, values in [lo, hi]."""
+    text = _text(name, text, "4:-60")
+    if not text:
+        return ()
+    steps = []
+    for part in text.split(","):
+        bits = part.strip().split(":")
+        if len(bits) != 2:
+            raise ValueError(f"{name}: expected T:VALUE (e.g. 4:-60), got {part.strip()!r}")
+        t = _number(name, bits[0], "time [s]")
+        v = _number(name, bits[1], "value")
+        if not 0.0 <= t <= MAX_FAULT_TIME_S:
+            raise ValueError(f"{name}: expected 0 <= T <= {MAX_FAULT_TIME_S:g} s, got {part.strip()!r}")
+        if not lo <= v <= hi:
+            raise ValueError(f"{name}: expected VALUE in [{lo:g}, {hi:g}], got {part.strip()!r}")
+        steps.append((t, v))
+    for (t0, _), (t1, _) in zip(steps, steps[1:]):
+        if t1 <= t0:
+            raise ValueError(f"{name}: step times must increase, got {t0:g} then {t1:g}")
+    return tuple(steps)
+
+
+def in_windows(spans, t_s: float) -> bool:
+    """True when ``t_s`` lies in one of the ``[start, end)`` spans."""
+    return any(s <= t_s < e for s, e in spans)
+
+
+def in_periodic(period_s: float, duration_s: float, t_s: float) -> bool:
+    """Periodic windows ``[k P, k P + D)`` for k >= 1 (P = ``period_s``, D = ``duration_s``; P = 0: never)."""
+    if period_s <= 0.0 or duration_s <= 0.0 or t_s < period_s:
+        return False
+    return math.fmod(t_s, period_s) < duration_s
+
+
+def periodic_spans(period_s: float, duration_s: float, horizon_s: float) -> tuple[tuple[float, float], ...]:
+    """The spans of :func:`in_periodic` that start before ``horizon_s``."""
+    if period_s <= 0.0 or duration_s <= 0.0:
+        return ()
+    n = int(horizon_s // period_s)
+    return tuple((k * period_s, k * period_s + duration_s) for k in range(1, n + 1) if k * period_s < horizon_s)
+
+
+def step_value(steps, t_s: float, base: float) -> float:
+    """The value of a step schedule at ``t_s`` (``base`` before the first step)."""
+    v = base
+    for t, x in steps:
+        if t_s >= t:
+            v = x
+        else:
+            break
+    return v
+
+
+def step_spans(steps, base: float, horizon_s: float = MAX_FAULT_TIME_S) -> tuple[tuple[float, float], ...]:
+    """Spans over which a step schedule differs from ``base`` (the fault is active), merged."""
+    spans: list[tuple[float, float]] = []
+    edges = [*steps, (horizon_s, base)]
+    for (t, v), (t_next, _) in zip(edges, edges[1:]):
+        if v != base and t_next > t:
+            if spans and spans[-1][1] == t:
+                spans[-1] = (spans[-1][0], t_next)
+            else:
+                spans.append((t, t_next))
+    return tuple(spans)
+
+
+class FaultClock:
+    """Flight time [s] of a stamp. ``t0_ns`` > 0 fixes frame 0's stamp; 0 = the first stamp seen."""
+
+    def __init__(self, t0_ns: int = 0):
+        self.t0_ns = int(t0_ns) if t0_ns and t0_ns > 0 else None
+
+    def t_s(self, stamp_ns: int) -> float:
+        if self.t0_ns is None:
+            self.t0_ns = int(stamp_ns)
+        return (int(stamp_ns) - self.t0_ns) / 1e9
+
+
+# --- diagnostics records --------------------------------------------------------------------------
+
+def window_keys(kind: str, spans) -> dict[str, float]:
+    """``{fault.<kind>.<i>.start_s: s, fault.<kind>.<i>.end_s: e}`` of ``spans``."""
+    out: dict[str, float] = {}
+    for i, (s, e) in enumerate(spans):
+        out[f"{KEY_PREFIX}{kind}.{i}.start_s"] = float(s)
+        out[f"{KEY_PREFIX}{kind}.{i}.end_s"] = float(e)
+    return out
+
+
+def step_keys(kind: str, steps, base: float) -> dict[str, float]:
+    """``fault.<kind>.<i>.t_s`` / ``.value`` of the steps and ``fault.<kind>.base`` (the configured value)."""
+    out: dict[str, float] = {f"{KEY_PREFIX}{kind}.base": float(base)}
+    for i, (t, v) in enumerate(steps):
+        out[f"{KEY_PREFIX}{kind}.{i}.t_s"] = float(t)
+        out[f"{KEY_PREFIX}{kind}.{i}.value"] = float(v)
+    return out
+
+
+def periodic_keys(kind: str, period_s: float, duration_s: float) -> dict[str, float]:
+    if period_s <= 0.0 or duration_s <= 0.0:
+        return {}
+    return {f"{KEY_PREFIX}{kind}.period_s": float(period_s), f"{KEY_PREFIX}{kind}.duration_s": float(duration_s)}
+
+
+_INDEXED = re.compile(r"^fault\.(?P<kind>[a-z_][a-z0-9_.]*?)\.(?P<i>\d+)\.(?P<field>start_s|end_s|t_s|value)$")
+_PERIODIC = re.compile(r"^fault\.(?P<kind>[a-z_][a-z0-9_.]*?)\.(?P<field>period_s|duration_s|base)$")
+
+
+@dataclass(frozen=True)
+class RecordedFaults:
+    """Fault windows read back from diagnostics: kind -> spans [s] of flight time, and ``t0_ns``."""
+
+    t0_ns: int | None
+    windows: dict[str, tuple[tuple[float, float], ...]]
+
+
+def faults_from_diagnostics(values: dict[str, str], horizon_s: float) -> RecordedFaults:
+    """Windows of every fault recorded in ``values`` (diagnostics key -> value text, all nodes merged).
+
+    Periodic windows are expanded up to ``horizon_s``; a step schedule becomes the spans where it
+    differs from its base. Unparseable values are skipped (a recording is evidence, not config).
+    """
+    idx: dict[str, dict[int, dict[str, float]]] = {}
+    per: dict[str, dict[str, float]] = {}
+    t0 = None
+    for key, text in values.items():
+        try:
+            x = float(text)
+        except (TypeError, ValueError):
+            continue
+        if key == T0_KEY:
+            t0 = int(x) if x > 0 else None
+            continue
+        m = _INDEXED.match(key)
+        if m:
+            idx.setdefault(m["kind"], {}).setdefault(int(m["i"]), {})[m["field"]] = x
+            continue
+        m = _PERIODIC.match(key)
+        if m:
+            per.setdefault(m["kind"], {})[m["field"]] = x
+    windows: dict[str, tuple[tuple[float, float], ...]] = {}
+    for kind, items in idx.items():
+        rows = [items[i] for i in sorted(items)]
+        if all("start_s" in r for r in rows):
+            windows[kind] = tuple((r["start_s"], r.get("end_s", horizon_s)) for r in rows)
+        elif all("t_s" in r and "value" in r for r in rows):
+            base = per.get(kind, {}).get("base")
+            if base is not None:
+                windows[kind] = step_spans([(r["t_s"], r["value"]) for r in rows], base, horizon_s)
+    for kind, f in per.items():
+        if "period_s" in f and "duration_s" in f:
+            windows[kind] = periodic_spans(f["period_s"], f["duration_s"], horizon_s)
+    return RecordedFaults(t0, {k: v for k, v in windows.items() if v})
