@@ -80,6 +80,34 @@ def test_training_reduces_the_loss(make_table):
     assert metrics["best_val_loss"] < metrics["val_loss"][0]
 
 
+@pytest.mark.parametrize(("name", "modality_aware"), [("mmfe", True), ("echo-only", False)])
+def test_echo_loss_augmentation_imputes_one_echo_per_window_as_the_predictor(name, modality_aware, make_table):
+    table = make_table(n_flights=3, n_frames=16, seed=3)
+    w = datasets.mmfe_windows(table)["window"]
+    lost = train.with_one_echo_imputed(w, modality_aware=modality_aware, seed=5)
+    changed = np.any(lost.esi_hist != w.esi_hist, axis=-1)  # (B, P)
+    assert np.all(changed.sum(axis=1) <= 1) and changed.sum() >= 0.8 * w.batch  # (a step may equal its copy)
+    b, p = np.nonzero(changed)
+    if modality_aware:  # MMFE: the azimuth of the lost echo is the VSI's
+        assert np.allclose(lost.esi_hist[b, p, 0], w.vsi_hist[b, p, 0])
+    prev = np.maximum(p - 1, 0)
+    col = slice(1, 4) if modality_aware else slice(0, 4)
+    ok = p > 0  # the rest from the last valid echo (the first step takes the next valid one)
+    assert np.allclose(lost.esi_hist[b[ok], p[ok], col], w.esi_hist[b[ok], prev[ok], col])
+    data = train.prepare(name, table, seed=5)
+    masks = datasets.split_by_flight(data["flight_id"], seed=0)
+    idx = np.flatnonzero(masks[0])[:16]
+    gen = torch.Generator().manual_seed(0)
+    clean = train._batch(name, data["inputs"], idx, True, False, gen, data["inputs_lost"], 0.0)
+    mixed = train._batch(name, data["inputs"], idx, True, False, gen, data["inputs_lost"], 1.0)
+    evaluation = train._batch(name, data["inputs"], idx, False, False, gen, data["inputs_lost"], 1.0)
+    assert not all(torch.equal(a, c) for a, c in zip(clean, mixed))
+    assert all(torch.equal(a, c) for a, c in zip(clean, evaluation))  # never at validation / test
+    with pytest.raises(ValueError, match="echo_loss_augment"):
+        train.train_model(name, data, masks, epochs=1, lr=1e-3, batch_size=8, seed=0, echo_loss_augment=1.5,
+                          progress=False)
+
+
 def test_augmentation_keeps_pixels_in_range():
     crop = torch.rand(16, 3, 64, 64)
     out = train.augment_crops(crop.clone(), torch.Generator().manual_seed(0))
@@ -126,3 +154,45 @@ def test_table_from_mcap(tmp_path, toy_table):
     np.testing.assert_allclose(t.truth, toy_table.truth[:8], atol=1e-6)
     np.testing.assert_allclose(t.esi, toy_table.esi[:8], atol=1e-9)
     assert np.array_equal(t.crop[0], toy_table.crop[0])
+
+
+def test_cross_fit_folds_cover_the_training_flights_only():
+    fid = np.repeat(np.arange(20), 3)
+    tr, va, te = datasets.split_by_flight(fid, seed=0)
+    folds = datasets.training_flight_folds(fid, 2, seed=0)
+    assert set(folds) == set(np.unique(fid[tr]).tolist())  # no validation or test flight in a fold
+    assert sorted(np.bincount(list(folds.values()))) == [7, 7]
+    assert folds == datasets.training_flight_folds(fid, 2, seed=0)
+    with pytest.raises(ValueError, match="folds"):
+        datasets.training_flight_folds(fid, 1)
+
+
+def test_cross_fitted_vsi_comes_from_the_model_that_did_not_see_the_flight(make_table):
+    from ccisac_bs.models import build_model
+    from ccisac_bs.training.simulate import add_vsi, add_vsi_cross_fitted
+
+    table = make_table(n_flights=9, n_frames=6, seed=4)
+    torch.manual_seed(1)
+    full, f0, f1 = (build_model("v2eda-nocrop") for _ in range(3))
+    for i, m in enumerate((full, f0, f1)):  # three different constant-ish predictors
+        torch.nn.init.constant_(m.head[2].bias, -1.0 + i)
+    out = add_vsi_cross_fitted(table.select(np.ones(len(table), bool)), full, [f0, f1],
+                               fractions=datasets.SPLIT_FRACTIONS, seed=0)
+    folds = datasets.training_flight_folds(table.flight_id, 2, seed=0, flights=np.unique(table.flight_id))
+    ref = {k: add_vsi(table.select(np.ones(len(table), bool)), m).vsi for k, m in (("full", full), (0, f0), (1, f1))}
+    for row, f in enumerate(table.flight_id):
+        assert np.allclose(out.vsi[row], ref[folds.get(int(f), "full")][row])
+    assert out.vsi_valid.all() and len(set(folds.values())) == 2
+
+
+def test_cli_cross_fit_fold_trains_without_its_fold(tmp_path, make_table):
+    table = make_table(n_flights=9, n_frames=8, seed=5)
+    datasets.save_table(table, tmp_path / "t.npz")
+    assert train.main(["v2eda-nocrop", "--data", str(tmp_path / "t.npz"), "--epochs", "1", "--out",
+                       str(tmp_path / "f0"), "--cross-fit-fold", "0/2", "--quiet"]) == 0
+    metrics = json.loads((tmp_path / "f0" / "v2eda-nocrop.metrics.json").read_text())
+    folds = datasets.training_flight_folds(table.flight_id, 2, seed=0, flights=np.unique(table.flight_id))
+    n_fold1 = int(np.isin(table.flight_id, [f for f, i in folds.items() if i == 1]).sum())
+    assert metrics["cross_fit_fold"] == [0, 2] and metrics["train"]["n"] == n_fold1
+    with pytest.raises(SystemExit):
+        train.main(["v2eda-nocrop", "--data", str(tmp_path / "t.npz"), "--cross-fit-fold", "2/2", "--quiet"])

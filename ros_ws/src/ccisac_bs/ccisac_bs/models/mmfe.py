@@ -73,9 +73,11 @@ SPEED_SCALE_MPS = 27.0
 #: Scale of the range feature [m]: order of the ranges of the default scenario (a UAV up to
 #: ~400 m over a camera 100 m from the BS, REFERENCE.md sections 1 and 4).
 RANGE_SCALE_M = 500.0
-#: Clamp of the normalised angle before the logit of the relative output (keeps logit finite when the
-#: last echo lies on or beyond the window's edge).
-LOGIT_CLAMP = 1e-4
+#: Clamp of the normalised angle before the logit of the relative output. The step enters the logit
+#: divided by RELATIVE_SCALE ref (1 - ref), so the clamp bounds that gain: with 1e-4, a last echo on or
+#: beyond the window's edge turned a step of one unit into a logit jump of ~100 and a 39 deg error on a
+#: held-out flight; 0.02 (0.8 deg of azimuth inside the edge) keeps it below ~0.5 per unit.
+LOGIT_CLAMP = 0.02
 #: Scale of the relative angle inputs and of the predicted step: 100 units per window span (one unit
 #: = 0.4 deg of azimuth, 0.7 deg of elevation), the order of one step of a fast UAV at 10 Hz.
 RELATIVE_SCALE = 100.0

@@ -304,6 +304,21 @@ def split_by_flight(flight_id, fractions=SPLIT_FRACTIONS, seed: int = 0, flights
     return tuple(np.isin(fid, p) for p in parts)
 
 
+def training_flight_folds(flight_id, folds: int, fractions=SPLIT_FRACTIONS, seed: int = 0,
+                          flights=None) -> dict[int, int]:
+    """Flight id -> fold ``0..folds-1`` for the TRAINING flights of :func:`split_by_flight` (same
+    ``fractions``, ``seed``, ``flights``); validation and test flights are in no fold.
+
+    Cross-fitting (stacking): the VSI that MMFE trains on must be as good as the VSI it meets on new
+    flights, so the VSI of a training flight comes from a V2EDA that did not see it (docs/models.md)."""
+    if folds < 2:
+        raise ValueError(f"folds: expected >= 2, got {folds}")
+    fid = np.asarray(flight_id)
+    train_mask = split_by_flight(fid, fractions, seed, flights)[0]
+    train_flights = np.random.default_rng((seed, folds)).permutation(np.unique(fid[train_mask]))
+    return {int(f): i % folds for i, f in enumerate(train_flights)}
+
+
 def split_by_frame(n_samples: int, fractions=SPLIT_FRACTIONS, seed: int = 0) -> tuple[np.ndarray, ...]:
     """Boolean masks (train, val, test) over samples drawn frame by frame (the authors' protocol)."""
     f = _check_fractions(fractions)

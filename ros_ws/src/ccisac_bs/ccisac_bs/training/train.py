@@ -12,6 +12,14 @@ V2EDA trains with the impairments of Sec. V-B added to the crops (``augment``): 
 and offset), blur (3x3 box filter) and occlusion (a random rectangle of sky-grey), on top of whatever
 the renderer put in the data.
 
+The models that see imputed echoes at inference (MMFE, MMFE w/o Fuse, Echo-only) train with echo
+losses too (``echo_loss_augment``, models.yaml): with that probability per training window and epoch,
+one random history echo is dropped and imputed exactly as :class:`~ccisac_bs.models.robust.Predictor`
+imputes it (MMFE: azimuth from the VSI, the rest from the last valid echo; Echo-only: the last valid
+echo). Validation and test use the clean windows. Without it, an MMFE that has only seen complete
+echo histories reads the imputed VSI azimuth as an echo and degrades more than Echo-only (the
+opposite of the paper's Fig. 9).
+
 ``ccisac-train eval --data T.npz`` prints the tracking comparison of Sec. VI-B on the test flights:
 MMFE, Echo-only, KF, MMFE w/o Fuse and Vision-only through :class:`~ccisac_bs.models.robust.Predictor`,
 clean and with few / many echo losses (REFERENCE.md section 2: per window, with probability 0.2 or
@@ -34,7 +42,7 @@ from ccisac_msgs_py import frames
 from ccisac_msgs_py.types import Method
 
 from ..models import MODEL_NAMES, V2EDA_NAMES, build_model
-from ..models.robust import Predictor, Window
+from ..models.robust import Predictor, Window, impute_echo
 from ..models.v2eda import crops_to_tensor
 from ..models.weights import SOURCE_WEIGHTS_DIR, load_weights, save_weights
 from . import datasets
@@ -49,6 +57,14 @@ AUG_BLUR_P = 0.3
 AUG_OCCLUDE_P = 0.3
 AUG_OCCLUDE_MAX_FRACTION = 0.4
 AUG_OCCLUDER_GREY = 0.4
+#: Appearance impairments that break the "which flight is this" shortcut of the crop branch (the sky
+#: and the body colour of a flight identify it, and 100 training flights are few enough to memorise):
+#: per-channel colour gain, P(grey-scale), P(horizontal mirror: the UAV's apparent yaw, not its
+#: direction, changes), sensor-noise sigma range (documented choices, docs/models.md).
+AUG_CHANNEL_GAIN = (0.75, 1.25)
+AUG_GREY_P = 0.2
+AUG_MIRROR_P = 0.5
+AUG_NOISE_SIGMA = (0.0, 0.04)
 #: Echo-loss probabilities per window of the robustness evaluation (REFERENCE.md section 2).
 ECHO_LOSS_FEW, ECHO_LOSS_MANY = 0.2, 0.9
 
@@ -75,22 +91,43 @@ def load_training_config(path: str | Path | None = None, node: str = CONFIG_NODE
 
 # --- data ------------------------------------------------------------------------------------
 
-def prepare(name: str, table: datasets.FrameTable) -> dict:
-    """Model inputs (numpy, model units), targets and flight ids of ``name`` from a table."""
+def prepare(name: str, table: datasets.FrameTable, seed: int = 0) -> dict:
+    """Model inputs (numpy, model units), targets and flight ids of ``name`` from a table.
+
+    For the tracking models also ``inputs_lost``: the same windows with one history echo each
+    dropped and imputed as at inference (:func:`with_one_echo_imputed`), for ``echo_loss_augment``."""
     if name in V2EDA_NAMES:
         s = datasets.v2eda_samples(table)
         return {"inputs": (s["box"], s["crop"]), "target": s["target"], "flight_id": s["flight_id"],
                 "all_flights": np.unique(table.flight_id)}
     w = datasets.mmfe_windows(table, complete=True)
+    lost = with_one_echo_imputed(w["window"], modality_aware=name != "echo-only", seed=seed)
     return {"inputs": datasets.mmfe_model_inputs(name, w["window"]), "target": w["target"],
+            "inputs_lost": datasets.mmfe_model_inputs(name, lost),
             "flight_id": w["flight_id"], "all_flights": np.unique(table.flight_id)}
 
 
+def with_one_echo_imputed(w: Window, modality_aware: bool, seed: int) -> Window:
+    """``w`` with one random history echo per window dropped and imputed by
+    :func:`~ccisac_bs.models.robust.impute_echo` (what :class:`Predictor` feeds the models)."""
+    esi = impute_echo(drop_echoes(w, 1.0, seed), modality_aware=modality_aware)
+    return Window(w.vsi_hist, w.vsi_valid, esi, np.ones_like(w.esi_valid), w.vsi_now, w.now_valid, w.now_score)
+
+
 def augment_crops(crop: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
-    """Sec. V-B impairments on float crops (B, 3, H, W) in [0, 1]: illumination, blur, occlusion."""
+    """Sec. V-B impairments on float crops (B, 3, H, W) in [0, 1]: illumination, blur, occlusion; plus
+    colour gain per channel, grey-scale, mirror and noise (the shortcut breakers above)."""
     b, _, h, w = crop.shape
     u = lambda lo, hi, *s: lo + (hi - lo) * torch.rand(*s, generator=gen)  # noqa: E731
     crop = crop * u(*AUG_GAIN, b, 1, 1, 1) + u(*AUG_OFFSET, b, 1, 1, 1)
+    crop = crop * u(*AUG_CHANNEL_GAIN, b, 3, 1, 1)
+    grey = torch.rand(b, generator=gen) < AUG_GREY_P
+    if grey.any():
+        crop[grey] = crop[grey].mean(dim=1, keepdim=True).expand(-1, 3, -1, -1)
+    mirror = torch.rand(b, generator=gen) < AUG_MIRROR_P
+    if mirror.any():
+        crop[mirror] = torch.flip(crop[mirror], dims=(3,))
+    crop = crop + u(*AUG_NOISE_SIGMA, b, 1, 1, 1) * torch.randn(crop.shape, generator=gen)
     blur = torch.rand(b, generator=gen) < AUG_BLUR_P
     if blur.any():
         crop[blur] = torch.nn.functional.avg_pool2d(crop[blur], 3, stride=1, padding=1, count_include_pad=False)
@@ -105,13 +142,19 @@ def augment_crops(crop: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     return crop.clamp_(0.0, 1.0)
 
 
-def _batch(name: str, inputs: tuple, idx: np.ndarray, train: bool, augment: bool, gen: torch.Generator):
+def _batch(name: str, inputs: tuple, idx: np.ndarray, train: bool, augment: bool, gen: torch.Generator,
+           inputs_lost: tuple | None = None, echo_loss_p: float = 0.0):
     if name in V2EDA_NAMES:
         box = torch.from_numpy(inputs[0][idx])
         if name == "v2eda-nocrop":
             return (box,)
         crop = crops_to_tensor(inputs[1][idx])
         return box, (augment_crops(crop, gen) if train and augment else crop)
+    if train and inputs_lost is not None and echo_loss_p > 0:
+        lost = (torch.rand(len(idx), generator=gen) < echo_loss_p).numpy()
+        return tuple(torch.from_numpy(np.ascontiguousarray(np.where(
+            lost.reshape((-1,) + (1,) * (x.ndim - 1)), xl[idx], x[idx]), dtype=np.float32))
+            for x, xl in zip(inputs, inputs_lost))
     return tuple(torch.from_numpy(np.ascontiguousarray(x[idx], dtype=np.float32)) for x in inputs)
 
 
@@ -136,8 +179,12 @@ def rmse_deg(pred_norm: np.ndarray, target_norm: np.ndarray, window: frames.Angl
 # --- training --------------------------------------------------------------------------------
 
 def train_model(name: str, data: dict, masks: tuple, *, epochs: int, lr: float, batch_size: int, seed: int,
-                augment: bool = True, progress: bool = True) -> tuple[torch.nn.Module, dict]:
+                augment: bool = True, echo_loss_augment: float = 0.0,
+                progress: bool = True) -> tuple[torch.nn.Module, dict]:
     """Train ``name`` on ``data`` (:func:`prepare`) with ``masks`` = (train, val, test).
+
+    ``echo_loss_augment``: probability per training window and epoch of one imputed echo (tracking
+    models; module docstring).
 
     Returns the model at the best validation loss and the metrics (RMSE per split, curves)."""
     if name not in MODEL_NAMES:
@@ -145,6 +192,8 @@ def train_model(name: str, data: dict, masks: tuple, *, epochs: int, lr: float, 
     train_idx, val_idx, test_idx = (np.flatnonzero(m) for m in masks)
     if len(train_idx) == 0:
         raise ValueError(f"{name}: the training split is empty")
+    if not 0.0 <= echo_loss_augment <= 1.0:
+        raise ValueError(f"echo_loss_augment: expected a probability in [0, 1], got {echo_loss_augment}")
     torch.manual_seed(seed)
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -164,7 +213,8 @@ def train_model(name: str, data: dict, masks: tuple, *, epochs: int, lr: float, 
             idx = perm[s : s + batch_size]
             if len(idx) < 2 and name in V2EDA_NAMES:  # BatchNorm needs two samples
                 continue
-            loss = torch.mean((model(*_batch(name, data["inputs"], idx, True, augment, gen)) - target[idx]) ** 2)
+            batch = _batch(name, data["inputs"], idx, True, augment, gen, data.get("inputs_lost"), echo_loss_augment)
+            loss = torch.mean((model(*batch) - target[idx]) ** 2)
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -244,6 +294,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--split", choices=("flight", "frame"), default=cfg["split"])
     ap.add_argument("--no-augment", dest="augment", action="store_false", default=bool(cfg["augment"]))
     ap.add_argument("--threads", type=int, default=int(cfg["threads"]))
+    ap.add_argument("--echo-loss-augment", type=float, default=float(cfg.get("echo_loss_augment", 0.0)),
+                    help="tracking models: P(one imputed history echo) per training window")
+    ap.add_argument("--cross-fit-fold", metavar="K/N", default=None,
+                    help="V2EDA cross-fitting: train without the training flights of fold K of N "
+                         "(datasets.training_flight_folds); the VSI of those flights comes from this model")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
     args = ap.parse_args(argv)
     if args.epochs < 1 or args.batch_size < 1 or not args.lr > 0:
@@ -255,15 +310,33 @@ def main(argv: list[str] | None = None) -> int:
         res = evaluate_tracking(table, args.weights, split=args.split, fractions=fractions, seed=args.seed)
         print(json.dumps(res, indent=2))
         return 0
-    data = prepare(args.model, table)
+    if not 0.0 <= args.echo_loss_augment <= 1.0:
+        ap.error(f"--echo-loss-augment: expected a probability in [0, 1], got {args.echo_loss_augment}")
+    data = prepare(args.model, table, seed=args.seed)
     masks = make_masks(data, args.split, fractions, args.seed)
+    fold = None
+    if args.cross_fit_fold:
+        try:
+            k, n = (int(x) for x in args.cross_fit_fold.split("/"))
+            if not (n >= 2 and 0 <= k < n):
+                raise ValueError
+        except ValueError:
+            ap.error(f"--cross-fit-fold: expected K/N with N >= 2 and 0 <= K < N, got {args.cross_fit_fold!r}")
+        if args.split != "flight":
+            ap.error("--cross-fit-fold needs --split flight")
+        folds = datasets.training_flight_folds(data["flight_id"], n, fractions, args.seed, data["all_flights"])
+        held = np.isin(data["flight_id"], [f for f, i in folds.items() if i == k])
+        masks = (masks[0] & ~held, masks[1], masks[2])
+        fold = [k, n]
     t0 = time.perf_counter()
     model, metrics = train_model(args.model, data, masks, epochs=args.epochs, lr=args.lr, batch_size=args.batch_size,
-                                 seed=args.seed, augment=args.augment, progress=not args.quiet)
+                                 seed=args.seed, augment=args.augment, echo_loss_augment=args.echo_loss_augment,
+                                 progress=not args.quiet)
     out = Path(args.out) if args.out else (SOURCE_WEIGHTS_DIR if args.ship else Path("runs/train"))
     info = {"data": [str(p) for p in args.data], "split": args.split, "split_fractions": list(fractions),
             "epochs": args.epochs, "learning_rate": args.lr, "batch_size": args.batch_size, "seed": args.seed,
-            "augment": args.augment, "train_seconds": round(time.perf_counter() - t0, 1),
+            "augment": args.augment, "echo_loss_augment": args.echo_loss_augment, "cross_fit_fold": fold,
+            "train_seconds": round(time.perf_counter() - t0, 1),
             "n_flights": int(len(np.unique(data["flight_id"]))), "n_samples": int(len(data["target"]))}
     metrics = {**info, **metrics}
     save_weights(model, args.model, out, extra={"training": {k: v for k, v in metrics.items()
