@@ -13,13 +13,14 @@ export RMW_IMPLEMENTATION ?= rmw_fastrtps_cpp
 export PATH := $(abspath $(VENV))/bin:$(PATH)
 export PIP_DISABLE_PIP_VERSION_CHECK := 1
 
-.PHONY: setup test test-reliability lint demo bench lock clean help
+.PHONY: setup test test-reliability lint demo bench paper lock clean help
 
 help:
 	@echo "make demo   - run the CC-ISAC graph (sets up .venv on first use)"
 	@echo "make test   - lint (ruff) and the full pytest suite"
 	@echo "make test-reliability - only the fault-injection / recovery tests"
 	@echo "make bench  - per-stage and end-to-end benchmarks (bench/results.json)"
+	@echo "make paper  - the study of the paper's Sec. VI into runs/paper (ARGS=--quick: a few flights)"
 	@echo "make setup  - create .venv with the pinned requirements (idempotent)"
 	@echo "make lock   - rewrite requirements.lock from the working .venv"
 
@@ -47,6 +48,9 @@ demo: setup
 
 bench: setup
 	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/python bench/run_bench.py $(ARGS)
+
+paper: setup
+	$(VENV)/bin/ccisac-paper --out runs/paper $(ARGS)
 
 lock: setup
 	$(VENV)/bin/python -m pip freeze --exclude-editable | tools/filter_lock.sh > requirements.lock.new

@@ -38,6 +38,7 @@ setup(
             "ccisac-simulate-data = ccisac_bs.training.simulate:main",
             "ccisac-complexity = ccisac_bs.tools.complexity:main",
             "ccisac-eval = ccisac_bs.tools.evaluate:main",
+            "ccisac-paper = ccisac_bs.tools.paper:main",
         ],
     },
 )

@@ -124,8 +124,14 @@ def _pct(values, q):
     return float(np.percentile(values, q)) if len(values) else None
 
 
-def evaluate(data: dict, levels: tuple[int, ...]) -> tuple[dict, dict]:
-    """(metrics for metrics.json, raw arrays for the figures)."""
+def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -> tuple[dict, dict]:
+    """(metrics for metrics.json, raw arrays for the figures).
+
+    ``data``: :func:`read_all`'s dict (``table``, ``in_view``, ``truth_box``, ``beams``, ``snr_db``).
+    ``windows``: the tracking windows to evaluate, a ``datasets.mmfe_windows`` dict over ``data["table"]``
+    (default: ``mmfe_windows(table, complete=False)``, every recorded window; ``ccisac-paper`` passes
+    its case's windows: echo losses, the same rows in every case).
+    """
     import torch
 
     from ccisac_msgs_py import frames
@@ -144,7 +150,7 @@ def evaluate(data: dict, levels: tuple[int, ...]) -> tuple[dict, dict]:
     raw: dict = {"track_err": {}, "v2eda": {}, "levels": levels}
 
     # tracking estimators on the recorded windows
-    win = mmfe_windows(table, complete=False)
+    win = mmfe_windows(table, complete=False) if windows is None else windows
     now = win["rows"][:, -1] if len(win["rows"]) else np.zeros(0, np.int64)
     preds = {}
     for name in METHODS:
@@ -260,7 +266,6 @@ def _d(ours, paper):
 
 
 def write_report(m: dict, out: Path, inputs: list[Path], partial: bool, errors: list[str]) -> None:
-    levels = [k for k in m["steering_overhead"]]
     L = ["# ccisac-eval report", "", f"Inputs: {', '.join(str(p) for p in inputs)}", "",
          f"Frames: {m['frames']}; source: {m['source']}; frames with truth in the FoV window: "
          f"{_f(m['fov_fraction'], 3)}; V2EDA samples: {m['v2eda_samples']}.", ""]
@@ -271,38 +276,7 @@ def write_report(m: dict, out: Path, inputs: list[Path], partial: bool, errors: 
     L += [f"Recorded ESI detection SNR (CFAR peak, after the processing gain) [dB]: median "
           f"{_f(snr['median'], 1)} (p10 {_f(snr['p10'], 1)}, p90 {_f(snr['p90'], 1)})."
           " The paper's 0 dB is the transmit SNR p/sigma^2, another quantity.", ""]
-    L += ["## Beam steering (Table 2): mean beams scanned", "",
-          "| s | hierarchical | paper V2EDA | ours (simulation) | delta | ours eq.(over) | ours authors' eq. |",
-          "|---|---|---|---|---|---|---|"]
-    for k in levels:
-        s, so = int(k[1:]), m["steering_overhead"][k]
-        L.append(f"| {s} | {so['hierarchical']:.1f} | {_f(PAPER_STEERING.get(s))} | {_f(so['v2eda'])} | "
-                 f"{_d(so['v2eda'], PAPER_STEERING.get(s))} | {_f(m['v2eda_paper_eq'][k])} | "
-                 f"{_f(m['v2eda_authors_eq'][k])} |")
-    L += ["", "## Hit rates of the recorded VSI (Fig. 10)", "",
-          "| s | I1 (paper) | I2 | I3 | I4 | miss (paper) | top3 (paper) | top4 (paper) |",
-          "|---|---|---|---|---|---|---|---|"]
-    for k in levels:
-        s, h, tk = int(k[1:]), m["hit_rates"][k], m["top_k"].get(k, {})
-        p = PAPER_FIG10.get(s, (None,) * 4)
-        L.append(f"| {s} | {_f(h['I1'], 3)} ({_f(p[0], 3)}) | {_f(h['I2'], 3)} | {_f(h['I3'], 3)} | "
-                 f"{_f(h['I4'], 3)} | {_f(h['miss'], 3)} ({_f(p[3], 3)}) | {_f(tk.get('top3'), 3)} "
-                 f"({_f(p[1], 3)}) | {_f(tk.get('top4'), 3)} ({_f(p[2], 3)}) |")
-    L += ["", "## Tracking (Table 3, paper at SNR 0 dB): mean beams scanned", "",
-          "| method | " + " | ".join(f"{k} ours (paper, delta)" for k in levels) + " |",
-          "|---|" + "---|" * len(levels)]
-    for name, row in m["tracking_overhead"].items():
-        pap = PAPER_TRACKING.get(name, {})
-        L.append(f"| {name} | " + " | ".join(
-            f"{_f(row.get(k))} ({_f(pap.get(int(k[1:])))}, {_d(row.get(k), pap.get(int(k[1:])))})"
-            for k in levels) + " |")
-    L += ["", "## Angle RMSE [deg] (paper: authors' logged results, SNR 0 dB)", "",
-          "| estimator | n | az ours | az paper | az delta | el ours | el paper | el delta |",
-          "|---|---|---|---|---|---|---|---|"]
-    for name, r in m["rmse_deg"].items():
-        p = PAPER_RMSE_SNR0.get(name, (None, None))
-        L.append(f"| {name} | {r.get('n', 0)} | {_f(r['az'])} | {_f(p[0])} | {_d(r['az'], p[0])} | {_f(r['el'])} | "
-                 f"{_f(p[1])} | {_d(r['el'], p[1])} |")
+    L += steering_section(m) + [""] + hit_rate_section(m) + [""] + tracking_section(m) + [""] + rmse_section(m)
     d, lat = m["detection"], m["latency_ms"]
     L += ["", "## Detection, latency, T_comm", "",
           f"Detection vs the truth box: recall@IoU0.5 {_f(d['recall_iou50'], 3)}, precision@IoU0.5 "
@@ -310,14 +284,77 @@ def write_report(m: dict, out: Path, inputs: list[Path], partial: bool, errors: 
           f"{d['detections']} detections).", "",
           f"Live latency capture -> beam decision (recorder receive time, {lat['n']} decisions): p50 "
           f"{_f(lat['p50'], 1)} ms, p90 {_f(lat['p90'], 1)} ms, p99 {_f(lat['p99'], 1)} ms, "
-          f"max {_f(lat['max'], 1)} ms.",
-          "", "| s | T_comm steering paper / FR2 [ms] | T_comm MMFE tracking paper / FR2 [ms] |", "|---|---|---|"]
+          f"max {_f(lat['max'], 1)} ms.", ""] + comm_section(m)
+    L += ["", "## What matches and what does not", "", _verdict(m), ""]
+    (out / "report.md").write_text("\n".join(L) + "\n")
+
+
+# Sections of the report, shared with ccisac-paper (tools/paper.py): lists of markdown lines.
+
+def steering_section(m: dict, title: str = "## Beam steering (Table 2): mean beams scanned") -> list[str]:
+    levels = list(m["steering_overhead"])
+    L = [title, "",
+         "| s | hierarchical | paper V2EDA | ours (simulation) | delta | ours eq.(over) | ours authors' eq. |",
+         "|---|---|---|---|---|---|---|"]
     for k in levels:
+        s, so = int(k[1:]), m["steering_overhead"][k]
+        L.append(f"| {s} | {so['hierarchical']:.1f} | {_f(PAPER_STEERING.get(s))} | {_f(so['v2eda'])} | "
+                 f"{_d(so['v2eda'], PAPER_STEERING.get(s))} | {_f(m['v2eda_paper_eq'][k])} | "
+                 f"{_f(m['v2eda_authors_eq'][k])} |")
+    return L
+
+
+def hit_rate_section(m: dict, title: str = "## Hit rates of the recorded VSI (Fig. 10)") -> list[str]:
+    levels = list(m["steering_overhead"])
+    L = [title, "",
+         "| s | I1 (paper) | I2 | I3 | I4 | miss (paper) | top3 (paper) | top4 (paper) |",
+         "|---|---|---|---|---|---|---|---|"]
+    for k in levels:
+        s, h, tk = int(k[1:]), m["hit_rates"][k], m["top_k"].get(k, {})
+        p = PAPER_FIG10.get(s, (None,) * 4)
+        L.append(f"| {s} | {_f(h['I1'], 3)} ({_f(p[0], 3)}) | {_f(h['I2'], 3)} | {_f(h['I3'], 3)} | "
+                 f"{_f(h['I4'], 3)} | {_f(h['miss'], 3)} ({_f(p[3], 3)}) | {_f(tk.get('top3'), 3)} "
+                 f"({_f(p[1], 3)}) | {_f(tk.get('top4'), 3)} ({_f(p[2], 3)}) |")
+    return L
+
+
+def tracking_section(m: dict, title: str = "## Tracking (Table 3, paper at SNR 0 dB): mean beams scanned",
+                     paper: dict | None = None) -> list[str]:
+    """``paper``: method -> level -> the paper's value (default: Table 3 at SNR 0 dB)."""
+    levels = list(m["steering_overhead"])
+    paper = PAPER_TRACKING if paper is None else paper
+    L = [title, "",
+         "| method | " + " | ".join(f"{k} ours (paper, delta)" for k in levels) + " |",
+         "|---|" + "---|" * len(levels)]
+    for name, row in m["tracking_overhead"].items():
+        pap = paper.get(name, {})
+        L.append(f"| {name} | " + " | ".join(
+            f"{_f(row.get(k))} ({_f(pap.get(int(k[1:])))}, {_d(row.get(k), pap.get(int(k[1:])))})"
+            for k in levels) + " |")
+    return L
+
+
+def rmse_section(m: dict, title: str = "## Angle RMSE [deg] (paper: authors' logged results, SNR 0 dB)",
+                 paper: dict | None = None) -> list[str]:
+    """``paper``: estimator -> (az, el) of the paper, None where not given (default: SNR 0 dB)."""
+    paper = PAPER_RMSE_SNR0 if paper is None else paper
+    L = [title, "",
+         "| estimator | n | az ours | az paper | az delta | el ours | el paper | el delta |",
+         "|---|---|---|---|---|---|---|---|"]
+    for name, r in m["rmse_deg"].items():
+        p = paper.get(name, (None, None))
+        L.append(f"| {name} | {r.get('n', 0)} | {_f(r['az'])} | {_f(p[0])} | {_d(r['az'], p[0])} | {_f(r['el'])} | "
+                 f"{_f(p[1])} | {_d(r['el'], p[1])} |")
+    return L
+
+
+def comm_section(m: dict) -> list[str]:
+    L = ["| s | T_comm steering paper / FR2 [ms] | T_comm MMFE tracking paper / FR2 [ms] |", "|---|---|---|"]
+    for k in m["comm_time_ms"]:
         c = m["comm_time_ms"][k]
         f2 = lambda x: f"{_f(x['paper']['t_comm_ms'], 3)} / {_f(x['fr2']['t_comm_ms'], 3)}" if x else "–"  # noqa: E731
         L.append(f"| {k[1:]} | {f2(c.get('steering'))} | {f2(c.get('tracking_mmfe'))} |")
-    L += ["", "## What matches and what does not", "", _verdict(m), ""]
-    (out / "report.md").write_text("\n".join(L) + "\n")
+    return L
 
 
 def _verdict(m: dict) -> str:
@@ -343,7 +380,8 @@ def _verdict(m: dict) -> str:
 
 # --- figures -----------------------------------------------------------------------------------
 
-def write_figures(m: dict, raw: dict, out: Path) -> list[str]:
+def write_figures(m: dict, raw: dict, out: Path, live: bool = True) -> list[str]:
+    """fig7, fig8, fig10, fig11 PNGs into ``out``, and ``latency.png`` (the live run's) when ``live``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -416,6 +454,8 @@ def write_figures(m: dict, raw: dict, out: Path) -> list[str]:
     ax[0].legend(fontsize=7)
     save(fig, "fig11_comm_time.png")
 
+    if not live:
+        return names
     fig, ax = plt.subplots(figsize=(6, 4))
     if len(raw["latency_ms"]):
         ax.hist(raw["latency_ms"], bins=30)
@@ -458,6 +498,16 @@ def main(argv: list[str] | None = None) -> int:
     metrics = clean(metrics)
     (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
     write_report(metrics, args.out, args.inputs, data["partial"], data["errors"])
+    # --- BEGIN recovery block (issue 9, ccisac_bs.recovery): only when fault windows are recorded ---
+    from ..recovery import recovery_from_recordings, report_lines
+
+    recovery = recovery_from_recordings(args.inputs, allow_partial=args.allow_partial)
+    if recovery is not None:
+        metrics["recovery"] = clean(recovery)
+        (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+        with open(args.out / "report.md", "a") as fh:
+            fh.write("\n".join(report_lines(metrics["recovery"])) + "\n")
+    # --- END recovery block ---
     figs = write_figures(metrics, raw, args.out)
     so = metrics["steering_overhead"]
     print(f"ccisac-eval: {metrics['frames']} frames{' (PARTIAL)' if data['partial'] else ''} -> {args.out}: "

@@ -94,15 +94,27 @@ def simulate_table(flights: int, frame_stride: int, seed: int, snr_db: float, *,
     return FrameTable(**cols)
 
 
-def resimulate_echo(table: FrameTable, snr_db: float, frame_stride: int, seed: int) -> FrameTable:
+def resimulate_echo(table: FrameTable, snr_db: float, frame_stride: int, seed: int,
+                    offset_s: np.ndarray | None = None) -> FrameTable:
     """A copy of ``table`` whose ESI is synthesised again at ``snr_db`` (same flights, same camera
     part): the SNR sweep of Sec. VI-B without re-rendering. ``frame_stride`` and ``seed`` must be
-    those the table was simulated with."""
+    those the table was simulated with.
+
+    ``offset_s`` (N,) [s], optional: echo instant minus frame instant per row (the VSI/ESI offsets of
+    Sec. VI-B, ``tracker.sync_offset_s``): the echo comes from the truth propagated by that much at
+    constant velocity (bs_node's model), through the beam that contains the frame's true direction.
+    The echo noise does not depend on the offset (same stream as without it)."""
     from ccisac_camera.scene import Scene, SceneConfig
 
     from ..codebook import Beam
+    from ..echo import EchoTarget
     from ..physics_config import load_physics_config
     from ..radar import EchoSimulator
+
+    if offset_s is not None:
+        offset_s = np.asarray(offset_s, dtype=float)
+        if offset_s.shape != (len(table),):
+            raise ValueError(f"offset_s: expected shape ({len(table)},), got {offset_s.shape}")
 
     scene = Scene(SceneConfig.from_yaml(seed=seed))
     phys = load_physics_config(echo__snr_db=float(snr_db))
@@ -117,7 +129,11 @@ def resimulate_echo(table: FrameTable, snr_db: float, frame_stride: int, seed: i
         truth = scene.truth(f * scene.frames_per_flight + int(out.frame_index[row]) * frame_stride)
         if truth.stamp_ns != out.stamp_ns[row]:
             raise ValueError(f"table row {row}: stamp does not match the scene (wrong seed or frame_stride?)")
-        esi = echo.dwell(truth, Beam.from_angles(truth.theta_rad, truth.phi_rad, phys.codebook.level), rng,
+        target = truth
+        if offset_s is not None:
+            target = EchoTarget.from_enu(np.asarray(truth.position_enu_m) + offset_s[row] *
+                                         np.asarray(truth.velocity_enu_mps), truth.velocity_enu_mps)
+        esi = echo.dwell(target, Beam.from_angles(truth.theta_rad, truth.phi_rad, phys.codebook.level), rng,
                          truth.stamp_ns).esi
         if esi.valid:
             out.esi_valid[row] = True
@@ -140,6 +156,24 @@ def add_vsi(table: FrameTable, model: V2EDA, batch_size: int = 256) -> FrameTabl
     return table
 
 
+def add_vsi_cross_fitted(table: FrameTable, model: V2EDA, fold_models: list[V2EDA], *, fractions, seed: int,
+                         batch_size: int = 256) -> FrameTable:
+    """:func:`add_vsi` with cross-fitting: the VSI of a training flight in fold k (of
+    ``len(fold_models)``, :func:`~.datasets.training_flight_folds`) comes from ``fold_models[k]``,
+    trained without that fold; validation and test flights get ``model`` (trained on all training
+    flights), as a new flight would. MMFE then trains on a VSI as good as the one it meets."""
+    from .datasets import training_flight_folds
+
+    add_vsi(table, model, batch_size)
+    folds = training_flight_folds(table.flight_id, len(fold_models), fractions, seed, np.unique(table.flight_id))
+    for k, fm in enumerate(fold_models):
+        mask = np.isin(table.flight_id, [f for f, i in folds.items() if i == k])
+        if mask.any():
+            sub = add_vsi(table.select(mask), fm, batch_size)
+            table.vsi[mask], table.vsi_valid[mask] = sub.vsi, sub.vsi_valid
+    return table
+
+
 def main(argv: list[str] | None = None) -> int:
     cfg = load_training_config(node=CONFIG_NODE)
     ap = argparse.ArgumentParser(prog="ccisac-simulate-data", description=__doc__.split("\n\n")[0])
@@ -148,6 +182,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--resim-echo", metavar="TABLE", help="write TABLE with its ESI synthesised again at --snr-db "
                     "to --out (the SNR sweep)")
     ap.add_argument("--weights", default=None, help="--add-vsi: weights folder (default: the shipped weights)")
+    ap.add_argument("--cross-fit", nargs="+", metavar="DIR", default=None,
+                    help="--add-vsi: folders of the fold models (ccisac-train v2eda --cross-fit-fold K/N, "
+                         "in fold order): training flights get the VSI of the model that did not see them")
     ap.add_argument("--flights", type=int, default=int(cfg["flights"]))
     ap.add_argument("--first-flight", type=int, default=0)
     ap.add_argument("--frame-stride", type=int, default=int(cfg["frame_stride"]))
@@ -174,7 +211,16 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from ..models.weights import load_weights
 
-    table = add_vsi(load_table(args.add_vsi), load_weights("v2eda", args.weights)[0])
+    model = load_weights("v2eda", args.weights)[0]
+    if args.cross_fit:
+        if len(args.cross_fit) < 2:
+            ap.error("--cross-fit: expected the folders of N >= 2 fold models")
+        folds = [load_weights("v2eda", d)[0] for d in args.cross_fit]
+        train_cfg = load_training_config()
+        table = add_vsi_cross_fitted(load_table(args.add_vsi), model, folds,
+                                     fractions=tuple(train_cfg["split_fractions"]), seed=int(train_cfg["seed"]))
+    else:
+        table = add_vsi(load_table(args.add_vsi), model)
     save_table(table, Path(args.add_vsi))
     print(f"{args.add_vsi}: VSI on {table.vsi_valid.sum()} of {len(table)} frames")
     return 0

@@ -1,0 +1,692 @@
+"""``ccisac-paper --out DIR [--quick]``: the study of the paper's Sec. VI on held-out flights (``make paper``).
+
+What it does (offline, no DDS, through the cores of the nodes; defaults in ``config/models.yaml``,
+section ``ccisac_paper``):
+
+1. **Flights**: the TEST flights of the by-flight split the shipped weights were trained with
+   (``datasets.split_by_flight`` over the ``ccisac_simulate.flights`` flights with ``ccisac_train``'s
+   fractions and seed; :func:`held_out_flights`), so no model has seen them. ``--quick``: the first
+   ``quick_flights`` of them.
+2. **Camera + echo** per flight (``training.simulate.simulate_table``: scene -> renderer -> detector ->
+   eq. (9)-(10); processes over flights), cached as ``DIR/cache/camera_<key>_f<id>.npz`` where the key
+   hashes the scene config, the detector weights, the camera package's source, the scene seed and the
+   frame stride (:func:`camera_cache_key`: a scenario or detector change makes a new key). The VSI: V2EDA
+   (shipped weights) on the detections (``simulate.add_vsi``). The ESI of every case:
+   ``simulate.resimulate_echo`` (eq. (1) synthesis, range-Doppler, CFAR, 2-D MUSIC) at the case's SNR,
+   and for the offset cases with the VSI/ESI offset of each row drawn by ``tracker.sync_offset_s`` (the
+   bs_node model: the echo comes from the truth propagated at constant velocity by the offset; over half
+   a frame, 16.7 ms at 30 fps, the neglected acceleration term 0.5 a dt^2 is at most 1.1 mm at the
+   scenario's 8 m/s^2, below 0.003 deg at 20 m). The echo noise of a flight is the same stream in every
+   case (common random numbers), so the cases differ by their condition only.
+3. **Windows**: the complete 7-frame windows of the base case (``mmfe_windows(complete=True)``: every
+   history VSI/ESI and the current VSI valid, ``ccisac-train eval``'s protocol). Every case evaluates
+   these same rows; an ESI a case loses (lower SNR, CFAR miss) goes through the Predictor's
+   imputation; the echo-loss cases drop one history echo per window with probability 0.2 / 0.9
+   (``train.drop_echoes``, seeds ``seed`` / ``seed + 1`` as in ``ccisac-train eval``).
+4. **Metrics** per case: ``tools.evaluate.evaluate`` with those windows: every method (vision-only,
+   echo-only, kf, mmfe, mmfe-nofuse) through ``Predictor``, V2EDA and its ablations, steering and
+   tracking overhead and hit rates per level s, T_comm. ``DIR/paper.json``: case -> that structure
+   plus ``case`` (the condition), ``windows``, ``imputed_echo_fraction`` (history echoes the windows
+   lack, after the case's losses), and over the frames of the windows' histories ``esi_valid_fraction``
+   and ``esi_rmse_deg`` (ESI vs truth at the frame instant: an offset case's error includes the offset).
+5. ``DIR/complexity.json`` (``tools.complexity.measure``), the Fig. 4 heatmaps (``tools.coherence``),
+   figures per case under ``DIR/figures/<case>/`` (``tools.evaluate.write_figures``) and
+   ``fig9_rmse_by_case.png``, ``DIR/report.md`` (the paper's numbers beside ours, the text generated
+   from the numbers), ``DIR/run.json`` (flights, wall time, cache use).
+
+Seeded and deterministic: the same config, weights and flights give the same ``paper.json`` (results
+are ordered by flight and case, never by completion).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import io
+import json
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, fields
+from pathlib import Path
+
+import numpy as np
+
+CONFIG_NODE = "ccisac_paper"
+#: Every case the study knows (names of paper.json's keys).
+ALL_CASES = ("snr0", "snr-1", "snr-2", "few_lost", "many_lost", "offset_delay", "offset_random", "offset_advance")
+#: The methods of the orderings the paper claims (best first).
+ORDER_RMSE = ("mmfe", "echo-only", "kf")
+
+# --- the paper's numbers (seeds/cc-isac-paper.tex; REFERENCE.md section 1) ----------------------------
+#: Table 3 by case: method -> level -> mean beams scanned (KF's echo-loss rows are commented out in the paper).
+PAPER_TABLE3 = {
+    "snr0": {"echo-only": {2: 1.1308, 3: 1.1668, 4: 1.4478, 5: 1.9738, 6: 3.2682},
+             "kf": {2: 1.2418, 3: 1.3325, 4: 1.6288, 5: 2.3809, 6: 4.7797},
+             "mmfe": {2: 1.1003, 3: 1.1297, 4: 1.3680, 5: 1.8767, 6: 2.9875}},
+    "snr-1": {"echo-only": {2: 1.1611, 3: 1.2032, 4: 1.4557, 5: 1.9814, 6: 3.4110},
+              "kf": {2: 1.3266, 3: 1.4267, 4: 1.7496, 5: 2.6232, 6: 5.6807},
+              "mmfe": {2: 1.1218, 3: 1.1556, 4: 1.3709, 5: 1.8909, 6: 3.1129}},
+    "snr-2": {"echo-only": {2: 1.1890, 3: 1.2339, 4: 1.4821, 5: 2.0501, 6: 3.7365},
+              "kf": {2: 1.3682, 3: 1.4904, 4: 1.8447, 5: 2.8739, 6: 6.1463},
+              "mmfe": {2: 1.1312, 3: 1.1628, 4: 1.3739, 5: 1.9077, 6: 3.3198}},
+    "few_lost": {"echo-only": {2: 1.1319, 3: 1.1722, 4: 1.4679, 5: 1.9882, 6: 3.3192},
+                 "mmfe": {2: 1.1013, 3: 1.1330, 4: 1.3868, 5: 1.8901, 6: 3.0246}},
+    "many_lost": {"echo-only": {2: 1.1336, 3: 1.1761, 4: 1.4590, 5: 2.0383, 6: 3.3848},
+                  "mmfe": {2: 1.1144, 3: 1.1460, 4: 1.3914, 5: 1.9520, 6: 3.1761}},
+}
+#: Angle RMSE [deg] (az, el) by case (authors' logged results, REFERENCE.md section 1). The echo-loss rows
+#: are the SNR 0 values plus the increments the text of Sec. VI-B quotes (Echo-only +0.01/+0.02 az,
+#: +0.03/+0.04 el; MMFE +0.00 az, +0.01 el); the offset cases are only bounded (PAPER_OFFSET_MAX_DEGRADATION).
+_VISION = (0.5051, 1.6321)
+PAPER_RMSE = {
+    "snr0": {"mmfe": (0.3806, 0.7396), "echo-only": (0.5236, 0.7648), "kf": (0.8405, 0.9369),
+             "mmfe-nofuse": (0.4459, None), "vision-only": _VISION},
+    "snr-1": {"mmfe": (0.4210, 0.7360), "echo-only": (0.5823, 0.7711), "kf": (0.9943, 1.0568),
+              "mmfe-nofuse": (0.5061, None), "vision-only": _VISION},
+    "snr-2": {"mmfe": (0.4580, 0.7772), "echo-only": (0.6467, 0.8377), "kf": (1.0806, 1.1561),
+              "mmfe-nofuse": (0.5683, None), "vision-only": _VISION},
+    "few_lost": {"mmfe": (0.3806, 0.7496), "echo-only": (0.5336, 0.7948), "vision-only": _VISION},
+    "many_lost": {"mmfe": (0.3806, 0.7496), "echo-only": (0.5436, 0.8048), "vision-only": _VISION},
+}
+#: Sec. VI-B: largest RMSE increase [deg] (az, el) of the offset cases over SNR 0.
+PAPER_OFFSET_MAX_DEGRADATION = {"echo-only": (0.05, 0.03), "mmfe": (0.04, 0.03)}
+#: Sec. VI-B / Table 3: MMFE's overhead reduction [%] over Echo-only and over KF, all cases.
+PAPER_REDUCTION_VS_ECHO = (1.69, 11.15)
+PAPER_REDUCTION_VS_KF = (11.39, 45.99)
+#: Table 2: mean reduction of the steering overhead over hierarchical scanning [%] (abstract: 71 %).
+PAPER_STEERING_REDUCTION = 71.0
+
+
+# --- cases ------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Case:
+    """One condition of the study: transmit SNR [dB], echo-loss probability per window, offset mode."""
+
+    name: str
+    snr_db: float
+    echo_loss: float = 0.0
+    offset_mode: str = "none"
+
+    @property
+    def echo_key(self) -> tuple[float, str]:
+        """The echo synthesis this case needs (cases with one key share one ESI column)."""
+        return (self.snr_db, self.offset_mode)
+
+
+def parse_case(name: str, base_snr_db: float = 0.0) -> Case:
+    """``snr<X>`` (X dB), ``few_lost`` / ``many_lost`` (``train.ECHO_LOSS_FEW`` / ``_MANY`` at the base
+    SNR), ``offset_<delay|random|advance>`` (``tracker.SYNC_OFFSET_MODES`` at the base SNR)."""
+    from ..tracker import SYNC_OFFSET_MODES
+    from ..training.train import ECHO_LOSS_FEW, ECHO_LOSS_MANY
+
+    if name.startswith("snr"):
+        try:
+            return Case(name, float(name[3:]))
+        except ValueError:
+            pass
+    elif name == "few_lost":
+        return Case(name, base_snr_db, echo_loss=ECHO_LOSS_FEW)
+    elif name == "many_lost":
+        return Case(name, base_snr_db, echo_loss=ECHO_LOSS_MANY)
+    elif name.startswith("offset_") and name[7:] in SYNC_OFFSET_MODES and name[7:] != "none":
+        return Case(name, base_snr_db, offset_mode=name[7:])
+    raise ValueError(f"case {name!r}: expected snr<dB>, few_lost, many_lost or offset_<delay|random|advance>")
+
+
+def row_offsets_s(mode: str, n: int, max_offset_s: float, seed: int, flight: int) -> np.ndarray:
+    """(n,) VSI/ESI offsets [s] of one flight's rows, one ``tracker.sync_offset_s`` draw per row, seeded by
+    (seed, flight, mode)."""
+    from ..tracker import SYNC_OFFSET_MODES, sync_offset_s
+
+    if mode not in SYNC_OFFSET_MODES:
+        raise ValueError(f"offset mode: expected one of {SYNC_OFFSET_MODES}, got {mode!r}")
+    rng = np.random.default_rng((seed, flight, 3, SYNC_OFFSET_MODES.index(mode)))
+    return np.array([sync_offset_s(mode, max_offset_s, rng) for _ in range(n)], dtype=float)
+
+
+def held_out_flights(n_flights: int, fractions, seed: int) -> np.ndarray:
+    """Sorted ids of the test flights of ``datasets.split_by_flight`` over flights ``0..n_flights-1``
+    (what ``ccisac-train`` holds out when it trains on those flights)."""
+    from ..training.datasets import split_by_flight
+
+    ids = np.arange(int(n_flights))
+    return np.sort(ids[split_by_flight(ids, fractions, seed, ids)[2]])
+
+
+def select_windows(win: dict, now_rows: np.ndarray) -> dict:
+    """The windows of ``win`` (a ``datasets.mmfe_windows`` dict) whose current row is in ``now_rows``, in
+    ``now_rows``' order (ValueError naming a row that ``win`` lacks)."""
+    from ..models.robust import Window
+
+    now_rows = np.asarray(now_rows, dtype=np.int64)
+    pos = {int(r): i for i, r in enumerate(win["rows"][:, -1])}
+    missing = [int(r) for r in now_rows if int(r) not in pos]
+    if missing:
+        raise ValueError(f"windows: no window ends at table rows {missing[:5]}")
+    idx = np.array([pos[int(r)] for r in now_rows], dtype=np.int64)
+    w = win["window"]
+    return {
+        "window": Window(*(getattr(w, f.name)[idx] for f in fields(Window))),
+        **{k: v[idx] for k, v in win.items() if k != "window"},
+    }
+
+
+# --- configuration ---------------------------------------------------------------------------------
+
+def load_config() -> dict:
+    """The ``ccisac_paper`` section plus what it derives from ``ccisac_train`` / ``ccisac_simulate``."""
+    from ..training.train import load_training_config
+
+    cfg = load_training_config(node=CONFIG_NODE)
+    train, sim = load_training_config(), load_training_config(node="ccisac_simulate")
+    cfg.update({"split_fractions": tuple(train["split_fractions"]), "split_seed": int(train["seed"]),
+                "n_flights": int(sim["flights"]), "frame_stride": int(sim["frame_stride"]),
+                "scene_seed": int(sim["seed"]), "base_snr_db": float(sim["snr_db"])})
+    for c in cfg["cases"]:
+        parse_case(c)
+    return cfg
+
+
+def camera_cache_key(scene_seed: int, frame_stride: int) -> str:
+    """Hash of what the rendered camera part depends on: the scene config, the detector weights, the
+    source of the camera package (scene, renderer, detector, crops), the scene seed and the frame
+    stride (12 hex digits)."""
+    import ccisac_camera
+    from ccisac_camera.detector.infer import default_weights_path
+    from ccisac_camera.scene import SceneConfig
+
+    h = hashlib.sha256()
+    h.update(repr(SceneConfig.from_yaml(seed=scene_seed)).encode())
+    h.update(Path(default_weights_path()).read_bytes())
+    for src in sorted(Path(ccisac_camera.__file__).parent.rglob("*.py")):
+        h.update(src.read_bytes())
+    h.update(f"{scene_seed}/{frame_stride}".encode())
+    return h.hexdigest()[:12]
+
+
+# --- per-flight work (runs in the worker processes) -------------------------------------------------
+
+def _init_worker() -> None:
+    import torch
+
+    torch.set_num_threads(1)
+
+
+def _camera_part(flight: int, frame_stride: int, scene_seed: int, base_snr_db: float, path: Path) -> tuple:
+    """The flight's camera table (cached at ``path``) and the camera-side truth (truth_box, in_view)."""
+    from ..training.datasets import FrameTable
+
+    names = [f.name for f in fields(FrameTable)]
+    if path.is_file():
+        with np.load(path) as z:
+            return FrameTable(**{k: z[k] for k in names}), z["truth_box"], z["in_view"], True
+    from ccisac_camera.scene import Scene, SceneConfig
+
+    from ..training.simulate import simulate_table
+
+    table = simulate_table(1, frame_stride, scene_seed, base_snr_db, first_flight=flight, progress=False)
+    scene = Scene(SceneConfig.from_yaml(seed=scene_seed))
+    truth = [scene.truth(flight * scene.frames_per_flight + int(j) * frame_stride) for j in table.frame_index]
+    truth_box = np.array([u.box_xywh if u.in_view else (0.0, 0.0, 0.0, 0.0) for u in truth], dtype=float)
+    in_view = np.array([bool(u.in_view) for u in truth])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, truth_box=truth_box, in_view=in_view, **{k: getattr(table, k) for k in names})
+    tmp.replace(path)
+    return table, truth_box, in_view, False
+
+
+def simulate_flight(job: dict) -> dict:
+    """One flight: the camera part (cache) and the ESI of every echo key. ``job``: flight, frame_stride,
+    scene_seed, base_snr_db, cache_path, echo_keys [(snr_db, offset_mode)], max_offset_s, seed."""
+    from ..training.simulate import resimulate_echo
+
+    table, truth_box, in_view, cached = _camera_part(job["flight"], job["frame_stride"], job["scene_seed"],
+                                                     job["base_snr_db"], Path(job["cache_path"]))
+    echoes = {}
+    for snr_db, mode in job["echo_keys"]:
+        off = None if mode == "none" else row_offsets_s(mode, len(table), job["max_offset_s"], job["seed"],
+                                                        job["flight"])
+        t = resimulate_echo(table, snr_db, job["frame_stride"], job["scene_seed"], offset_s=off)
+        echoes[(snr_db, mode)] = (t.esi, t.esi_valid, np.zeros(len(table)) if off is None else off)
+    return {"flight": job["flight"], "table": table, "truth_box": truth_box, "in_view": in_view,
+            "echoes": echoes, "cached": cached}
+
+
+def evaluate_case(job: dict) -> tuple[str, dict, dict]:
+    """One case through ``tools.evaluate.evaluate`` (runs in a worker). ``job``: case, data, windows, levels."""
+    from .. import evaluation
+    from .evaluate import evaluate
+
+    case: Case = job["case"]
+    data, win = job["data"], job["windows"]
+    m, raw = evaluate(data, tuple(job["levels"]), windows=win)
+    t = data["table"]
+    w = win["window"]
+    hist = np.unique(win["rows"][:, :-1]) if len(win["rows"]) else np.zeros(0, np.int64)
+    ok = hist[t.esi_valid[hist]]
+    m["case"] = {"name": case.name, "snr_db": case.snr_db, "echo_loss": case.echo_loss,
+                 "offset_mode": case.offset_mode, "offset_max_s": job["max_offset_s"]}
+    m["windows"] = int(w.batch)
+    m["esi_valid_fraction"] = float(len(ok) / len(hist)) if len(hist) else None
+    m["esi_rmse_deg"] = evaluation.rmse_deg(t.esi[ok, 0], t.esi[ok, 1], t.truth[ok, 0], t.truth[ok, 1])
+    m["imputed_echo_fraction"] = float(np.mean(~w.esi_valid)) if w.batch else None
+    return case.name, m, raw
+
+
+# --- the study ---------------------------------------------------------------------------------------
+
+class _InProcess(contextlib.AbstractContextManager):
+    """``--workers 1``: the pool's ``map`` in this process (same results, easier to debug)."""
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    @staticmethod
+    def map(fn, iterable):
+        return map(fn, iterable)
+
+
+def run_study(out: Path, *, quick: bool = False, flights: list[int] | None = None, cases=None, workers=None,
+              complexity_runs: int | None = None, progress: bool = True) -> dict:
+    """The whole study into ``out``; returns ``{"paper": case -> metrics, "run": run info}``."""
+    import torch
+    from tqdm import tqdm
+
+    from ccisac_camera.scene import SceneConfig
+
+    from ..models.weights import load_weights
+    from ..training import datasets
+    from ..training.simulate import add_vsi
+    from ..training.train import drop_echoes
+    from . import evaluate as ev
+
+    t_start = time.perf_counter()
+    torch.set_num_threads(1)
+    cfg = load_config()
+    case_names = list(cases or cfg["cases"])
+    the_cases = [parse_case(c, cfg["base_snr_db"]) for c in case_names]
+    held = held_out_flights(cfg["n_flights"], cfg["split_fractions"], cfg["split_seed"])
+    if flights is None:
+        flights = held[: int(cfg["quick_flights"])] if quick else held
+    flights = [int(f) for f in flights]
+    if not flights:
+        raise ValueError("flights: expected at least one flight")
+    levels = tuple(int(s) for s in cfg["levels"])
+    workers = int(workers or cfg["workers"])
+    scene_cfg = SceneConfig.from_yaml(seed=cfg["scene_seed"])
+    max_offset_s = float(cfg["offset_max_frames"]) / scene_cfg.fps
+    key = camera_cache_key(cfg["scene_seed"], cfg["frame_stride"])
+    cache = out / "cache"
+    echo_keys = sorted({c.echo_key for c in the_cases} | {(cfg["base_snr_db"], "none")})
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [{"flight": f, "frame_stride": cfg["frame_stride"], "scene_seed": cfg["scene_seed"],
+             "base_snr_db": cfg["base_snr_db"], "cache_path": str(cache / f"camera_{key}_f{f:04d}.npz"),
+             "echo_keys": echo_keys, "max_offset_s": max_offset_s, "seed": int(cfg["seed"])} for f in flights]
+
+    if workers > 1:
+        import multiprocessing
+
+        pool_cm = ProcessPoolExecutor(max_workers=workers, initializer=_init_worker,
+                                      mp_context=multiprocessing.get_context("spawn"))
+    else:
+        pool_cm = _InProcess()
+    with pool_cm as pool:
+        per_flight = list(tqdm(pool.map(simulate_flight, jobs), total=len(jobs), desc="simulate flights",
+                               unit="flight", disable=not progress, file=sys.stderr))
+        t_sim = time.perf_counter() - t_start
+        per_flight.sort(key=lambda r: r["flight"])
+        camera = datasets.FrameTable.concatenate([r["table"] for r in per_flight])
+        truth_box = np.concatenate([r["truth_box"] for r in per_flight])
+        in_view = np.concatenate([r["in_view"] for r in per_flight])
+        add_vsi(camera, load_weights("v2eda")[0])
+        tables = {}
+        for k in echo_keys:
+            t = camera.select(np.ones(len(camera), bool))
+            t.esi[:] = np.concatenate([r["echoes"][k][0] for r in per_flight])
+            t.esi_valid[:] = np.concatenate([r["echoes"][k][1] for r in per_flight])
+            tables[k] = t
+        base = datasets.mmfe_windows(tables[(cfg["base_snr_db"], "none")], complete=True)
+        now_rows = base["rows"][:, -1]
+        if not len(now_rows):
+            raise ValueError(f"flights {flights}: no complete 7-frame window in the FoV (too few frames?)")
+        eval_jobs = []
+        for case in the_cases:
+            table = tables[case.echo_key]
+            win = select_windows(datasets.mmfe_windows(table, complete=False), now_rows)
+            if case.echo_loss > 0:
+                # ccisac-train eval's seeds: few -> seed, many -> seed + 1
+                loss_seed = int(cfg["seed"]) + (0 if case.name == "few_lost" else 1)
+                win["window"] = drop_echoes(win["window"], case.echo_loss, loss_seed)
+            data = {"table": table, "truth_box": truth_box, "in_view": in_view, "beams": [], "snr_db": []}
+            eval_jobs.append({"case": case, "data": data, "windows": win, "levels": levels,
+                              "max_offset_s": max_offset_s})
+        results = list(tqdm(pool.map(evaluate_case, eval_jobs), total=len(eval_jobs), desc="evaluate cases",
+                            unit="case", disable=not progress, file=sys.stderr))
+    t_eval = time.perf_counter() - t_start - t_sim
+    paper = {name: ev.clean(m) for name, m, _ in results}
+    raws = {name: raw for name, _, raw in results}
+    (out / "paper.json").write_text(json.dumps(paper, indent=2, allow_nan=False) + "\n")
+
+    # figures, complexity, coherence
+    for name in case_names:
+        d = out / "figures" / name
+        d.mkdir(parents=True, exist_ok=True)
+        ev.write_figures(paper[name], raws[name], d, live=False)
+    write_rmse_figure(paper, out / "fig9_rmse_by_case.png")
+    from . import coherence, complexity
+
+    runs = int(complexity_runs or (cfg["quick_complexity_runs"] if quick else cfg["complexity_runs"]))
+    comp = {name: complexity.measure(name, runs) for name in complexity.REPORTED}
+    (out / "complexity.json").write_text(json.dumps({"runs": runs, "models": comp}, indent=2) + "\n")
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        coherence.main(["--out", str(out)])
+    run = {"flights": flights, "held_out_flights": [int(f) for f in held], "quick": quick, "cases": case_names,
+           "frames": len(camera), "windows": int(len(now_rows)), "levels": list(levels), "workers": workers,
+           "camera_cache": {"key": key, "hits": sum(r["cached"] for r in per_flight), "flights": len(per_flight)},
+           "max_offset_s": max_offset_s, "seed": int(cfg["seed"]), "frame_stride": cfg["frame_stride"],
+           "fps": float(scene_cfg.fps),
+           "complexity_runs": runs, "coherence": buf.getvalue().strip().splitlines(),
+           "seconds": {"simulate": round(t_sim, 1), "evaluate": round(t_eval, 1),
+                       "total": round(time.perf_counter() - t_start, 1)}}
+    write_report(paper, comp, run, out)
+    run["seconds"]["total"] = round(time.perf_counter() - t_start, 1)
+    (out / "run.json").write_text(json.dumps(run, indent=2) + "\n")
+    return {"paper": paper, "run": run}
+
+
+# --- figures --------------------------------------------------------------------------------------
+
+def write_rmse_figure(paper: dict, path: Path) -> None:
+    """Fig. 9 analogue: azimuth / elevation RMSE of every method in every case (bars)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .evaluate import METHODS
+
+    cases = list(paper)
+    fig, ax = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
+    width = 0.8 / len(METHODS)
+    for j, comp in enumerate(("az", "el")):
+        for i, name in enumerate(METHODS):
+            vals = [paper[c]["rmse_deg"].get(name, {}).get(comp) for c in cases]
+            ax[j].bar(np.arange(len(cases)) + i * width, [np.nan if v is None else v for v in vals], width,
+                      label=name)
+        ax[j].set(ylabel=f"{'azimuth' if comp == 'az' else 'elevation'} RMSE [deg]", yscale="log")
+    ax[1].set_xticks(np.arange(len(cases)) + 0.4 - width / 2, cases, fontsize=8)
+    ax[0].legend(fontsize=7, ncol=len(METHODS))
+    fig.tight_layout()
+    fig.savefig(path, dpi=80)
+    plt.close(fig)
+
+
+# --- the generated text ----------------------------------------------------------------------------
+
+def ordering_holds(values: dict, order) -> bool | None:
+    """Whether ``values[order[0]] < values[order[1]] < ...`` (None when a value is missing)."""
+    v = [values.get(k) for k in order]
+    if any(x is None for x in v):
+        return None
+    return all(a < b for a, b in zip(v, v[1:]))
+
+
+def reduction_pct(ours, baseline):
+    """(ours - baseline) / baseline in %, None when a value is missing or the baseline is 0."""
+    if ours is None or baseline is None or baseline == 0:
+        return None
+    return 100.0 * (ours - baseline) / baseline
+
+
+def _fmt(v, nd=4):
+    return "–" if v is None else f"{v:.{nd}f}"
+
+
+def _count(flags) -> tuple[int, int]:
+    known = [f for f in flags if f is not None]
+    return sum(known), len(known)
+
+
+def steering_text(m: dict) -> str:
+    so = m["steering_overhead"]
+    red = {k: reduction_pct(v["v2eda"], v["hierarchical"]) for k, v in so.items()}
+    known = [r for r in red.values() if r is not None]
+    if not known:
+        return "No frame had a VSI, so the steering overhead is not measured."
+    mean = -float(np.mean(known))
+    fewer = f"{mean:.1f} % fewer" if mean >= 0 else f"{-mean:.1f} % more"
+    grows = ordering_holds({k: v["v2eda"] for k, v in so.items()}, list(so))
+    i1 = m["hit_rates"].get("s2", {}).get("I1")
+    miss6 = m["hit_rates"].get("s6", {}).get("miss")
+    return (f"V2EDA-guided steering scans on average {fewer} beams than hierarchical scanning over "
+            f"s = {', '.join(k[1:] for k in so)} (paper: {PAPER_STEERING_REDUCTION:.0f} % fewer; reduction per level "
+            + ", ".join(f"{k} {_fmt(-r if r is not None else None, 1)} %" for k, r in red.items())
+            + f"). The cost {'grows strictly' if grows else 'does not grow strictly'} with s "
+            f"(paper: it grows, as the beams narrow). The VSI's own beam (I1) is hit in {_fmt(i1, 3)} of the frames "
+            f"at s = 2 (paper 0.89), and {_fmt(miss6, 3)} are missed by I1..I4 at s = 6 (paper 0.076). "
+            f"The VSI's RMSE (az {_fmt(m['rmse_deg'].get('vsi-recorded', {}).get('az'), 3)}, el "
+            f"{_fmt(m['rmse_deg'].get('vsi-recorded', {}).get('el'), 3)} deg) sets these rates: the beams' cells "
+            f"(width pi / 2^s in psi) halve per level, so the same VSI error costs more scans at larger s.")
+
+
+def rmse_case_text(name: str, m: dict, base: dict | None) -> str:
+    r = {k: v for k, v in m["rmse_deg"].items()}
+    parts = []
+    for comp, label in (("az", "azimuth"), ("el", "elevation")):
+        vals = {k: r.get(k, {}).get(comp) for k in ORDER_RMSE}
+        ok = ordering_holds(vals, ORDER_RMSE)
+        paper = PAPER_RMSE.get(name, {})
+        pv = {k: (paper.get(k) or (None, None))[0 if comp == "az" else 1] for k in ORDER_RMSE}
+        pok = ordering_holds(pv, ORDER_RMSE)
+        verdict = "is unknown" if ok is None else "holds" if ok else "does not hold"
+        parts.append(f"{label}: MMFE < Echo-only < KF {verdict}"
+                     f" ({', '.join(f'{k} {_fmt(v)}' for k, v in vals.items())} deg"
+                     + ("" if pok is None else f"; paper {'holds' if pok else 'does not hold'}") + ")")
+    txt = "; ".join(parts) + "."
+    if base is not None and name != "snr0":
+        deltas = []
+        for k in ("mmfe", "echo-only", "kf"):
+            a, b = r.get(k, {}), base["rmse_deg"].get(k, {})
+            if None not in (a.get("az"), b.get("az"), a.get("el"), b.get("el")):
+                deltas.append(f"{k} {a['az'] - b['az']:+.4f} / {a['el'] - b['el']:+.4f}")
+        if deltas:
+            txt += " Change over snr0 (az / el, deg): " + ", ".join(deltas) + "."
+        if name.startswith("offset_"):
+            txt += (" Paper: at most +" + ", +".join(f"{v[0]:.2f} / {v[1]:.2f} ({k})"
+                                                  for k, v in PAPER_OFFSET_MAX_DEGRADATION.items()) + " deg.")
+    return txt
+
+
+def overhead_text(paper: dict) -> str:
+    """MMFE's reduction over Echo-only / KF over every case and level, and the orderings in beams."""
+    vs_echo, vs_kf, order = [], [], []
+    for m in paper.values():
+        to = m["tracking_overhead"]
+        for k in to.get("mmfe", {}):
+            mm, eo, kf = to["mmfe"].get(k), to.get("echo-only", {}).get(k), to.get("kf", {}).get(k)
+            if (r := reduction_pct(mm, eo)) is not None:
+                vs_echo.append(-r)
+            if (r := reduction_pct(mm, kf)) is not None:
+                vs_kf.append(-r)
+            order.append(None if None in (mm, eo, kf) else (mm <= eo <= kf))
+    held, n = _count(order)
+    rng = lambda v: f"{min(v):.2f} .. {max(v):.2f} %" if v else "–"  # noqa: E731
+    return (f"Over all {len(paper)} cases and the levels, MMFE's tracking overhead is lower than Echo-only's by "
+            f"{rng(vs_echo)} (paper {PAPER_REDUCTION_VS_ECHO[0]} .. {PAPER_REDUCTION_VS_ECHO[1]} %; negative = MMFE "
+            f"scans more) and lower than KF's by {rng(vs_kf)} (paper {PAPER_REDUCTION_VS_KF[0]} .. "
+            f"{PAPER_REDUCTION_VS_KF[1]} %). The ordering MMFE <= Echo-only <= KF in beams scanned holds in {held} of "
+            f"{n} (case, level) cells (paper: in all of them).")
+
+
+def why_text(paper: dict, sample_interval_s: float | None = None) -> str:
+    """Explanations that follow from the measured accuracies. ``sample_interval_s``: time between samples."""
+    b = paper.get("snr0") or next(iter(paper.values()))
+    r = b["rmse_deg"]
+    esi, vsi = b.get("esi_rmse_deg", {}), r.get("vsi-recorded", {})
+    L = []
+    if None not in (esi.get("az"), vsi.get("az")):
+        ratio = vsi["az"] / max(esi["az"], 1e-9)
+        better = f"{ratio:.1f}x more" if ratio >= 1 else f"{1 / max(ratio, 1e-9):.1f}x less"
+        L.append(f"The ESI of our echo chain (2-D MUSIC after CFAR) has RMSE az {_fmt(esi['az'])} / el "
+                 f"{_fmt(esi.get('el'))} deg against the truth (history frames of the windows), the VSI az "
+                 f"{_fmt(vsi['az'])} / el {_fmt(vsi.get('el'))} deg (every frame with a VSI): the echo is {better} "
+                 "accurate in azimuth. "
+                 + ("With an echo that much better than vision, fusing the VSI can add little, so MMFE cannot gain "
+                    "much over Echo-only. "
+                    if ratio > 3 else
+                    "The two modalities are of comparable accuracy, the regime where fusion can help. "))
+    eo, mm = r.get("echo-only", {}).get("az"), r.get("mmfe", {}).get("az")
+    pe, pm = PAPER_RMSE["snr0"]["echo-only"][0], PAPER_RMSE["snr0"]["mmfe"][0]
+    if None not in (eo, mm):
+        txt = f"Our Echo-only azimuth RMSE is {eo / pe:.2f}x the paper's and MMFE's {mm / pm:.2f}x"
+        if esi.get("az") is not None and esi["az"] > 0:
+            step = "" if sample_interval_s is None else f" {sample_interval_s * 1e3:.0f} ms"
+            txt += (f"; Echo-only's error is {eo / esi['az']:.1f}x that of the ESI it is fed, the rest being the "
+                    f"prediction of the next sample ({step.strip() or 'one interval'} ahead) from the history")
+        L.append(txt + ".")
+    snr = [c for c in ("snr0", "snr-1", "snr-2") if c in paper]
+    if len(snr) > 1:
+        grows = {k: ordering_holds({c: paper[c]["rmse_deg"].get(k, {}).get("az") for c in snr}, snr)
+                 for k in ("echo-only", "mmfe", "kf")}
+        ev = [paper[c].get("esi_rmse_deg", {}).get("az") for c in snr]
+        fr = [paper[c].get("esi_valid_fraction") for c in snr]
+        L.append("Lowering the transmit SNR (" + ", ".join(snr) + ") changes the ESI azimuth RMSE "
+                 + " -> ".join(_fmt(v) for v in ev) + " deg and the fraction of valid echoes "
+                 + " -> ".join(_fmt(v, 3) for v in fr) + "; the tracking azimuth RMSE grows strictly with falling "
+                 "SNR for " + (", ".join(k for k, g in grows.items() if g) or "no method")
+                 + " (paper: for every method).")
+    offs = [c for c in ("offset_delay", "offset_random", "offset_advance") if c in paper]
+    if len(offs) > 1:
+        best = {}
+        for comp in ("az", "el"):
+            for k in ("mmfe", "echo-only"):
+                vals = {c: paper[c]["rmse_deg"].get(k, {}).get(comp) for c in offs}
+                if None not in vals.values():
+                    best[(comp, k)] = min(vals, key=vals.get)[7:]
+        if best:
+            L.append("Among the offsets, the lowest RMSE is at: " + ", ".join(
+                f"{k} {'azimuth' if comp == 'az' else 'elevation'} {mode}" for (comp, k), mode in best.items())
+                + " (paper: azimuth benefits from echo delay, elevation from echo advance).")
+    lost = [c for c in ("few_lost", "many_lost") if c in paper]
+    if lost:
+        frac = ", ".join(f"{c} {_fmt(paper[c].get('imputed_echo_fraction'), 3)}" for c in lost)
+        worst = {k: max((paper[c]["rmse_deg"].get(k, {}).get("az") or 0.0) - (b["rmse_deg"].get(k, {}).get("az")
+                                                                              or 0.0) for c in lost)
+                 for k in ("mmfe", "echo-only")}
+        robust = worst["mmfe"] <= worst["echo-only"]
+        L.append(f"The echo-loss cases impute a fraction {frac} of the history echoes (one echo in 0.2 / 0.9 of "
+                 f"the windows, the authors' protocol). The largest azimuth increase is {worst['mmfe']:+.4f} deg for "
+                 f"MMFE and {worst['echo-only']:+.4f} deg for Echo-only: MMFE is "
+                 + ("the more robust, as in the paper (+0.00 vs +0.02)." if robust else
+                    "the less robust, unlike the paper (+0.00 vs +0.02): its modality-aware imputation puts the VSI "
+                    "of the lost step in the azimuth, so a VSI less accurate than the ESI (above) hurts it."))
+    return " ".join(x.strip() for x in L)
+
+
+def write_report(paper: dict, comp: dict, run: dict, out: Path) -> None:
+    """``out/report.md``: the results section, ours beside the paper's, the text generated from the numbers."""
+    from . import evaluate as ev
+    from .complexity import PAPER_TABLE1
+
+    cases = list(paper)
+    base_name = "snr0" if "snr0" in paper else cases[0]
+    base = paper[base_name]
+    flights = run["flights"]
+    L = ["# CC-ISAC study of Sec. VI (ccisac-paper)", "",
+         f"Held-out flights of the default scenario: {len(flights)} ({', '.join(map(str, flights))}), "
+         f"{run['frames']} frames (camera frame stride {run['frame_stride']}), {run['windows']} complete 7-frame "
+         f"windows evaluated in every case; codebook levels s = {', '.join(map(str, run['levels']))}; study seed "
+         f"{run['seed']}; VSI/ESI offsets up to t = {1e3 * run['max_offset_s']:.2f} ms (half a frame). "
+         f"{'QUICK run (few flights): wide error bars. ' if run['quick'] else ''}"
+         + ("The flights are the test part of the by-flight split the shipped weights were trained with, so no "
+            "model has seen them. " if set(flights) <= set(run["held_out_flights"]) else
+            f"**{len(set(flights) - set(run['held_out_flights']))} of these flights are not held out: the models may "
+            "have trained on them.** ")
+         + "Our world is synthetic (renderer, detector, echo simulator), not DeepSense 6G: compare "
+         "orderings and trends, not absolute values.", "",
+         "Cases: " + "; ".join(
+             f"`{c}`: SNR {paper[c]['case']['snr_db']:g} dB"
+             + (f", echo loss p = {paper[c]['case']['echo_loss']:g}" if paper[c]['case']['echo_loss'] else "")
+             + (f", offset {paper[c]['case']['offset_mode']}" if paper[c]['case']['offset_mode'] != "none" else "")
+             for c in cases) + ".", ""]
+
+    L += ["## A. Vision-assisted beam steering (Task B)", "",
+          f"The VSI does not depend on the echo, so steering is the same in every case (from `{base_name}`).", ""]
+    L += ev.steering_section(base, "### Table 2: mean beams scanned") + [""]
+    L += ev.hit_rate_section(base, "### Fig. 10: hit rates of the VSI") + ["", steering_text(base), ""]
+    v = {k: base["rmse_deg"].get(k, {}) for k in ev.V2EDA_MODELS}
+    best = min((k for k in v if v[k].get("az") is not None), key=lambda k: v[k]["az"] + v[k]["el"], default=None)
+    L += ["### V2EDA and its ablations (Fig. 7)", "", "| model | n | az RMSE [deg] | el RMSE [deg] |",
+          "|---|---|---|---|"]
+    L += [f"| {k} | {x.get('n', 0)} | {_fmt(x.get('az'))} | {_fmt(x.get('el'))} |" for k, x in v.items()]
+    L += ["", f"Lowest az + el RMSE: {best} (paper: the full V2EDA, with real cross-attention, beats its ablations)"
+          + (", as in the paper." if best == "v2eda" else ", unlike the paper.") if best else "No V2EDA sample.", ""]
+
+    L += ["## B. Tracking accuracy (Task C, Fig. 8-9)", "",
+          "| method | " + " | ".join(f"{c} az / el" for c in cases) + " |", "|---|" + "---|" * len(cases)]
+    for name in ev.METHODS:
+        cells = []
+        for c in cases:
+            r = paper[c]["rmse_deg"].get(name, {})
+            p = PAPER_RMSE.get(c, {}).get(name)
+            cells.append(f"{_fmt(r.get('az'), 3)} / {_fmt(r.get('el'), 3)}"
+                         + ("" if p is None else f" ({_fmt(p[0], 3)} / {_fmt(p[1], 3)})"))
+        L.append(f"| {name} | " + " | ".join(cells) + " |")
+    L += ["", "RMSE [deg], ours (paper's in brackets where it gives them). "]
+    for c in cases:
+        L += [f"- `{c}`: {rmse_case_text(c, paper[c], base)}"]
+    L += ["", "## C. Tracking overhead (Table 3)", "", overhead_text(paper), ""]
+    for c in cases:
+        pap = {k: v for k, v in PAPER_TABLE3.get(c, {}).items()}
+        L += ev.tracking_section(paper[c], f"### `{c}`: mean beams scanned", paper=pap) + [""]
+    L += ["## D. Communication time recovered (Fig. 11)", "", f"From `{base_name}`.", ""]
+    L += ev.comm_section(base) + [""]
+    L += ["## E. Complexity (Table 1)", "", f"Batch 1, one thread, frozen TorchScript, {run['complexity_runs']} timed "
+          "calls (`ccisac-complexity`).", "",
+          "| model | params (paper) | FLOPs (paper) | latency ms (paper) |", "|---|---|---|---|"]
+    for name, r in comp.items():
+        p = PAPER_TABLE1.get(name, {})
+        L.append(f"| {name} | {r['params']} ({p.get('params', '–')}) | {r['flops']} ({p.get('flops') or '–'}) | "
+                 f"{r['latency_ms_mean']:.3f} ({p.get('latency_ms', '–')}) |")
+    L += ["", "## F. Coherence time (Fig. 4)", "", "`coherence_d100.png`, `coherence_d200.png`:", ""]
+    L += [f"- {line.replace(str(out) + '/', '')}" for line in run["coherence"]]
+    L += ["", "## G. What matches, what does not, and why", "",
+          why_text(paper, run["frame_stride"] / run["fps"]), "",
+          f"Wall time: {run['seconds']['total']:.0f} s (simulation {run['seconds']['simulate']:.0f} s, evaluation "
+          f"{run['seconds']['evaluate']:.0f} s) with {run['workers']} workers; camera cache "
+          f"{run['camera_cache']['hits']} of {run['camera_cache']['flights']} flights.", ""]
+    (out / "report.md").write_text("\n".join(L) + "\n")
+
+
+# --- CLI ----------------------------------------------------------------------------------------------
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = load_config()
+    ap = argparse.ArgumentParser(prog="ccisac-paper", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=Path, required=True, help="output directory (created; DIR/cache is reused)")
+    ap.add_argument("--quick", action="store_true", help=f"the first {cfg['quick_flights']} held-out flights only")
+    ap.add_argument("--flights", type=int, nargs="+", default=None, help="these flight ids instead (any flights)")
+    ap.add_argument("--cases", nargs="+", default=None, choices=ALL_CASES, help="a subset of the cases")
+    ap.add_argument("--workers", type=int, default=int(cfg["workers"]))
+    ap.add_argument("--complexity-runs", type=int, default=None)
+    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    args = ap.parse_args(argv)
+    if args.workers < 1:
+        ap.error("--workers must be >= 1")
+    res = run_study(args.out, quick=args.quick, flights=args.flights, cases=args.cases, workers=args.workers,
+                    complexity_runs=args.complexity_runs, progress=not args.quiet)
+    run, paper = res["run"], res["paper"]
+    mm = {c: paper[c]["rmse_deg"].get("mmfe", {}) for c in paper}
+    print(f"ccisac-paper: {len(run['flights'])} flights, {run['frames']} frames, {run['windows']} windows, "
+          f"{len(paper)} cases in {run['seconds']['total']:.0f} s -> {args.out}: paper.json, report.md, run.json, "
+          "complexity.json, figures/; MMFE az RMSE " + ", ".join(f"{c} {_fmt(v.get('az'), 3)}" for c, v in mm.items()))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
