@@ -116,7 +116,7 @@ def test_bs_node_tracks_a_uav_given_truth_and_vsi(ros_context, spin, processes):
     spin(src)
     proc = processes.start(exe("ccisac_bs", "bs_node"), "--ros-args", "-p", "codebook.level:=4")
     assert wait_for_subscribers(pub_v, timeout_s=30.0), processes.output(proc)
-    theta, phi, d = math.radians(128.0), math.radians(42.0), 140.0
+    theta, phi, d = math.radians(128.0), math.radians(42.0), 100.0
     bad = convert.vsi_to_msg(VSI(5, True, theta, phi, 0.9))
     bad.position[1] = float("nan")
     pub_v.publish(bad)  # hostile input: counted as rejected, the node carries on
@@ -136,3 +136,32 @@ def test_bs_node_tracks_a_uav_given_truth_and_vsi(ros_context, spin, processes):
         abs(e.theta_rad - (theta + 0.002 * i)) for i, e in enumerate(convert.esi_from_msg(m) for m in esis.wait(15))
     ]
     assert np.median(errs) < math.radians(1.0)
+
+
+def test_bs_node_searches_around_a_late_vsi_when_no_target_is_known(ros_context, spin, processes):
+    # A camera host that lags: every VSI arrives after its slot ran (vsi_wait_s expired). The next
+    # slot, with no VSI of its own and no target known, searches around the late one instead of idling.
+    from rclpy.node import Node
+
+    src = Node("src", context=ros_context)
+    pub_t = src.create_publisher(topics.TRUTH.msg_class, topics.TRUTH.name, topics.TRUTH.qos.to_rclpy())
+    pub_v = src.create_publisher(topics.VSI.msg_class, topics.VSI.name, topics.VSI.qos.to_rclpy())
+    beams = Collector(src, topics.BEAM)
+    spin(src)
+    proc = processes.start(exe("ccisac_bs", "bs_node"), "--ros-args", "-p", "codebook.level:=4",
+                           "-p", "vsi_wait_s:=0.05")
+    assert wait_for_subscribers(pub_v, timeout_s=30.0), processes.output(proc)
+    theta, phi, d = math.radians(128.0), math.radians(42.0), 100.0
+    n = 6
+    for k in range(n):
+        stamp = 1_000_000_000 + k * 33_333_333
+        pub_t.publish(convert.truth_to_msgs(UAVTruth(stamp, tuple(frames.bs_polar_to_enu(theta, phi, d)),
+                                                     (0.0, 0.0, 0.0)))[0])
+        time.sleep(0.3)  # the slot runs without its VSI ...
+        pub_v.publish(convert.vsi_to_msg(VSI(stamp, True, theta + 0.01, phi - 0.01, 0.9)))  # ... which comes late
+        time.sleep(0.05)
+    got = [convert.beam_from_msg(m) for m in beams.wait(n, timeout_s=30.0)]
+    assert len(got) == n, processes.output(proc)
+    assert got[0].phase.name == "IDLE"  # nothing known yet, no VSI: no scan
+    assert got[1].phase.name == "SEARCH" and got[1].hit, got  # around the late VSI of frame 0
+    assert all(b.phase.name == "TRACK" for b in got[2:]), got

@@ -6,7 +6,11 @@ CFAR, MUSIC) and the predictor :class:`ccisac_bs.models.robust.Predictor`.
 
 Timing. The slot of frame k runs when the VSI of frame k has arrived, or ``vsi_wait_s``
 after the truth of frame k arrived without it (vision missing: the tracker falls back to
-Echo-only). Slots run in frame order. The echo of every illuminated beam is synthesised
+Echo-only). Slots run in frame order. A VSI that arrives after its slot ran (a loaded camera
+host) is kept: while no target is known (IDLE / LOST), the next slot without a VSI of its own
+searches around it if it is at most ``late_vsi_max_age_s`` older than that slot (the direction
+moves well under one beam in that time: coherence time, Sec. III-D); otherwise a BS without
+history would stay idle as long as the camera lags. The echo of every illuminated beam is synthesised
 from the UAV's *true* state at the slot instant (``/ccisac/truth``), shifted by the
 synchronisation offset of the robustness study (``sync_offset_mode``: none | delay
 [-t, 0] | random [-t, t] | advance [0, t], t = ``sync_offset_max_s``), propagated at the
@@ -41,7 +45,7 @@ from ccisac_msgs_py.node_runtime import (
     node_defaults,
     node_main,
 )
-from ccisac_msgs_py.types import Method, UAVTruth
+from ccisac_msgs_py.types import Method, Phase, UAVTruth
 
 from . import physics_config as pc
 from .echo import EchoTarget
@@ -53,6 +57,7 @@ PHYSICS_PREFIXES = ("echo.", "radar.", "music.", "codebook.", "scan.")
 NODE_PARAMS = (
     Param("method", "tracking predictor", choices=tuple(m.cli_name for m in Method)),
     Param("vsi_wait_s", "bounded wait for a frame's VSI after its truth [s]", lo=0.0, hi=1.0),
+    Param("late_vsi_max_age_s", "oldest late VSI a search slot may use [s] (0 = never)", lo=0.0, hi=1.0),
     Param(
         "sync_offset_mode",
         "VSI/ESI time offset of the robustness study",
@@ -103,6 +108,8 @@ class BsNode(Node):
         )
         self.rng = np.random.default_rng(int(p["seed"]))
         self.vsi_wait_s = float(p["vsi_wait_s"])
+        self.late_vsi_max_age_ns = int(round(float(p["late_vsi_max_age_s"]) * 1e9))
+        self.late_vsi = None  # the newest valid VSI that arrived after its slot
         self.offset_mode = p["sync_offset_mode"]
         self.offset_max_s = float(p["sync_offset_max_s"])
         self.echo_loss_rate = float(p["echo_loss_rate"])
@@ -178,6 +185,8 @@ class BsNode(Node):
             return
         if vsi.stamp_ns <= self.last_slot_stamp:
             self.diag.count("late_vsi")
+            if vsi.valid and (self.late_vsi is None or vsi.stamp_ns > self.late_vsi.stamp_ns):
+                self.late_vsi = vsi
             return
         self.vsi[vsi.stamp_ns] = vsi
         if len(self.vsi) > self.truth_buffer:
@@ -201,7 +210,18 @@ class BsNode(Node):
             vsi = self.vsi.pop(stamp, None)
             if vsi is None:
                 self.diag.count("vsi_missing")
+                vsi = self._late_vsi_for_search(stamp)
             self._slot(stamp, truth, vsi)
+
+    def _late_vsi_for_search(self, stamp: int):
+        """The kept late VSI, if no target is known and it is recent enough (module docstring)."""
+        late = self.late_vsi
+        if late is None or self.tracker.phase not in (Phase.IDLE, Phase.LOST):
+            return None
+        if not 0 <= stamp - late.stamp_ns <= self.late_vsi_max_age_ns:
+            return None
+        self.diag.count("late_vsi_used")
+        return late
 
     def _slot(self, stamp: int, truth: UAVTruth, vsi) -> None:
         t0 = time.perf_counter()

@@ -42,6 +42,7 @@ bs_node:
     # --- the node (bs_node.py): tracking, timing, fault injection -------------------------
     method: "mmfe"                       # mmfe | echo-only | kf | mmfe-nofuse | vision-only (paper Sec. VI-B)
     vsi_wait_s: 0.1                      # bounded wait for a frame's VSI after its truth [s] (camera + V2EDA latency)
+    late_vsi_max_age_s: 0.2              # a VSI that missed its slot may still steer a search this long after it [s] (bs_node docstring)
     sync_offset_mode: "none"             # none | delay [-t,0] | random [-t,t] | advance [0,t] (Sec. VI-B)
     sync_offset_max_s: 0.0166667         # t = half a frame period at 30 fps
     echo_loss_rate: 0.0                  # P(slot's echo lost): few = 0.2, many = 0.9 (Sec. VI-B)
