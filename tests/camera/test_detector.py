@@ -17,6 +17,9 @@ def test_forward_shapes():
     assert net.coarse(x).shape == (2, 1, model.COARSE_INPUT_HW[0] // 8, model.COARSE_INPUT_HW[1] // 8)
     score, box = net.refine(torch.zeros(5, 3, model.PATCH_PX, model.PATCH_PX))
     assert score.shape == (5,) and box.shape == (5, 4)
+    dense = net.refine.forward_dense(torch.zeros(5, 3, model.PATCH_PX, model.PATCH_PX))
+    assert dense["edge_logits"].shape == (5, 4, model.EDGE_BINS)
+    assert dense["mask_logits"].shape == (5, model.PATCH_PX // 2, model.PATCH_PX // 2)
     rgb = np.zeros((540, 960, 3), np.uint8)
     assert model.TwoStageDetector.coarse_input(rgb).shape == (1, 3, *model.COARSE_INPUT_HW)
     assert model.TwoStageDetector.patch_at(rgb, 3.0, 530.0).shape == (96, 96, 3)
@@ -141,3 +144,63 @@ def test_summarise_size_and_visibility_breakdown():
     assert res["by_short_side_px"]["6-10"]["recall"] == 1.0 and res["by_short_side_px"]["20-40"]["recall"] == 0.0
     assert set(res["by_visible_fraction"]) == {"0.99-1", "0.3-0.6"}
     assert res["by_visible_fraction"]["0.3-0.6"]["median_iou"] == pytest.approx(0.2)
+
+
+def test_dense_box_head_targets_decode_to_the_box():
+    """A two-hot edge distribution (the DFL target) decodes to the true box; the mask covers the box area."""
+    tgt = torch.tensor([[0.3, -0.2, 24 / 16, 4 / 16], [-1.0, 0.5, 6 / 16, 7 / 16]])
+    pos = model.edge_positions_px()
+    assert len(pos) == model.EDGE_BINS and float(pos[1] - pos[0]) == model.EDGE_BIN_PX
+    edges = train._edges_px(tgt)
+    u = (edges - pos[0]) / model.EDGE_BIN_PX
+    lo = u.floor().long()
+    w = lo + 1 - u
+    p = torch.zeros(2, 4, model.EDGE_BINS)
+    p.scatter_(2, lo[..., None], w[..., None])
+    p.scatter_add_(2, (lo + 1)[..., None], (1 - w)[..., None])
+    assert torch.allclose((p * pos).sum(2), edges, atol=1e-4)
+    logits = torch.log(p + 1e-12)
+    good, bad = train.edge_dfl_loss(logits, tgt), train.edge_dfl_loss(logits.flip(2), tgt)
+    assert good < bad
+    mask = train.box_mask_target(tgt)
+    assert mask.shape == (2, train.MASK_CELLS, train.MASK_CELLS)
+    assert float(mask[0].sum()) * model.EDGE_BIN_PX**2 == pytest.approx(24 * 4, rel=1e-4)
+
+
+def test_load_compatible_takes_the_score_row_of_the_earlier_refiner():
+    net = model.TwoStageDetector()
+    state = {k: v.clone() for k, v in net.state_dict().items()}
+    state["refine.mlp.3.weight"] = torch.randn(5, 128)
+    state["refine.mlp.3.bias"] = torch.randn(5)
+    del state["refine.fuse.0.weight"]
+    fresh = model.load_compatible(net, state)
+    assert fresh == ["refine.fuse.0.weight"]
+    assert torch.equal(net.state_dict()["refine.mlp.3.weight"], state["refine.mlp.3.weight"][:1])
+
+
+def test_stage2_only_run_keeps_stage1_frozen(tmp_path):
+    """A --refine run (stage 2 only) is deterministic, leaves stage 1 and the frozen stage-2 layers unchanged."""
+    torch.set_num_threads(1)
+    from ccisac_camera.scene import SceneConfig
+
+    torch.manual_seed(4)
+    init = model.TwoStageDetector()
+    torch.save(init.state_dict(), tmp_path / "init.pt")
+    sc = SceneConfig(frames_per_flight=30)
+    cfg = train.TrainConfig(seed=2, steps=2, frames_per_step=2, seed_first=1, seed_last=1,
+                            init=str(tmp_path / "init.pt"), positives_per_frame=2, iou_loss_start=0,
+                            stage2_only=True)
+    outs = []
+    for name in ("a.pt", "b.pt"):
+        train.train(cfg, tmp_path / name, scene_config=sc, progress=False, checkpoint_every=1)
+        outs.append(torch.load(tmp_path / name, weights_only=True))
+    ref = init.state_dict()
+    for k in outs[0]:
+        assert torch.equal(outs[0][k], outs[1][k]), k
+        frozen = k.startswith("coarse.") or any(
+            k.startswith(f"refine.features.{i}.") for i in range(train.STAGE2_FROZEN_LAYERS))
+        if frozen:
+            assert torch.equal(outs[0][k], ref[k]), k
+    assert not torch.equal(outs[0]["refine.edge_x.net.4.weight"], ref["refine.edge_x.net.4.weight"])
+    with pytest.raises(ValueError, match="stage2_only"):
+        train.train(train.TrainConfig(stage2_only=True), tmp_path / "c.pt", scene_config=sc, progress=False)

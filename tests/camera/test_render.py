@@ -13,10 +13,10 @@ def scene():
     return Scene(SceneConfig(seed=5, frames_per_flight=60, occlusion_rate=1.0, bird_rate=2.0))
 
 
-def _first_in_view(scene, start=0):
+def _first_in_view(scene, start=0, min_visible=0.8):
     for k in range(start, start + 600):
         t = scene.truth(k)
-        if t.in_view and t.visible_fraction > 0.8:
+        if t.in_view and t.visible_fraction > min_visible:
             return t
     raise AssertionError("no frame with the UAV in view")
 
@@ -43,7 +43,7 @@ def test_render_is_deterministic_for_a_seed(scene):
 
 
 def test_uav_is_drawn_inside_its_truth_box(scene):
-    t = _first_in_view(scene)
+    t = _first_in_view(scene, min_visible=0.999)  # unoccluded, inside the image: the box is the whole sprite
     setup = scene.flight_setup(t.flight_id)
     cam = scene.camera
     sprite = render.render_uav_sprite(cam, setup.model, t.position_enu_m, t.attitude_xyzw)

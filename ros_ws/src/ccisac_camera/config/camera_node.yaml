@@ -19,7 +19,7 @@ camera_node:
     # fine-tuning stages of the shipped weights (docs/camera.md section 5):
     #   ccisac-train-detector --out /tmp/stage1.pt                                  (the train_* keys)
     #   ccisac-train-detector --finetune --init /tmp/stage1.pt --out /tmp/stage2.pt (the finetune_* keys)
-    #   ccisac-train-detector --finetune --init /tmp/stage2.pt --out detector.pt \
+    #   ccisac-train-detector --finetune --init /tmp/stage2.pt --out /tmp/stage3.pt \
     #       --seed 2 --steps 1200 --lr 0.0005 --hard-share 0.7                      (finetune_* keys + these)
     finetune_seed: 1
     finetune_steps: 1800
@@ -28,6 +28,19 @@ camera_node:
     finetune_positives_per_frame: 3  # stage-2 positives per frame (peak + re-centred ones)
     finetune_hard_share: 0.5         # on-image frames drawn as the hardest of 4 (small, flat, cut, occluded)
     finetune_iou_loss_start: 0
+    # stage-2-only runs of the shipped weights (dense box head; stage 1 frozen; docs/camera.md section 5):
+    #   ccisac-train-detector --refine --init /tmp/stage3.pt --out /tmp/stage4.pt      (the refine_* keys)
+    #   ccisac-train-detector --refine --init /tmp/stage4.pt --out /tmp/stage5.pt \
+    #       --seed 4 --steps 600 --lr 0.0005 --hard-share 0.8
+    #   ccisac-train-detector --refine --init /tmp/stage5.pt --out detector.pt \
+    #       --seed 5 --steps 600 --lr 0.0003 --hard-share 0.8
+    refine_seed: 3
+    refine_steps: 800
+    refine_lr: 0.001
+    refine_warmup_steps: 100
+    refine_positives_per_frame: 4    # stage-2 positives per frame (peak + re-centred ones)
+    refine_hard_share: 0.5
+    refine_iou_loss_start: 0
     eval_seed_first: 9000
     eval_seed_last: 9009
     eval_frames: 200

@@ -12,8 +12,9 @@ Stage 1, :class:`CoarseNet` (the one-stage YOLO part)
 
 Stage 2, :class:`RefineNet`
     Input: a :data:`PATCH_PX` square full-resolution patch centred on a stage-1 cell, (B, 3, 96, 96).
-    Four stride-2 conv-BN-ReLU layers and an MLP give a score logit ("a UAV is at the patch centre") and
-    the box ``(dx, dy, w, h)`` in units of :data:`BOX_UNIT_PX` relative to the patch centre.
+    Five stride-2 conv-BN-ReLU layers and an MLP give a score logit ("a UAV is at the patch centre"); a dense
+    head gives the box ``(dx, dy, w, h)`` in units of :data:`BOX_UNIT_PX` relative to the patch centre from
+    per-edge distributions over 2-px bins (see :class:`RefineNet`).
 
 :class:`TwoStageDetector` runs stage 1 on the whole frame, refines the :data:`TOP_K` best cells and keeps
 the highest stage-2 score; the winner's patch is re-centred on its box and regressed once more
@@ -41,6 +42,12 @@ BOX_UNIT_PX = 16.0
 TOP_K = 6
 #: Stage-2 passes on the best candidate (iterative box refinement).
 REFINE_PASSES = 2
+#: Width of a stage-2 edge bin [px] (the stride of the finest decoder map).
+EDGE_BIN_PX = 2
+#: Edge bins outside the patch on each side (a box edge may lie slightly beyond a patch).
+EDGE_MARGIN_BINS = 4
+#: Edge bins per axis: the patch plus both margins.
+EDGE_BINS = PATCH_PX // EDGE_BIN_PX + 2 * EDGE_MARGIN_BINS
 
 
 def _cbr(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
@@ -66,19 +73,114 @@ class CoarseNet(nn.Module):
         return self.head(self.features(x - 0.5))
 
 
+class EdgeHead(nn.Module):
+    """1-D head: a profile (B, C, L) along one patch axis -> logits (B, 2, L + 2 * EDGE_MARGIN_BINS) of the
+    low and the high box edge over the :data:`EDGE_BIN_PX` bins of that axis (plus a margin outside the patch)."""
+
+    def __init__(self, cin: int, width: int = 32):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv1d(cin, width, 5, padding=2), nn.ReLU(inplace=True),
+            nn.Conv1d(width, width, 5, padding=4, dilation=2), nn.ReLU(inplace=True),
+            nn.Conv1d(width, 2, 1),
+        )
+
+    def forward(self, profile: torch.Tensor) -> torch.Tensor:
+        return self.net(nn.functional.pad(profile, (EDGE_MARGIN_BINS, EDGE_MARGIN_BINS)))
+
+
+def _upsample(x: torch.Tensor, s: int) -> torch.Tensor:
+    """Nearest-neighbour upsampling of (B, C, H, W) by an integer factor (cheaper than interpolate on the CPU)."""
+    b, c, h, w = x.shape
+    return x[:, :, :, None, :, None].expand(b, c, h, s, w, s).reshape(b, c, h * s, w * s)
+
+
+def edge_positions_px() -> torch.Tensor:
+    """Centres of the edge bins [px] relative to the patch centre, shape (EDGE_BINS,)."""
+    i = torch.arange(EDGE_BINS, dtype=torch.float32) - EDGE_MARGIN_BINS
+    return (i + 0.5) * EDGE_BIN_PX - PATCH_PX / 2
+
+
 class RefineNet(nn.Module):
-    """Stage 2: (B, 3, 96, 96) in [0, 1] -> (score logit (B,), box (B, 4) = dx, dy, w, h in BOX_UNIT_PX)."""
+    """Stage 2: (B, 3, 96, 96) in [0, 1] -> (score logit (B,), box (B, 4) = dx, dy, w, h in BOX_UNIT_PX).
+
+    Backbone: six 3x3 conv-BN-ReLU layers (strides 1, 2, 2, 2, 2, 2: maps of 96, 48, 24, 12, 6, 3 px side).
+    Score: an MLP on the 3x3 map. Box (dense): a small top-down decoder fuses the 24/12/6 maps into a
+    stride-4 map and adds the stride-2 map (``d48``: (B, 32, 48, 48)); a 1x1 conv gives a per-pixel box-mask
+    logit (trained against the box coverage of each 2x2 cell). Max- and mean-pooling ``d48`` (and the mask)
+    along y gives a profile along x, from which :class:`EdgeHead` gives the left and right edges as softmax
+    distributions over :data:`EDGE_BINS` bins of :data:`EDGE_BIN_PX` px; likewise top/bottom from the profile
+    along y. Each edge is the expectation of its distribution (Distribution Focal Loss / GFL, Li et al. 2020),
+    so a thin, flat or border-cut box keeps its own extent instead of a global regression's average shape.
+    """
 
     def __init__(self):
         super().__init__()
         self.features = nn.Sequential(
             _cbr(3, 16), _cbr(16, 24, 2), _cbr(24, 32, 2), _cbr(32, 48, 2), _cbr(48, 64, 2), _cbr(64, 64, 2),
         )
-        self.mlp = nn.Sequential(nn.Flatten(), nn.Linear(64 * 3 * 3, 128), nn.ReLU(inplace=True), nn.Linear(128, 5))
+        self.mlp = nn.Sequential(nn.Flatten(), nn.Linear(64 * 3 * 3, 128), nn.ReLU(inplace=True), nn.Linear(128, 1))
+        self.lat3, self.lat4, self.lat5 = nn.Conv2d(32, 32, 1), nn.Conv2d(48, 32, 1), nn.Conv2d(64, 32, 1)
+        self.fuse = _cbr(32, 32)
+        self.lat2 = nn.Conv2d(24, 32, 1)
+        self.mask = nn.Conv2d(32, 1, 1)
+        self.edge_x, self.edge_y = EdgeHead(2 * 32 + 1), EdgeHead(2 * 32 + 1)
+        self.register_buffer("positions", edge_positions_px(), persistent=False)
+
+    def score_and_maps(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """Backbone and score: (B, 3, 96, 96) -> score logits (B,), the six feature maps (for :meth:`dense_box`)."""
+        f = x - 0.5
+        maps = []
+        for layer in self.features:
+            f = layer(f)
+            maps.append(f)
+        return self.mlp(f)[:, 0], maps
+
+    def dense_box(self, maps: list[torch.Tensor]) -> dict:
+        """Box head on the maps of :meth:`score_and_maps`: ``box`` (B, 4) [BOX_UNIT_PX], ``edge_logits``
+        (B, 4, EDGE_BINS) in the order left, right, top, bottom, ``mask_logits`` (B, 48, 48)."""
+        f2, f3, f4, f5 = maps[1:5]
+        d = self.lat3(f3) + _upsample(self.lat4(f4), 2) + _upsample(self.lat5(f5), 4)
+        d = self.fuse(torch.relu(d))
+        d = torch.relu(self.lat2(f2) + _upsample(d, 2))
+        mask = self.mask(d)
+        m = torch.sigmoid(mask)
+        prof_x = torch.cat([d.amax(dim=2), d.mean(dim=2), m.amax(dim=2)], dim=1)
+        prof_y = torch.cat([d.amax(dim=3), d.mean(dim=3), m.amax(dim=3)], dim=1)
+        logits = torch.cat([self.edge_x(prof_x), self.edge_y(prof_y)], dim=1)
+        e = (torch.softmax(logits, dim=2) * self.positions).sum(dim=2)
+        box = torch.stack([(e[:, 0] + e[:, 1]) / 2, (e[:, 2] + e[:, 3]) / 2, e[:, 1] - e[:, 0], e[:, 3] - e[:, 2]], 1)
+        return {"box": box / BOX_UNIT_PX, "edge_logits": logits, "mask_logits": mask[:, 0]}
+
+    def forward_dense(self, x: torch.Tensor) -> dict:
+        """All outputs: ``score`` (B,) and those of :meth:`dense_box`."""
+        score, maps = self.score_and_maps(x)
+        return {"score": score, **self.dense_box(maps)}
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self.mlp(self.features(x - 0.5))
-        return out[:, 0], out[:, 1:]
+        out = self.forward_dense(x)
+        return out["score"], out["box"]
+
+
+def load_compatible(model: nn.Module, state: dict) -> list[str]:
+    """Load the tensors of ``state`` whose name and shape match ``model`` (fine-tuning from earlier designs).
+
+    The score row of the earlier stage-2 MLP (``refine.mlp.3``: 5 outputs = score, dx, dy, w, h) is taken as
+    the score of this one. Returns the names of the model's tensors that kept their initialisation.
+    """
+    own = model.state_dict()
+    merged, fresh = {}, []
+    for k, v in own.items():
+        w = state.get(k)
+        if w is not None and k.startswith("refine.mlp.3.") and w.shape[0] == 5 and v.shape[0] == 1:
+            w = w[:1]
+        if w is not None and w.shape == v.shape:
+            merged[k] = w
+        else:
+            merged[k] = v
+            fresh.append(k)
+    model.load_state_dict(merged)
+    return fresh
 
 
 class TwoStageDetector(nn.Module):
@@ -134,11 +236,13 @@ class TwoStageDetector(nn.Module):
         centres = [((int(c) + 0.5) * cell, (int(r) + 0.5) * cell) for r, c in peaks[order].tolist()]
         patches = np.stack([self.patch_at(rgb, cx, cy) for cx, cy in centres])
         x = torch.from_numpy(patches).permute(0, 3, 1, 2).float() / 255.0
-        score_logit, box = self.refine(x)
+        score_logit, maps = self.refine.score_and_maps(x)
         scores = torch.sigmoid(score_logit)
         i = int(torch.argmax(scores))
         ccx, ccy = centres[i]
-        dx, dy, bw, bh = (box[i] * BOX_UNIT_PX).tolist()
+        # the dense box head runs on the winner only (the score needs only the backbone)
+        box = self.refine.dense_box([m[i:i + 1] for m in maps])["box"][0]
+        dx, dy, bw, bh = (box * BOX_UNIT_PX).tolist()
         for _ in range(refine_passes - 1):
             ccx, ccy = float(round(ccx + dx)), float(round(ccy + dy))
             p = torch.from_numpy(self.patch_at(rgb, ccx, ccy)[None]).permute(0, 3, 1, 2).float() / 255.0

@@ -10,14 +10,19 @@ Recipe (defaults in ``config/camera_node.yaml``, key ``train_*``; the shipped we
     * Stage 2: per frame one positive patch (centre = the true box centre jittered by up to
       :data:`POSITIVE_JITTER_PX`; after :data:`HARD_MINING_START` steps the stage-1 peak nearest to the
       UAV, as at inference), and negatives: random patches, patches on birds, and the stage-1 false
-      peaks (hard negatives). Loss: BCE on the score + smooth-L1 on the box of the positives, plus
-      ``1 - IoU`` of the box from :data:`IOU_LOSS_START` on.
+      peaks (hard negatives). Loss: BCE on the score + the box losses below on the positives (the
+      ``1 - IoU`` term from :data:`IOU_LOSS_START` on).
     * Adam, cosine learning-rate decay, ``torch.set_num_threads(1)``.
     * Fine-tune (``--finetune --init STAGE1.pt``, keys ``finetune_*``; the second stage of the shipped
       weights): from trained weights with a fresh Adam, a linear warm-up, the IoU loss from the first step,
       ``positives_per_frame`` stage-2 positives per frame (re-centred ones as the refinement pass sees) and a
       ``hard_share`` of the on-image frames drawn as the hardest of :data:`HARD_CANDIDATES` (:func:`hardness`:
       tiny, flat, border-cut or occluded UAVs).
+    * Stage 2 only (``--refine --init WEIGHTS``, keys ``refine_*``; the last runs of the shipped weights): the
+      fine-tune with stage 1 and the first :data:`STAGE2_FROZEN_LAYERS` stage-2 layers frozen, for the dense
+      box head of :class:`~.model.RefineNet` (``--init`` loads the tensors that match, :func:`~.model.load_compatible`).
+    * Stage-2 box loss: smooth-L1 and ``1 - IoU`` on the decoded box, Distribution Focal Loss on the four edge
+      distributions (:func:`edge_dfl_loss`) and BCE on the box mask (:func:`box_mask_target`).
     * Seeded: the data of step ``i`` is drawn from ``numpy.random.default_rng((seed, i))``, so a run
       resumed from a checkpoint (``--resume``) continues with exactly the data it would have seen.
 """
@@ -36,7 +41,17 @@ from torch import nn
 
 from ..render import Renderer
 from ..scene import Scene, SceneConfig, default_config_path, read_node_params
-from .model import BOX_UNIT_PX, COARSE_DOWNSCALE, COARSE_STRIDE, TwoStageDetector
+from .model import (
+    BOX_UNIT_PX,
+    COARSE_DOWNSCALE,
+    COARSE_STRIDE,
+    EDGE_BIN_PX,
+    EDGE_BINS,
+    PATCH_PX,
+    TwoStageDetector,
+    edge_positions_px,
+    load_compatible,
+)
 
 #: Largest offset [px] between a positive stage-2 patch centre and the true box centre (a stage-1 cell is
 #: 16 px wide, so its centre is at most ~11 px from the UAV centre; plus margin).
@@ -49,9 +64,18 @@ HARD_MINING_START = 300
 #: small boxes by their relative error, which smooth-L1 in 16-px units does not; it starts once the box
 #: head has warmed up (IoU losses are flat for boxes that do not overlap).
 IOU_LOSS_START = 1400
-#: Weights of the stage-2 box losses.
+#: Weights of the stage-2 box losses: smooth-L1 and 1 - IoU on the decoded box, Distribution Focal Loss on
+#: the four edge distributions, BCE on the per-pixel box mask (RefineNet).
 BOX_L1_WEIGHT = 2.0
 BOX_IOU_WEIGHT = 2.0
+EDGE_DFL_WEIGHT = 1.0
+MASK_WEIGHT = 1.0
+#: Stage-2 backbone layers that a stage-2-only run keeps frozen (with stage 1): the two full-resolution layers
+#: (16 and 24 channels, 96 and 48 px maps) are generic low-level features and the costliest part of the backward
+#: pass (freezing them makes a step ~3x cheaper on the CPU).
+STAGE2_FROZEN_LAYERS = 2
+#: Side [cells] of the stage-2 box-mask map (stride EDGE_BIN_PX in the patch).
+MASK_CELLS = PATCH_PX // EDGE_BIN_PX
 #: Ground truth counts as a UAV to find when this much of it is visible (below: ignored, PASCAL "difficult").
 MIN_VISIBLE_FRACTION = 0.3
 #: Stage-1 training window (H, W) in half-resolution pixels.
@@ -82,6 +106,9 @@ class TrainConfig:
     iou_loss_start: int = IOU_LOSS_START
     #: Linear learning-rate warm-up [steps] (useful when fine-tuning with a fresh optimiser).
     warmup_steps: int = 0
+    #: Train stage 2 only: stage 1 and the first STAGE2_FROZEN_LAYERS stage-2 layers frozen (weights and
+    #: BatchNorm statistics), no stage-1 loss.
+    stage2_only: bool = False
 
     @classmethod
     def from_yaml(cls, path=None) -> TrainConfig:
@@ -102,6 +129,19 @@ class TrainConfig:
                    hard_share=float(p.get("finetune_hard_share", 0.5)),
                    iou_loss_start=int(p.get("finetune_iou_loss_start", 0)),
                    warmup_steps=int(p.get("finetune_warmup_steps", 50)))
+
+    @classmethod
+    def refine_from_yaml(cls, path=None) -> TrainConfig:
+        """The stage-2-only run of the shipped weights (keys ``refine_*``; stage 1 frozen; needs ``init``)."""
+        base = cls.from_yaml(path)
+        p = read_node_params(path or default_config_path("camera_node.yaml"), "camera_node")
+        return cls(seed=int(p.get("refine_seed", 3)), steps=int(p.get("refine_steps", 3000)),
+                   frames_per_step=int(p.get("refine_frames_per_step", base.frames_per_step)),
+                   lr=float(p.get("refine_lr", 1e-3)), seed_first=base.seed_first, seed_last=base.seed_last,
+                   positives_per_frame=int(p.get("refine_positives_per_frame", 4)),
+                   hard_share=float(p.get("refine_hard_share", 0.5)),
+                   iou_loss_start=int(p.get("refine_iou_loss_start", 0)),
+                   warmup_steps=int(p.get("refine_warmup_steps", 100)), stage2_only=True)
 
 
 def gt_box_px(truth, width_px: int, height_px: int):
@@ -181,6 +221,39 @@ def box_iou_loss(pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     iy = (torch.min(pred[:, 1] + ph / 2, target[:, 1] + th / 2) - torch.max(pred[:, 1] - ph / 2, target[:, 1] - th / 2))
     inter = ix.clamp(min=0) * iy.clamp(min=0)
     return (1.0 - inter / (pw * ph + tw * th - inter)).mean()
+
+
+def _edges_px(boxes: torch.Tensor) -> torch.Tensor:
+    """(n, 4) boxes (dx, dy, w, h) [BOX_UNIT_PX] -> (n, 4) edges left, right, top, bottom [px from the patch centre]."""
+    b = boxes * BOX_UNIT_PX
+    return torch.stack([b[:, 0] - b[:, 2] / 2, b[:, 0] + b[:, 2] / 2, b[:, 1] - b[:, 3] / 2, b[:, 1] + b[:, 3] / 2], 1)
+
+
+def edge_dfl_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Distribution Focal Loss: (n, 4, EDGE_BINS) edge logits vs (n, 4) boxes (dx, dy, w, h) [BOX_UNIT_PX].
+
+    Each true edge (clamped to the bins) is split between its two neighbouring bin centres by linear
+    interpolation; the loss is the cross-entropy against that two-hot target.
+    """
+    pos = edge_positions_px()
+    u = ((_edges_px(target) - pos[0]) / EDGE_BIN_PX).clamp(0.0, EDGE_BINS - 1 - 1e-4)
+    lo = u.floor().long()
+    w_lo = lo.float() + 1.0 - u
+    logp = torch.log_softmax(logits, dim=2)
+    lp_lo = logp.gather(2, lo[..., None])[..., 0]
+    lp_hi = logp.gather(2, (lo + 1)[..., None])[..., 0]
+    return -(w_lo * lp_lo + (1.0 - w_lo) * lp_hi).mean()
+
+
+def box_mask_target(target: torch.Tensor) -> torch.Tensor:
+    """(n, 4) boxes (dx, dy, w, h) [BOX_UNIT_PX] -> (n, MASK_CELLS, MASK_CELLS): the box's coverage of each cell."""
+    e = _edges_px(target) + PATCH_PX / 2
+    lo = torch.arange(MASK_CELLS, dtype=torch.float32) * EDGE_BIN_PX
+
+    def cover(a, b):
+        return (torch.min(b[:, None], lo + EDGE_BIN_PX) - torch.max(a[:, None], lo)).clamp(0, EDGE_BIN_PX) / EDGE_BIN_PX
+
+    return cover(e[:, 2], e[:, 3])[:, :, None] * cover(e[:, 0], e[:, 1])[:, None, :]
 
 
 def focal_loss(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
@@ -293,8 +366,15 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, scene_config:
     torch.manual_seed(cfg.seed)
     model = TwoStageDetector()
     if cfg.init:
-        model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=True))
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        fresh = load_compatible(model, torch.load(cfg.init, map_location="cpu", weights_only=True))
+        if fresh and progress:
+            print(f"{cfg.init}: {len(fresh)} tensors not in the init weights keep their initialisation")
+    if cfg.stage2_only and not cfg.init and resume is None:
+        raise ValueError("stage2_only: expected init weights (a trained stage 1) or a checkpoint to resume")
+    frozen = [model.coarse, *model.refine.features[:STAGE2_FROZEN_LAYERS]] if cfg.stage2_only else []
+    for m in frozen:
+        m.requires_grad_(False)
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=cfg.lr)
     warm = max(0, cfg.warmup_steps)
     sched = torch.optim.lr_scheduler.LambdaLR(
         opt, lambda s: min(1.0, (s + 1) / warm if warm else 1.0)
@@ -319,36 +399,49 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, scene_config:
         xs, ys, patches, labels, targets = [], [], [], [], []
         for rgb, truth, setup in frames:
             box = gt_box_px(truth, rgb.shape[1], rgb.shape[0])
-            x, y = coarse_sample(rng, rgb, box)
-            xs.append(x)
-            ys.append(y)
+            if not cfg.stage2_only:
+                x, y = coarse_sample(rng, rgb, box)
+                xs.append(x)
+                ys.append(y)
             peaks = coarse_peaks(model, rgb) if (step >= HARD_MINING_START or cfg.init) else []
             p, lab, tgt = refine_samples(rng, rgb, truth, setup, box, peaks, positives=cfg.positives_per_frame)
             patches += p
             labels += lab
             targets += tgt
         model.train()
-        loss1 = focal_loss(model.coarse(torch.stack(xs)), torch.stack(ys))
+        for m in frozen:
+            m.eval()  # frozen layers keep their BatchNorm statistics too
+        if cfg.stage2_only:
+            loss1 = torch.zeros(())
+        else:
+            loss1 = focal_loss(model.coarse(torch.stack(xs)), torch.stack(ys))
         px = torch.from_numpy(np.stack(patches)).permute(0, 3, 1, 2).float() / 255.0
         lab = torch.tensor(labels)
         tgt = torch.tensor(targets)
-        score, box_pred = model.refine(px)
+        dense = model.refine.forward_dense(px)
+        score, box_pred = dense["score"], dense["box"]
         loss_s = bce(score, lab)
         pos = lab > 0.5
-        loss_b = nn.functional.smooth_l1_loss(box_pred[pos], tgt[pos], beta=0.1) if pos.any() else score.sum() * 0
-        loss = loss1 + loss_s + BOX_L1_WEIGHT * loss_b
-        loss_iou = torch.zeros(())
-        if step >= cfg.iou_loss_start and pos.any():
-            loss_iou = box_iou_loss(box_pred[pos], tgt[pos])
-            loss = loss + BOX_IOU_WEIGHT * loss_iou
+        loss = loss1 + loss_s
+        loss_b = loss_dfl = loss_iou = torch.zeros(())
+        if pos.any():
+            loss_b = nn.functional.smooth_l1_loss(box_pred[pos], tgt[pos], beta=0.1)
+            loss_dfl = edge_dfl_loss(dense["edge_logits"][pos], tgt[pos])
+            loss_mask = nn.functional.binary_cross_entropy_with_logits(dense["mask_logits"][pos],
+                                                                       box_mask_target(tgt[pos]))
+            loss = loss + BOX_L1_WEIGHT * loss_b + EDGE_DFL_WEIGHT * loss_dfl + MASK_WEIGHT * loss_mask
+            if step >= cfg.iou_loss_start:
+                loss_iou = box_iou_loss(box_pred[pos], tgt[pos])
+                loss = loss + BOX_IOU_WEIGHT * loss_iou
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
         history = {"step": step + 1, "loss_coarse": loss1.item(), "loss_score": loss_s.item(),
-                   "loss_box": loss_b.item(), "loss_iou": loss_iou.item()}
+                   "loss_box": loss_b.item(), "loss_dfl": loss_dfl.item(), "loss_iou": loss_iou.item()}
         bar.set_postfix(coarse=f"{history['loss_coarse']:.3f}", score=f"{history['loss_score']:.3f}",
-                        box=f"{history['loss_box']:.3f}", iou=f"{history['loss_iou']:.3f}")
+                        box=f"{history['loss_box']:.3f}", dfl=f"{history['loss_dfl']:.3f}",
+                        iou=f"{history['loss_iou']:.3f}")
         if (step + 1) % checkpoint_every == 0 or step + 1 == stop:
             out.parent.mkdir(parents=True, exist_ok=True)
             torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
@@ -362,12 +455,18 @@ def main(argv: list[str] | None = None) -> int:
     import sys
 
     args_in = list(sys.argv[1:] if argv is None else argv)
-    finetune = "--finetune" in args_in
-    defaults = TrainConfig.finetune_from_yaml() if finetune else TrainConfig.from_yaml()
+    finetune, refine = "--finetune" in args_in, "--refine" in args_in
+    if finetune and refine:
+        raise SystemExit("--finetune and --refine: expected one of them")
+    defaults = (TrainConfig.finetune_from_yaml() if finetune else TrainConfig.refine_from_yaml() if refine
+                else TrainConfig.from_yaml())
     ap = argparse.ArgumentParser(prog="ccisac-train-detector", description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path("detector_weights.pt"), help="weights file to write")
     ap.add_argument("--finetune", action="store_true",
                     help="stage 2 of the recipe: defaults from the finetune_* keys of camera_node.yaml (needs --init)")
+    ap.add_argument("--refine", action="store_true",
+                    help="stage 2 only, stage 1 frozen: defaults from the refine_* keys of camera_node.yaml "
+                         "(needs --init)")
     ap.add_argument("--init", default=defaults.init, help="weights (.pt) to start from (fine-tuning)")
     ap.add_argument("--steps", type=int, default=defaults.steps)
     ap.add_argument("--seed", type=int, default=defaults.seed)
@@ -383,13 +482,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps of this call")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(args_in)
-    if args.finetune and not args.init and args.resume is None:
-        raise SystemExit("--finetune: expected --init WEIGHTS (the stage-1 weights) or --resume CKPT")
+    if (args.finetune or args.refine) and not args.init and args.resume is None:
+        flag = "--finetune" if args.finetune else "--refine"
+        raise SystemExit(f"{flag}: expected --init WEIGHTS (trained weights) or --resume CKPT")
     first, last = _parse_seeds(args.seeds)
     cfg = TrainConfig(seed=args.seed, steps=args.steps, frames_per_step=args.frames_per_step, lr=args.lr,
                       seed_first=first, seed_last=last, init=str(args.init or ""),
                       positives_per_frame=args.positives_per_frame, hard_share=args.hard_share,
-                      iou_loss_start=args.iou_loss_start, warmup_steps=args.warmup_steps)
+                      iou_loss_start=args.iou_loss_start, warmup_steps=args.warmup_steps,
+                      stage2_only=defaults.stage2_only)
     hist = train(cfg, args.out, resume=args.resume, progress=not args.no_progress, max_steps=args.max_steps)
     print(f"wrote {args.out} after {hist.get('step')} steps ({hist.get('wall_s', 0):.0f} s)")
     return 0
