@@ -16,7 +16,7 @@ ccisac_train:
 ccisac_simulate:
   ros__parameters:
     seed: 0                      # scene seed: 0 = the default scenario of scene_node.yaml
-    flights: 144                 # flights 0..143 of that scenario (split by flight for training)
+    flights: 288                 # flights 0..287 of that scenario (split by flight for training: 201 / 29 / 58)
     frame_stride: 3              # every 3rd camera frame is a sample: 10 Hz at 30 fps (DeepSense: ~6.5-8 Hz)
     snr_db: 0.0                  # transmit SNR label of the paper (0, -1, -2 dB), echo.snr_db of bs_node
 ccisac_paper:
