@@ -56,6 +56,10 @@ OCCLUSION_GROW = 0.5
 OCCLUSION_PAD_PX = 2
 #: Stream id of the fault-injection random generator (independent of the scenario's draws).
 FAULT_RNG_STREAM = 9
+#: OpenCV worker threads of the camera process. One: the per-frame operations (blend, noise, resize, JPEG)
+#: are a few milliseconds each, and on the two-core host a second OpenCV thread only competes with the
+#: other nodes (docs/perf.md: render 12.8 -> 9.8 ms process CPU per frame, wall time no worse).
+CV2_THREADS = 1
 
 NODE_PARAMS = (
     Param("source", "where frames come from (render: the synthetic camera)", choices=("render",)),
@@ -85,6 +89,7 @@ class CameraNode(Node):
 
     def __init__(self, overrides: dict | None = None, **node_kwargs):
         super().__init__("camera_node", **node_kwargs)
+        cv2.setNumThreads(CV2_THREADS)
         defaults = {**node_defaults("ccisac_camera", "camera_node"), **(overrides or {})}
         p = declare_parameters(self, NODE_PARAMS, defaults)
         self._init_faults(p)  # before the weights load: a bad fault parameter fails fast
@@ -158,13 +163,21 @@ class CameraNode(Node):
         return t
 
     def _on_odom(self, msg) -> None:
-        self.diag.count("received")
-        self.odom[convert.stamp_from_msg(msg.header.stamp)] = msg
-        self._pair()
+        self._keep(self.odom, msg)
 
     def _on_cam(self, msg) -> None:
+        self._keep(self.cam, msg)
+
+    def _keep(self, halves: dict, msg) -> None:
+        """Store one half of a truth instant by its stamp (a bad stamp is counted, never raised)."""
         self.diag.count("received")
-        self.cam[convert.stamp_from_msg(msg.header.stamp)] = msg
+        try:
+            stamp = convert.stamp_from_msg(msg.header.stamp)
+        except ContractError as exc:
+            self.diag.count("rejected")
+            self.rlog.warn("truth", f"truth: rejected: {exc}")
+            return
+        halves[stamp] = msg
         self._pair()
 
     def _pair(self) -> None:
