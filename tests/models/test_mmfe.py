@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from ccisac_bs.models import build_model, example_inputs
+from ccisac_bs.models import build_model, example_inputs, mmfe
 from ccisac_bs.models.inference import freeze_for_inference
 from ccisac_bs.models.mmfe import GRIF, MMFE, MMFEConfig
 
@@ -81,7 +81,7 @@ def test_untrained_relative_form_holds_the_last_echo(name):
     x = example_inputs(name, batch=4, seed=2)
     esi = x[-2] if name == "mmfe" else x[0]
     with torch.no_grad():
-        assert torch.allclose(model(*x), esi[:, -1, :2].clamp(1e-4, 1 - 1e-4), atol=1e-6)
+        assert torch.allclose(model(*x), esi[:, -1, :2].clamp(mmfe.LOGIT_CLAMP, 1 - mmfe.LOGIT_CLAMP), atol=1e-6)
 
 
 def test_literal_paper_form_is_available():
