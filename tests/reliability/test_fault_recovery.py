@@ -21,7 +21,7 @@ pytestmark = pytest.mark.reliability
 
 LAUNCH = [sys.executable, "-m", "ccisac_bs.tools.launch"]
 FPS = 10.0
-DURATION_S = 24.0
+DURATION_S = 30.0
 #: Transmit SNR of the run [dB]: well above the echo detection threshold of any link-gain calibration
 #: (docs/physics.md), so the faults, not the physics, decide what is lost.
 SNR_DB = 20.0
@@ -29,7 +29,8 @@ SNR_DB = 20.0
 #: V2EDA latency exceeds 0.1 s, and a respawned bs_node (no history to track from) would stay IDLE.
 VSI_WAIT_S = 0.4
 #: Fault schedule [s of flight time]: each fault clears >= 1.5 s before the next one starts; the
-#: kill comes last, with >= 12 s left for the respawned bs_node to start (5-10 s on a loaded machine).
+#: kill comes last, with >= 18 s left for the respawned bs_node to start (5-10 s on a loaded machine,
+#: 13.5 s measured once with a profiling job beside the suite).
 BLACKOUT = (1.5, 3.0)
 ECHO_BURST = (4.5, 5.5)
 SNR_LOW = (7.0, 8.0)

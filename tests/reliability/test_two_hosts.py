@@ -115,6 +115,9 @@ def test_graph_across_two_hosts_survives_a_link_down(netns_pair, domain_id, tmp_
         for log in ("bs.log", "cam.log"):  # (a side that fails stops its launcher: the wait ends early)
             assert wait_for(lambda log=log: "graph up" in (tmp_path / log).read_text(), 90.0), (
                 (tmp_path / log).read_text()[-3000:])
+        scene_log = tmp_path / "bs" / "logs" / "scene_node.log"  # the flight may start late on a loaded machine
+        assert wait_for(lambda: scene_log.is_file() and "flight started" in scene_log.read_text(), 90.0), (
+            (tmp_path / "bs.log").read_text()[-3000:])
         time.sleep(LINK_DOWN_AT_S)
         down_ns = time.time_ns()
         _ip("-n", bs_ns, "link", "set", bs_dev, "down")

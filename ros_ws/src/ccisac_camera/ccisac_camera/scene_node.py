@@ -17,12 +17,17 @@ from __future__ import annotations
 import dataclasses
 import time
 
+import cv2
 from rclpy.node import Node
 
 from ccisac_msgs_py import convert, topics
 from ccisac_msgs_py.node_runtime import Diagnostics, Param, ParameterError, declare_parameters, node_defaults, node_main
 
 from .scene import Scene, SceneConfig
+
+#: OpenCV worker threads of the scene process (the truth box rasterises the UAV sprite each frame): one,
+#: as in camera_node (CV2_THREADS there).
+CV2_THREADS = 1
 
 NODE_PARAMS = (
     Param("duration_s", "publish this long, then exit 0 (0 = until stopped) [s]", lo=0.0, hi=1e7),
@@ -37,6 +42,7 @@ class SceneNode(Node):
 
     def __init__(self, overrides: dict | None = None, **node_kwargs):
         super().__init__("scene_node", **node_kwargs)
+        cv2.setNumThreads(CV2_THREADS)
         defaults = {**node_defaults("ccisac_camera", "scene_node"), **(overrides or {})}
         scene_keys = [f.name for f in dataclasses.fields(SceneConfig) if f.name in defaults]
         specs = (*NODE_PARAMS, *(Param(k, "scenario parameter (ccisac_camera.scene.SceneConfig)") for k in scene_keys))
@@ -82,6 +88,8 @@ class SceneNode(Node):
         self.pub_cam.publish(cam)
         self.k += 1
         self.published += 1
+        if self.published == 1:
+            self.get_logger().info(f"flight started at frame {self.k - 1}")
         self.diag.count("published", 2)
         self.diag.latency("truth", time.perf_counter() - t0)
 
