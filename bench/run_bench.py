@@ -4,10 +4,13 @@
 Writes ``bench/results.json``:
 
 * ``stage_ms`` -> stage -> {median, p99} [ms], batch 1, one thread, after warm-up:
-  render, detect, crop, v2eda, dwell (echo synthesis + range-Doppler + CFAR + MUSIC of an
-  on-target beam), dwell_miss (an off-target beam), music, mmfe, echo_only, kf,
-  slot_track (tracking slot, predicted beam right), slot_search_s6 (a full diffusive
-  search of 25 beams + hierarchical fallback at s = 6, UAV not found), mcap_write;
+  scene_truth (scene_node's per-frame truth: UAV sprite + visible box), render, detect, crop,
+  jpeg_publish (camera_node's compressed full frame), v2eda, dwell (echo synthesis +
+  range-Doppler + CFAR + angle gate + MUSIC of an on-target beam), dwell_synth_cfar (synthesis +
+  range-Doppler + CFAR alone: the issue's "one dwell"), dwell_miss (an off-target beam), music,
+  mmfe, echo_only, kf, slot_track (tracking slot, predicted beam right), slot_search_s6 (a full
+  diffusive search of 25 beams + hierarchical fallback at s = 6, UAV not found), mcap_write.
+  OpenCV runs on one thread, as in camera_node and scene_node (docs/perf.md);
 * ``e2e`` -> fps30 / fps60 -> {p50_ms, p99_ms, max_ms, dropped_frames, camera_dropped,
   peak_rss_mb_total, cpu_s per node} from a run of the whole graph as processes;
 * ``machine``: cores and CPU model.
@@ -35,10 +38,14 @@ HERE = Path(__file__).resolve().parent
 #: Budgets [ms] (issue 8: the paper's Table 1 halved for the models; a dwell and MUSIC <= 1 ms;
 #: a slot inside one frame period at 30 fps).
 BUDGET_MS = {
-    "render": None, "detect": None, "crop": None, "v2eda": 0.45, "dwell": 1.0, "dwell_miss": 1.0, "music": 1.0,
-    "mmfe": 0.35, "echo_only": None, "kf": None, "slot_track": None, "slot_search_s6": 1000.0 / 30.0,
-    "mcap_write": None,
+    "scene_truth": None, "render": None, "detect": None, "crop": None, "jpeg_publish": None, "v2eda": 0.45,
+    "dwell": 1.0, "dwell_synth_cfar": 1.0, "dwell_miss": 1.0, "music": 1.0, "mmfe": 0.35, "echo_only": None,
+    "kf": None, "slot_track": None, "slot_search_s6": 1000.0 / 30.0, "mcap_write": None,
 }
+#: Frames of the bench scenario (seed 9000) searched for in-view frames to time the camera stages on.
+BENCH_FRAMES_SEARCHED = 2400
+#: OpenCV threads of the camera-side stages: what camera_node and scene_node set (CV2_THREADS there).
+CV2_THREADS = 1
 
 
 def timeit(fn, n: int, warmup: int = 5) -> dict:
@@ -54,9 +61,11 @@ def timeit(fn, n: int, warmup: int = 5) -> dict:
 
 
 def stage_timings(n: int) -> dict:
+    import cv2
     import torch
 
     torch.set_num_threads(1)
+    cv2.setNumThreads(CV2_THREADS)
     from ccisac_bs.codebook import Beam
     from ccisac_bs.echo import EchoTarget
     from ccisac_bs.models.robust import Predictor, Window
@@ -74,11 +83,23 @@ def stage_timings(n: int) -> dict:
     out = {}
     scene = Scene(SceneConfig.from_yaml(seed=9000))
     renderer = Renderer(scene)
-    truths = [scene.truth(k) for k in range(30, 90)]
+    # 60 frames with the UAV in view (the first ones of the scenario; frames without it cost less to detect)
+    truths = [t for t in (scene.truth(k) for k in range(BENCH_FRAMES_SEARCHED)) if t.in_view][:60]
+    if len(truths) < 10:
+        raise RuntimeError(f"scenario seed 9000: fewer than 10 in-view frames in the first {BENCH_FRAMES_SEARCHED}")
+    setup = scene.flight_setup(truths[0].flight_id)
+    h = iter(range(10**9))
+    out["scene_truth"] = timeit(lambda: scene._truth_of(setup, next(h) % setup.n_frames), n)  # uncached
     renderer.render(truths[0])
     i = iter(range(10**9))
     out["render"] = timeit(lambda: renderer.render(truths[next(i) % len(truths)]), n)
     frames_ = [renderer.render(t) for t in truths[:10]]
+    from ccisac_msgs_py.node_runtime import node_defaults
+
+    jpeg_quality = int(node_defaults("ccisac_camera", "camera_node")["jpeg_quality"])  # what camera_node publishes
+    m = iter(range(10**9))
+    out["jpeg_publish"] = timeit(lambda: cv2.imencode(".jpg", cv2.cvtColor(frames_[next(m) % 10], cv2.COLOR_RGB2BGR),
+                                                      [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])[1].tobytes(), n)
     det = Detector(num_threads=1)
     j = iter(range(10**9))
     out["detect"] = timeit(lambda: det.detect(frames_[next(j) % 10], 0), n)
@@ -99,11 +120,12 @@ def stage_timings(n: int) -> dict:
     target = EchoTarget.from_angles(theta, phi, 150.0, 3.0)
     beam = Beam.from_angles(theta, phi, cfg.codebook.level)
     out["dwell"] = timeit(lambda: sim.dwell(target, beam, rng), n)
+    from ccisac_bs.radar import cfar_detect
+
+    out["dwell_synth_cfar"] = timeit(lambda: cfar_detect(sim.rd_data(target, beam, rng), cfg), n)
     far = Beam(beam.level, 1, 1)
     out["dwell_miss"] = timeit(lambda: sim.dwell(target, far, rng), n)
     rd = sim.rd_data(target, beam, rng)
-    from ccisac_bs.radar import cfar_detect
-
     peak = cfar_detect(rd, cfg)
     snaps = rd.snapshots(peak.k)
     out["music"] = timeit(lambda: sim.music.estimate(snaps, init_psi=beam.center_psi), n)
@@ -153,6 +175,23 @@ def e2e(fps: float, seconds: float, out_dir: Path) -> dict:
     }
 
 
+def offline(workers: int = 1, cases: tuple[str, ...] = ()) -> dict:
+    """``ccisac-paper --quick`` into a fresh directory (no camera cache): simulated flight seconds per
+    core-second of its simulation + evaluation (``x_realtime``), and of the whole run (``x_realtime_total``:
+    figures, Table 1 timing and Fig. 4 included)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        cmd = [sys.executable, "-m", "ccisac_bs.tools.paper", "--quick", "--quiet", "--workers", str(workers),
+               "--out", tmp, *(["--cases", *cases] if cases else [])]
+        subprocess.run(cmd, check=True, capture_output=True, timeout=7200)
+        run = json.loads((Path(tmp) / "run.json").read_text())
+    flight_s = run["frames"] * run["frame_stride"] / run["fps"]
+    sec = run["seconds"]
+    work = (sec["simulate"] + sec["evaluate"]) * workers
+    return {"x_realtime": round(flight_s / work, 2), "x_realtime_total": round(flight_s / (sec["total"] * workers), 2),
+            "flight_s": round(flight_s, 1), "seconds": sec, "workers": workers, "flights": run["flights"],
+            "cases": run["cases"]}
+
+
 def machine() -> dict:
     cpu = "unknown"
     try:
@@ -169,6 +208,8 @@ def main(argv=None) -> int:
     ap.add_argument("--calls", type=int, default=200, help="calls per stage (default 200)")
     ap.add_argument("--e2e-seconds", type=float, default=60.0, help="length of each end-to-end run (default 60)")
     ap.add_argument("--skip-e2e", action="store_true")
+    ap.add_argument("--offline", action="store_true",
+                    help="also time ccisac-paper --quick on one worker (offline_x_realtime; minutes)")
     ap.add_argument("--out", type=Path, default=HERE / "results.json")
     args = ap.parse_args(argv)
     results = {"machine": machine(), "stage_ms": stage_timings(args.calls), "e2e": {}}
@@ -186,7 +227,14 @@ def main(argv=None) -> int:
                 print(f"e2e {fps:.0f} fps: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms (budget {budget:.1f}), "
                       f"max {r['max_ms']:.1f} ms, dropped {r['dropped_frames']} slots / {r['camera_dropped']} camera "
                       f"frames of {r['frames']}, peak RSS {r['peak_rss_mb_total']:.0f} MB (budget 2048)")
-    results["offline_x_realtime"] = None  # ccisac-paper does not exist yet (issue 7)
+    results["offline_x_realtime"] = None  # only with --offline (a quick paper run takes minutes)
+    if args.offline:
+        off = offline()
+        results["offline_x_realtime"] = off["x_realtime"]
+        results["offline"] = off
+        print(f"ccisac-paper --quick: {off['flight_s']:.0f} s of flight, {off['x_realtime']:.1f}x real time per "
+              f"core-second of simulation + evaluation ({off['x_realtime_total']:.1f}x for the whole run; "
+              "target 50x)")
     args.out.write_text(json.dumps(results, indent=2))
     print(f"wrote {args.out}")
     return 0

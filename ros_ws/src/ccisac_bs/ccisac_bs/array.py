@@ -48,6 +48,8 @@ def ula_inner(psi_a_rad, psi_b_rad, n: int) -> np.ndarray:
     half = 0.5 * x
     s = np.sin(half)
     small = np.abs(s) < 1e-9
+    if not small.any():  # the common case: the second branch of the np.where below, computed alone
+        return np.exp(1j * (n - 1) * half) * (np.sin(n * half) / (n * s))
     ratio = np.where(small, np.cos(n * half) / np.where(small, np.cos(half), 1.0),
                      np.sin(n * half) / (n * np.where(small, 1.0, s)))
     # np.where(small): the limit of sin(n x/2)/(n sin(x/2)) at x = 2 pi k is cos(n pi k)/cos(pi k).

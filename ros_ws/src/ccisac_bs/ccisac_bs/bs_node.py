@@ -78,6 +78,10 @@ NODE_PARAMS = (
 )
 #: Range [dB] of the SNR values a fault.snr_steps step may set.
 SNR_STEP_RANGE_DB = (-200.0, 100.0)
+#: Shortest period [s] the VSI-wait deadline timer is armed with (a deadline already due fires this soon).
+#: The timer fires at the oldest pending slot's deadline, not periodically: a periodic 2 ms timer cost
+#: ~40 % of a core (idle bs_node) in executor wake-ups on this host, the deadline timer ~2 % (docs/perf.md).
+MIN_TIMER_S = 0.0005
 
 
 class BsNode(Node):
@@ -126,7 +130,9 @@ class BsNode(Node):
         }
         self.create_subscription(topics.TRUTH.msg_class, topics.TRUTH.name, self._on_truth, topics.TRUTH.qos.to_rclpy())
         self.create_subscription(topics.VSI.msg_class, topics.VSI.name, self._on_vsi, topics.VSI.qos.to_rclpy())
-        self.create_timer(0.002, self._on_timer)
+        # One-shot style deadline timer: armed for the oldest pending slot's vsi_wait_s deadline (_arm_timer).
+        self.wait_timer = self.create_timer(max(self.vsi_wait_s, MIN_TIMER_S), self._on_timer)
+        self.wait_timer.cancel()
         self.get_logger().info(f"bs_node: level s={self.physics.codebook.level}, method {self.method.cli_name}")
 
     def _init_faults(self, p: dict) -> None:
@@ -197,9 +203,26 @@ class BsNode(Node):
     def _on_timer(self) -> None:
         self._run_ready()
 
+    def _arm_timer(self) -> None:
+        """Arm the wait timer for the oldest pending slot's deadline (arrival + vsi_wait_s); off when none."""
+        if not self.pending:
+            self.wait_timer.cancel()
+            return
+        _, arrived = next(iter(self.pending.values()))
+        remaining = arrived + self.vsi_wait_s - time.monotonic()
+        self.wait_timer.timer_period_ns = int(max(remaining, MIN_TIMER_S) * 1e9)
+        self.wait_timer.reset()
+
     # --- slots ----------------------------------------------------------------------------------
     def _run_ready(self) -> None:
-        """Run, in frame order, every pending slot whose VSI is here or whose wait expired."""
+        """Run, in frame order, every pending slot whose VSI is here or whose wait expired; then re-arm the
+        wait timer."""
+        try:
+            self._run_ready_slots()
+        finally:
+            self._arm_timer()
+
+    def _run_ready_slots(self) -> None:
         now = time.monotonic()
         while self.pending:
             stamp, (truth, arrived) = next(iter(self.pending.items()))

@@ -302,6 +302,11 @@ class RangeDopplerData:
     def snapshots(self, k: int) -> np.ndarray:
         return self.snapshot_fn(int(k))
 
+    @functools.cached_property
+    def power(self) -> np.ndarray:
+        """``|cells|^2`` (n_rows, N_c), computed once (CFAR and the detection-SNR floor both read it)."""
+        return self.cells.real**2 + self.cells.imag**2
+
 
 def _dirichlet_sum(x: np.ndarray, n: int) -> np.ndarray:
     """sum_{m=0}^{n-1} exp(j 2 pi x m / n) for real x (array), closed form."""
@@ -320,7 +325,10 @@ def _hann_dft_of_tone(k: np.ndarray, nu: float, n: int, sign: float) -> np.ndarr
 def _cn(rng: np.random.Generator, shape, var: float) -> np.ndarray:
     """CN(0, var) samples; drawn in float32 (noise needs no more precision), returned complex128."""
     g = rng.standard_normal((*shape, 2), dtype=np.float32)
-    return math.sqrt(var / 2.0) * g.astype(np.float64).view(np.complex128)[..., 0]
+    out = np.empty(shape, np.complex128)
+    out.view(np.float64).reshape(g.shape)[...] = g  # the float32 pairs as (re, im), widened in place
+    out *= math.sqrt(var / 2.0)
+    return out
 
 
 def cfar_half_extent(rcfg: RadarConfig) -> tuple[int, int]:
@@ -396,11 +404,11 @@ def synthesize_fast(target: EchoTarget, beam: Beam, cfg: EchoConfig, rcfg: Radar
         g = _cn(rng, (n_c, n_r), var_bin)
         row = k - k0
         if 0 <= row < n_rows:
-            # Condition on the combined channel: n = w z_noise + (I - w w^H) g (exact).
+            # Condition on the combined channel: n = w z_noise + (I - w w^H) g (exact). In place: the
+            # same sums as g = g + ..., without two (N_c, M) temporaries.
             proj = np.einsum("cm,m->c", g, w_flat.conj())  # no BLAS: see music.dominant_eigenvector
-            g = g + (noise_rows[:, row] - proj)[:, None] * w_flat[None, :]
-            sig = alpha * tone[row] * slow[:, None] * sp[None, :]
-            g = g + sig
+            g += (noise_rows[:, row] - proj)[:, None] * w_flat[None, :]
+            g += alpha * tone[row] * slow[:, None] * sp[None, :]
         return g.reshape(n_c, cfg.rx_elements_h, cfg.rx_elements_v)
 
     return RangeDopplerData(cells=cells, k0=k0, eval_rows=slice(half_r, n_rows - half_r), full_map=False,

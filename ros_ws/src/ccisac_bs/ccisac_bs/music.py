@@ -40,12 +40,16 @@ from ccisac_msgs_py import frames
 from .array import ula_steering
 from .physics_config import MusicConfig
 
+#: Rows of (a, a_x, a_xx) and of (w, w_y, w_yy) whose products sum to g, g_x, g_y, g_xx, g_yy, g_xy
+#: (the function value and derivatives of the Newton refinement, Music2D._g_and_derivs).
+_A_ROWS = np.array([0, 1, 0, 2, 0, 1])
+_W_ROWS = np.array([0, 0, 1, 0, 2, 1])
 #: Early stop of the power iteration: 1 - |<u_k+1, u_k>| below this (the subspace no longer moves).
 POWER_ITERATION_TOL = 1e-10
 
 
 def _norm(x: np.ndarray) -> float:
-    return math.sqrt(float(np.sum(x.real**2 + x.imag**2)))
+    return math.sqrt(float((x.real**2 + x.imag**2).sum()))  # ndarray.sum: np.sum's reduction, no wrapper
 
 
 def dominant_eigenvector(y: np.ndarray, iterations: int, init: np.ndarray | None = None) -> tuple[np.ndarray, float]:
@@ -66,7 +70,7 @@ def dominant_eigenvector(y: np.ndarray, iterations: int, init: np.ndarray | None
     for _ in range(iterations):
         x = np.einsum("cm,c->m", y, np.einsum("cm,m->c", yc, u))
         x = x / _norm(x)
-        converged = 1.0 - abs(complex(np.sum(np.conj(x) * u))) < POWER_ITERATION_TOL
+        converged = 1.0 - abs(complex((np.conj(x) * u).sum())) < POWER_ITERATION_TOL
         u = x
         if converged:
             break
@@ -106,6 +110,10 @@ class Music2D:
         self._invisible = ~visible
         self._nh_c = _centred(self.n_h)
         self._nv_c = _centred(self.n_v)
+        # Constant factors of the Newton refinement, computed once (the same values as inline).
+        self._sqrt_nh, self._sqrt_nv = math.sqrt(self.n_h), math.sqrt(self.n_v)
+        self._d1_h, self._d2_h = -1j * self._nh_c, -(self._nh_c**2)
+        self._d1_v, self._d2_v = -1j * self._nv_c, -(self._nv_c**2)
 
     def spectrum_factor(self, u: np.ndarray, psi_h, psi_v) -> np.ndarray:
         """``|a(psi)^H u|^2`` for arrays of psi_h (Gh,) and psi_v (Gv,): shape (Gh, Gv)."""
@@ -119,27 +127,28 @@ class Music2D:
         return 1.0 / np.maximum(1.0 - self.spectrum_factor(u, psi_h, psi_v), 1e-12)
 
     def _g_and_derivs(self, uu: np.ndarray, x: float, y: float):
-        vh = np.exp(-1j * x * self._nh_c) / math.sqrt(self.n_h)
-        wv = np.exp(-1j * y * self._nv_c) / math.sqrt(self.n_v)
-        a = np.einsum("h,hv->v", vh, uu)  # (n_v,)
-        ah = np.einsum("h,hv->v", vh * (-1j * self._nh_c), uu)
-        ahh = np.einsum("h,hv->v", vh * (-(self._nh_c**2)), uu)
-        wv1 = wv * (-1j * self._nv_c)
-        wv2 = wv * (-(self._nv_c**2))
-        g = np.sum(a * wv)
-        gx, gy = np.sum(ah * wv), np.sum(a * wv1)
-        gxx, gyy, gxy = np.sum(ahh * wv), np.sum(a * wv2), np.sum(ah * wv1)
+        """``|g|^2`` at ``(x, y)``, its gradient ``(f_x, f_y)`` and Hessian ``(f_xx, f_xy, f_yy)`` (float64 scalars)."""
+        v3 = np.empty((3, self.n_h), complex)
+        w3 = np.empty((3, self.n_v), complex)
+        np.divide(np.exp(-1j * x * self._nh_c), self._sqrt_nh, out=v3[0])
+        np.divide(np.exp(-1j * y * self._nv_c), self._sqrt_nv, out=w3[0])
+        np.multiply(v3[0], self._d1_h, out=v3[1])
+        np.multiply(v3[0], self._d2_h, out=v3[2])
+        np.multiply(w3[0], self._d1_v, out=w3[1])
+        np.multiply(w3[0], self._d2_v, out=w3[2])
+        # a, a_x, a_xx (3, n_v) in one product, then the six sums g, g_x, g_y, g_xx, g_yy, g_xy in one
+        # reduction: per element the same products and the same summation order as one sum at a time.
+        a3 = np.einsum("kh,hv->kv", v3, uu)
+        g, gx, gy, gxx, gyy, gxy = (a3[_A_ROWS] * w3[_W_ROWS]).sum(axis=1)
         f = abs(g) ** 2
         cg = np.conj(g)
-        grad = np.array([2 * (cg * gx).real, 2 * (cg * gy).real])
-        hess = np.array([[2 * (abs(gx) ** 2 + cg * gxx).real, 2 * (np.conj(gx) * gy + cg * gxy).real],
-                         [0.0, 2 * (abs(gy) ** 2 + cg * gyy).real]])
-        hess[1, 0] = hess[0, 1]
-        return f, grad, hess
+        h01 = 2 * (np.conj(gx) * gy + cg * gxy).real
+        return (f, (2 * (cg * gx).real, 2 * (cg * gy).real),
+                (2 * (abs(gx) ** 2 + cg * gxx).real, h01, 2 * (abs(gy) ** 2 + cg * gyy).real))
 
     def _f(self, uu: np.ndarray, x: float, y: float) -> float:
-        vh = np.exp(-1j * x * self._nh_c) / math.sqrt(self.n_h)
-        wv = np.exp(-1j * y * self._nv_c) / math.sqrt(self.n_v)
+        vh = np.exp(-1j * x * self._nh_c) / self._sqrt_nh
+        wv = np.exp(-1j * y * self._nv_c) / self._sqrt_nv
         return float(abs(np.einsum("h,hv,v->", vh, uu, wv)) ** 2)
 
     def peak_from_eigenvector(self, u: np.ndarray) -> tuple[float, float, float]:
@@ -152,22 +161,24 @@ class Music2D:
         f = float(coarse[i, j])
         step_max = 2.0 * np.pi / self.cfg.grid_points
         for _ in range(self.cfg.newton_iterations):
-            f0, grad, hess = self._g_and_derivs(uu, x, y)
-            det = hess[0, 0] * hess[1, 1] - hess[0, 1] ** 2
-            if hess[0, 0] < 0 and det > 0:  # concave: Newton step -H^-1 grad (2x2 inverse)
-                step = -np.array([hess[1, 1] * grad[0] - hess[0, 1] * grad[1],
-                                  hess[0, 0] * grad[1] - hess[0, 1] * grad[0]]) / det
+            # Scalars throughout (float64, one IEEE operation each: the values of the former 2-vector code).
+            f0, (g0, g1), (h00, h01, h11) = self._g_and_derivs(uu, x, y)
+            det = h00 * h11 - h01**2
+            if h00 < 0 and det > 0:  # concave: Newton step -H^-1 grad (2x2 inverse)
+                s0, s1 = -(h11 * g0 - h01 * g1) / det, -(h00 * g1 - h01 * g0) / det
             else:  # not concave here: a short gradient step
-                step = grad * (0.25 * step_max / max(float(np.hypot(*grad)), 1e-30))
-            nrm = float(np.hypot(*step))
+                c = 0.25 * step_max / max(float(np.hypot(g0, g1)), 1e-30)
+                s0, s1 = g0 * c, g1 * c
+            nrm = float(np.hypot(s0, s1))
             if nrm > step_max:
-                step *= step_max / nrm
+                c = step_max / nrm
+                s0, s1 = s0 * c, s1 * c
             for _ in range(4):
-                f1 = self._f(uu, x + step[0], y + step[1])
+                f1 = self._f(uu, x + s0, y + s1)
                 if f1 >= f0:
-                    x, y, f = x + float(step[0]), y + float(step[1]), f1
+                    x, y, f = x + float(s0), y + float(s1), f1
                     break
-                step *= 0.5
+                s0, s1 = s0 * 0.5, s1 * 0.5
             else:
                 break
             if nrm < 1e-9:
@@ -193,7 +204,7 @@ class Music2D:
         # Phase reference of the centred steering: u is used with centred indices, |.| is unchanged.
         x, yv, peak = self.peak_from_eigenvector(u)
         m = self.n_h * self.n_v
-        trace = float(np.sum(np.abs(y) ** 2) / y.shape[0])
+        trace = float((np.abs(y) ** 2).sum() / y.shape[0])
         noise = max((trace - lam) / (m - 1), 0.0)
         # Fold into the principal interval and the visible disk before inverting eq. (6).
         x = (x + np.pi) % (2 * np.pi) - np.pi

@@ -139,6 +139,18 @@ def effective_training_cells(mask: np.ndarray) -> float:
     return float(n * n / rho2.sum())
 
 
+def _wrap_pad(x: np.ndarray, rows: int, cols: int) -> np.ndarray:
+    """``np.pad(x, ((rows, rows), (cols, cols)), mode="wrap")`` by concatenation (the same copy of the same
+    values, without np.pad's generic machinery: it ran once per dwell)."""
+    if rows > x.shape[0] or cols > x.shape[1]:
+        return np.pad(x, ((rows, rows), (cols, cols)), mode="wrap")
+    if cols:
+        x = np.concatenate([x[:, x.shape[1] - cols:], x, x[:, :cols]], axis=1)
+    if rows:
+        x = np.concatenate([x[x.shape[0] - rows:], x, x[:rows]], axis=0)
+    return x
+
+
 def cfar_threshold(power: np.ndarray, rcfg: RadarConfig, wrap_range: bool) -> tuple[np.ndarray, np.ndarray]:
     """CFAR threshold and noise estimate for the cells of ``power`` ``(rows, N_c)`` whose window fits.
 
@@ -149,7 +161,7 @@ def cfar_threshold(power: np.ndarray, rcfg: RadarConfig, wrap_range: bool) -> tu
     n_train = int(mask.sum())
     n_eff = _n_eff_cached(rcfg.cfar_guard_range, rcfg.cfar_train_range, rcfg.cfar_guard_doppler,
                           rcfg.cfar_train_doppler)
-    p = np.pad(power, ((hr, hr) if wrap_range else (0, 0), (hd, hd)), mode="wrap")
+    p = _wrap_pad(power, hr if wrap_range else 0, hd)
     if rcfg.cfar == "ca":
         c = np.zeros((p.shape[0] + 1, p.shape[1] + 1))
         c[1:, 1:] = np.cumsum(np.cumsum(p, axis=0), axis=1)
@@ -202,7 +214,7 @@ def cfar_detect(rd: RangeDopplerData, cfg: PhysicsConfig) -> Peak | None:
     rcfg = cfg.radar
     fm = FmcwParams(cfg.echo)
     n_s = cfg.echo.samples_per_chirp
-    power = rd.cells.real**2 + rd.cells.imag**2
+    power = rd.power
     thr, noise = cfar_threshold(power, rcfg, wrap_range=rd.full_map)
     rows = np.arange(rd.eval_rows.start, rd.eval_rows.stop)
     k_abs = (rd.k0 + rows) % n_s
@@ -298,14 +310,14 @@ class EchoSimulator:
         # It decides the angle gate and seeds MUSIC's power iteration; the ESI angles are MUSIC's.
         focus = np.exp(-2j * np.pi * mu * self.cfg.echo.chirp_period_s * np.arange(n_c))
         y_d = np.einsum("c,chv->hv", focus, snaps).reshape(-1)
-        u_d = y_d / max(math.sqrt(float(np.sum(y_d.real**2 + y_d.imag**2))), 1e-300)
+        u_d = y_d / max(math.sqrt(float((y_d.real**2 + y_d.imag**2).sum())), 1e-300)
         gate_h, gate_v, _ = self.music.peak_from_eigenvector(u_d)
         gate_h = (gate_h + np.pi) % (2 * np.pi) - np.pi  # the array's principal psi interval
         gate_v = (gate_v + np.pi) % (2 * np.pi) - np.pi
         hit = bool(beam.contains_psi(gate_h, gate_v, self.cfg.scan.angle_gate_cells))
         # Detection SNR: peak over the map's noise floor (median of exponential powers = ln 2 x mean);
         # robust to the target's own leakage, unlike the CFAR training mean.
-        floor = float(np.median(rd.cells.real**2 + rd.cells.imag**2)) / math.log(2.0)
+        floor = float(np.median(rd.power)) / math.log(2.0)
         snr_db = 10.0 * math.log10(max(peak.power / max(floor, 1e-300), 1e-10))
         if hit:
             mres = self.music.estimate(snaps, init_vector=u_d)

@@ -28,6 +28,9 @@ from ccisac_msgs_py.node_runtime import (
 )
 from ccisac_msgs_py.types import VSI
 
+#: Shortest period [s] the crop-wait deadline timer is armed with (a deadline already due fires this soon).
+MIN_TIMER_S = 0.0005
+
 PARAMS = (
     Param("model", "V2EDA variant to run", choices=("v2eda", "v2eda-nocrop", "v2eda-concat", "v2eda-single-token")),
     Param("weights_dir", "directory of the model weights ('' = the shipped ones)"),
@@ -66,7 +69,10 @@ class V2edaNode(Node):
             topics.DETECTION.msg_class, topics.DETECTION.name, self._on_detection, topics.DETECTION.qos.to_rclpy()
         )
         self.create_subscription(topics.CROP.msg_class, topics.CROP.name, self._on_crop, topics.CROP.qos.to_rclpy())
-        self.create_timer(0.005, self._expire)
+        # Deadline timer (as bs_node's): armed for the oldest waiting detection's crop_wait_s, off when none
+        # waits; the periodic 5 ms timer cost ~20 % of a core (idle v2eda_node) in wake-ups (docs/perf.md).
+        self.expire_timer = self.create_timer(max(self.crop_wait_s, MIN_TIMER_S), self._on_expire_timer)
+        self.expire_timer.cancel()
 
     def _on_detection(self, msg) -> None:
         det = self.guard.decode(topics.DETECTION, msg)
@@ -81,6 +87,7 @@ class V2edaNode(Node):
         self.detections[det.stamp_ns] = (det, time.monotonic())
         self._trim(self.detections)
         self._try(det.stamp_ns)
+        self._arm_expiry()
 
     def _on_crop(self, msg) -> None:
         crop = self.guard.decode(topics.CROP, msg)
@@ -92,6 +99,7 @@ class V2edaNode(Node):
         self.crops[crop.stamp_ns] = crop
         self._trim(self.crops)
         self._try(crop.stamp_ns)
+        self._arm_expiry()
 
     def _trim(self, d: dict) -> None:
         while len(d) > self.buffer:
@@ -109,6 +117,20 @@ class V2edaNode(Node):
         )
         self.diag.latency("v2eda", time.perf_counter() - t0)
         self._publish(VSI(stamp, True, float(theta[0]), float(phi[0]), det.score))
+
+    def _on_expire_timer(self) -> None:
+        self._expire()
+        self._arm_expiry()
+
+    def _arm_expiry(self) -> None:
+        """Arm the expiry timer for the oldest waiting detection's deadline (arrival + crop_wait_s)."""
+        if not self.detections:
+            self.expire_timer.cancel()
+            return
+        first = min(arrived for _, arrived in self.detections.values())
+        remaining = first + self.crop_wait_s - time.monotonic()
+        self.expire_timer.timer_period_ns = int(max(remaining, MIN_TIMER_S) * 1e9)
+        self.expire_timer.reset()
 
     def _expire(self) -> None:
         now = time.monotonic()

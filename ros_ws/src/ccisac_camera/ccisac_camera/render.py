@@ -95,6 +95,27 @@ def _model_faces(model: Quadrotor):
 
 
 @dataclass(frozen=True, eq=False)
+class _StackedFaces:
+    """The faces of a model stacked for one projection per frame: vertices (V, 3) [m], face ``i``
+    owning rows ``bounds[i]:bounds[i + 1]``; normals (F, 3); shading colours (F, 3) float32; alphas (F,)."""
+
+    verts: np.ndarray
+    bounds: tuple[int, ...]
+    normals: np.ndarray
+    rgb: np.ndarray
+    alpha: tuple[float, ...]
+
+
+@functools.lru_cache(maxsize=32)
+def _stacked_faces(model: Quadrotor) -> _StackedFaces:
+    faces = _model_faces(model)
+    bounds = np.cumsum([0] + [len(f[0]) for f in faces])
+    return _StackedFaces(np.concatenate([f[0] for f in faces]), tuple(int(b) for b in bounds),
+                         np.array([f[3] for f in faces], dtype=float),
+                         np.array([np.asarray(f[1], dtype=np.float32) for f in faces]), tuple(f[2] for f in faces))
+
+
+@dataclass(frozen=True, eq=False)
 class Sprite:
     """A rendered UAV: top-left pixel ``(x0, y0)`` of the patch, premultiplied colour (h, w, 3) and alpha
     (h, w), both float32 in [0, 1]. The patch may extend beyond the image."""
@@ -120,20 +141,20 @@ def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, a
     """
     p = np.asarray(position_enu_m, dtype=float)
     rot = Rotation.from_quat(attitude_xyzw).as_matrix()
-    faces = _model_faces(model)
+    faces = _stacked_faces(model)
     depth_c = camera.to_camera(p)[2]
     if depth_c <= max(2.0, model.span_m):
         return None
     sun = np.asarray(sun_dir_enu, dtype=float)
+    # every vertex in one projection (the same products per vertex as face by face)
+    allv, z_all = camera.project(faces.verts @ rot.T + p)
+    if not np.isfinite(allv).all():
+        return None
+    b = faces.bounds
     projected = []
-    for verts, rgb, alpha, normal in faces:
-        w = verts @ rot.T + p
-        uv, z = camera.project(w)
-        if np.any(~np.isfinite(uv)):
-            return None
-        shade = ambient + (1.0 - ambient) * max(0.0, float(rot @ normal @ sun))
-        projected.append((float(z.mean()), uv, np.asarray(rgb, dtype=np.float32) * shade, alpha))
-    allv = np.concatenate([q[1] for q in projected])
+    for i, a in enumerate(faces.alpha):
+        shade = ambient + (1.0 - ambient) * max(0.0, float(rot @ faces.normals[i] @ sun))
+        projected.append((float(z_all[b[i]:b[i + 1]].mean()), i, faces.rgb[i] * shade, a))
     # motion blur vector [px] over the exposure
     blur = np.zeros(2)
     if exposure_s > 0:
@@ -154,8 +175,10 @@ def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, a
     color = np.zeros((h_px * ss, w_px * ss, 3), np.float32)
     alpha = np.zeros((h_px * ss, w_px * ss), np.float32)
     shift = 2  # 2 fractional bits for cv2.fillPoly on top of the supersampling
-    for _, uv, rgb, a in sorted(projected, key=lambda q: -q[0]):  # far faces first (painter's algorithm)
-        pts = np.round((uv - (x0, y0)) * ss * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
+    # fixed-point vertices of every face at once (elementwise: the same values as face by face)
+    pts_all = np.round((allv - (x0, y0)) * ss * (1 << shift)).astype(np.int32)
+    for _, i, rgb, a in sorted(projected, key=lambda q: -q[0]):  # far faces first (painter's algorithm)
+        pts = pts_all[b[i]:b[i + 1]].reshape(-1, 1, 2)
         if a >= 1.0:
             cv2.fillPoly(color, [pts], tuple(float(c) for c in rgb), lineType=cv2.LINE_8, shift=shift)
             cv2.fillPoly(alpha, [pts], 1.0, lineType=cv2.LINE_8, shift=shift)
@@ -366,12 +389,14 @@ class Renderer:
         oy = int(round(dy * k)) if dy >= 0 else my - 4 + int(round(dy * k))
         ox, oy = min(max(ox, 0), mx), min(max(oy, 0), my)
         win = (slice(oy, oy + h), slice(ox, ox + w))
-        # per-pixel alpha blend sky / clouds (cv2.blendLinear: (w1 s1 + w2 s2) / (w1 + w2))
-        img = cv2.blendLinear(base, np.ascontiguousarray(c_rgb[win]), np.ascontiguousarray(c_beta[win]),
-                              np.ascontiguousarray(c_alpha[win]))
-        # the UAV
-        sprite = render_uav_sprite(self.camera, setup.model, truth.position_enu_m, truth.attitude_xyzw,
-                                   truth.velocity_enu_mps, sky.exposure_s, sky.sun_dir_enu)
+        # per-pixel alpha blend sky / clouds (cv2.blendLinear: (w1 s1 + w2 s2) / (w1 + w2)); the windows are
+        # row-strided views, which OpenCV reads in place (no copy of the three fields per frame)
+        img = cv2.blendLinear(base, c_rgb[win], c_beta[win], c_alpha[win])
+        # the UAV (the sprite the scene drew for this truth if it has it: the same pose gives the same sprite)
+        cached, sprite = self.scene.sprite_for(truth) if hasattr(self.scene, "sprite_for") else (False, None)
+        if not cached:
+            sprite = render_uav_sprite(self.camera, setup.model, truth.position_enu_m, truth.attitude_xyzw,
+                                       truth.velocity_enu_mps, sky.exposure_s, sky.sun_dir_enu)
         if sprite is not None:
             _composite(img, sprite)
         # foreground occluders

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections import OrderedDict
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -32,7 +33,7 @@ import numpy as np
 from ccisac_msgs_py.types import UAVTruth
 
 from . import trajectories as tr
-from .render import Bird, Occluder, Quadrotor, SkyParams, render_uav_sprite, sprite_visibility
+from .render import Bird, Occluder, Quadrotor, SkyParams, Sprite, render_uav_sprite, sprite_visibility
 from .world import PinholeCamera, design_camera
 
 NS_PER_S = 1_000_000_000
@@ -43,6 +44,9 @@ NS_PER_S = 1_000_000_000
 #: proportions, the sizes make the monocular range, hence the BS elevation, ambiguous (docs/models.md).
 DEFAULT_SPANS_M = (0.9,)
 MIXED_SPANS_M = (0.5, 0.7, 0.9, 1.2)
+#: Sprites of the most recent truth frames the scene keeps for a renderer of the same scene: a process that
+#: draws frame k's truth and then renders frame k (the offline tools) rasterises the UAV once, not twice.
+SPRITE_CACHE_FRAMES = 2
 #: Body colours: white, grey, black and red shells.
 BODY_COLOURS = ((0.9, 0.9, 0.9), (0.45, 0.46, 0.48), (0.12, 0.12, 0.13), (0.75, 0.15, 0.12))
 
@@ -158,6 +162,7 @@ class Scene:
         self.camera = camera or design_camera(reference_altitude_m=self.config.reference_altitude_m)
         self.fps = self.config.fps
         self._setup = functools.lru_cache(maxsize=4)(self._make_setup)
+        self._sprites: OrderedDict = OrderedDict()  # (flight_id, i) -> (p, q, v, sprite), newest last
 
     @property
     def frames_per_flight(self) -> int:
@@ -181,6 +186,19 @@ class Scene:
         if i not in setup.truth_cache:
             setup.truth_cache[i] = self._truth_of(setup, i)
         return setup.truth_cache[i]
+
+    def sprite_for(self, truth) -> tuple[bool, Sprite | None]:
+        """``(True, sprite)`` if the UAV sprite of ``truth`` was drawn by :meth:`truth` moments ago for exactly
+        this pose (flight, frame, position, attitude, velocity), else ``(False, None)``. The sprite may be
+        None (UAV behind the camera); its arrays are shared, read them only."""
+        key = (int(truth.flight_id), int(truth.frame_index))
+        hit = self._sprites.get(key)
+        if hit is None:
+            return False, None
+        p, q, v, sprite = hit
+        same = (tuple(truth.position_enu_m) == p and tuple(truth.attitude_xyzw) == q
+                and tuple(truth.velocity_enu_mps) == v)
+        return (True, sprite) if same else (False, None)
 
     def __iter__(self):
         k = 0
@@ -240,6 +258,10 @@ class Scene:
         fl = setup.flight
         p, v, q = fl.position_enu_m[i], fl.velocity_enu_mps[i], fl.attitude_xyzw[i]
         sprite = render_uav_sprite(self.camera, setup.model, p, q, v, setup.sky.exposure_s, setup.sky.sun_dir_enu)
+        self._sprites[(setup.flight_id, i)] = (tuple(float(c) for c in p), tuple(float(c) for c in q),
+                                               tuple(float(c) for c in v), sprite)
+        while len(self._sprites) > SPRITE_CACHE_FRAMES:
+            self._sprites.popitem(last=False)
         frac, box = sprite_visibility(sprite, setup.occluder_alpha, self.camera.width_px, self.camera.height_px)
         k = setup.flight_id * self.frames_per_flight + i
         kw = {}

@@ -125,11 +125,12 @@ def last_valid_index(valid: np.ndarray) -> np.ndarray:
     return np.where(idx < 0, np.argmax(valid, axis=1)[:, None], idx)
 
 
-def impute_echo(window: Window, modality_aware: bool) -> np.ndarray:
+def impute_echo(window: Window, modality_aware: bool, last_valid: np.ndarray | None = None) -> np.ndarray:
     """The history ESI (B, P, 4) with missing steps imputed (module docstring); rows without any
-    valid echo are returned unchanged (the caller treats them)."""
-    idx = last_valid_index(window.esi_valid)
-    filled = np.take_along_axis(window.esi_hist, idx[..., None], axis=1)
+    valid echo are returned unchanged (the caller treats them). ``last_valid``: ``last_valid_index
+    (window.esi_valid)`` when the caller has it already."""
+    idx = last_valid_index(window.esi_valid) if last_valid is None else last_valid
+    filled = window.esi_hist[np.arange(len(idx))[:, None], idx]  # = take_along_axis on axis 1, less overhead
     if modality_aware:
         use_vsi = ~window.esi_valid & window.vsi_valid
         filled[..., 0] = np.where(use_vsi, window.vsi_hist[..., 0], filled[..., 0])
@@ -183,13 +184,15 @@ class Predictor:
         return out.numpy().astype(float)
 
     def _echo_only(self, esi: np.ndarray) -> np.ndarray:
-        return self._run("echo-only", (esi_features(*np.moveaxis(esi, -1, 0), window=self.angle_window),))
+        return self._run("echo-only", (esi_features(*esi.transpose(2, 0, 1), window=self.angle_window),))
 
     # --- the predictor ----------------------------------------------------------------------
-    def vision_reliable(self, window: Window) -> np.ndarray:
-        """(B,) True where the current VSI may be used (module docstring)."""
+    def vision_reliable(self, window: Window, last_valid: np.ndarray | None = None) -> np.ndarray:
+        """(B,) True where the current VSI may be used (module docstring); ``last_valid`` as in
+        :func:`impute_echo`."""
         ok = window.now_valid & (window.now_score >= self.min_vision_score)
-        last = np.take_along_axis(window.esi_hist, last_valid_index(window.esi_valid)[:, -1:, None], axis=1)[:, 0]
+        idx = last_valid_index(window.esi_valid) if last_valid is None else last_valid
+        last = window.esi_hist[np.arange(len(idx)), idx[:, -1]]  # (B, 4): the last valid ESI of each row
         w, m = self.angle_window, self.fov_margin_rad
         in_fov = (
             (last[:, 0] >= w.theta_min_rad - m) & (last[:, 0] <= w.theta_max_rad + m)
@@ -204,10 +207,10 @@ class Predictor:
         method = np.full(b, int(self.method))
         out = np.zeros((b, 2))  # normalised (a, b)
         has_echo = window.esi_valid.any(axis=1)
-        vision = self.vision_reliable(window)
+        last_valid = last_valid_index(window.esi_valid)  # once per call: both tests below read it
+        vision = self.vision_reliable(window, last_valid)
         fusion = self.method in (Method.MMFE, Method.MMFE_NOFUSE)
-        esi = impute_echo(window, modality_aware=fusion)
-        esi_plain = esi if not fusion else impute_echo(window, modality_aware=False)
+        esi = impute_echo(window, modality_aware=fusion, last_valid=last_valid)
 
         if self.method is Method.VISION_ONLY:
             primary = vision
@@ -221,7 +224,7 @@ class Predictor:
             if fusion:
                 vsi_h = np.where(window.vsi_valid[..., None], window.vsi_hist, esi[..., :2])
                 inputs = (vsi_features(vsi_h[rows, :, 0], vsi_h[rows, :, 1], self.angle_window),
-                          esi_features(*np.moveaxis(esi[rows], -1, 0), window=self.angle_window), now_norm[rows])
+                          esi_features(*esi[rows].transpose(2, 0, 1), window=self.angle_window), now_norm[rows])
                 out[rows] = self._run(_MODEL_OF[self.method], inputs)
             elif self.method is Method.ECHO_ONLY:
                 out[rows] = self._echo_only(esi[rows])
@@ -233,7 +236,8 @@ class Predictor:
         # fallbacks: Echo-only where vision failed but echoes exist; Vision-only where no echo at all
         to_echo = ~primary & has_echo
         rows = np.flatnonzero(to_echo)
-        if rows.size:
+        if rows.size:  # the plain (not modality-aware) imputation, only where a fallback needs it
+            esi_plain = esi if not fusion else impute_echo(window, modality_aware=False, last_valid=last_valid)
             out[rows] = self._echo_only(esi_plain[rows])
             method[rows] = int(Method.ECHO_ONLY)
         to_vision = ~primary & ~has_echo & vision
