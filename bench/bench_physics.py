@@ -53,14 +53,14 @@ def main() -> int:
     cfg = load_physics_config()
     sim = EchoSimulator(cfg)
     rng = np.random.default_rng(0)
-    target = EchoTarget.from_angles(math.radians(130.0), math.radians(45.0), 300.0, 6.0)
+    target = EchoTarget.from_angles(math.radians(130.0), math.radians(45.0), 90.0, 6.0)  # inside the 20 dB coverage
     on = Beam.from_psi(target.psi_h_rad, target.psi_v_rad, cfg.codebook.level)
     off = Beam(on.level, on.m_h, max(1, on.m_v - 5))
     timings = {}
     timings["dwell_on_target"] = timeit(lambda: sim.dwell(target, on, rng), 500)
     timings["dwell_no_detection"] = timeit(lambda: sim.dwell(target, off, rng), 500)
     rd = sim.rd_data(target, on, rng)
-    snaps = rd.snapshots(int(round(300.0 / sim.fm.range_bin_m)))
+    snaps = rd.snapshots(int(round(90.0 / sim.fm.range_bin_m)))
     timings["music"] = timeit(lambda: sim.music.estimate(snaps, init_psi=on.center_psi), 500)
     timings["dwell_full_time_domain"] = timeit(lambda: sim.dwell(target, on, rng, fast=False), 5)
 
