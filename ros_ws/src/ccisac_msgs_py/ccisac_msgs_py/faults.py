@@ -38,7 +38,8 @@ SNR_STEP = "snr_step"
 KILL = "kill"  # fault.kill.<node>.<i>.start_s (SIGKILL) / .end_s (respawn), written by ccisac-launch
 
 
-def _number(name: str, text: str, what: str) -> float:
+def parse_number(name: str, text: str, what: str) -> float:
+    """``text`` as a finite float; errors are headed by ``name`` (a parameter or a launcher flag)."""
     try:
         x = float(text)
     except ValueError:
@@ -66,7 +67,7 @@ def parse_windows(name: str, text: str) -> tuple[tuple[float, float], ...]:
         bits = part.strip().split(":")
         if len(bits) != 2:
             raise ValueError(f"{name}: expected START:END [s] (e.g. 2:4), got {part.strip()!r}")
-        s, e = (_number(name, b, "time [s]") for b in bits)
+        s, e = (parse_number(name, b, "time [s]") for b in bits)
         if not 0.0 <= s < e <= MAX_FAULT_TIME_S:
             raise ValueError(f"{name}: expected 0 <= START < END <= {MAX_FAULT_TIME_S:g} s, got {part.strip()!r}")
         spans.append((s, e))
@@ -87,8 +88,8 @@ def parse_steps(name: str, text: str, lo: float = -math.inf, hi: float = math.in
         bits = part.strip().split(":")
         if len(bits) != 2:
             raise ValueError(f"{name}: expected T:VALUE (e.g. 4:-60), got {part.strip()!r}")
-        t = _number(name, bits[0], "time [s]")
-        v = _number(name, bits[1], "value")
+        t = parse_number(name, bits[0], "time [s]")
+        v = parse_number(name, bits[1], "value")
         if not 0.0 <= t <= MAX_FAULT_TIME_S:
             raise ValueError(f"{name}: expected 0 <= T <= {MAX_FAULT_TIME_S:g} s, got {part.strip()!r}")
         if not lo <= v <= hi:

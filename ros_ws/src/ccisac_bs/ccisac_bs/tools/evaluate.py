@@ -495,19 +495,18 @@ def main(argv: list[str] | None = None) -> int:
     metrics.update({"partial": data["partial"], "read_errors": data["errors"], "rejected_messages": data["rejected"],
                     "inputs": [str(p) for p in args.inputs]})
     args.out.mkdir(parents=True, exist_ok=True)
-    metrics = clean(metrics)
-    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
-    write_report(metrics, args.out, args.inputs, data["partial"], data["errors"])
-    # --- BEGIN recovery block (issue 9, ccisac_bs.recovery): only when fault windows are recorded ---
+    # recovery per fault window (issue 9, ccisac_bs.recovery): only when fault windows are recorded
     from ..recovery import recovery_from_recordings, report_lines
 
     recovery = recovery_from_recordings(args.inputs, allow_partial=args.allow_partial)
     if recovery is not None:
-        metrics["recovery"] = clean(recovery)
-        (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+        metrics["recovery"] = recovery
+    metrics = clean(metrics)
+    (args.out / "metrics.json").write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+    write_report(metrics, args.out, args.inputs, data["partial"], data["errors"])
+    if recovery is not None:
         with open(args.out / "report.md", "a") as fh:
             fh.write("\n".join(report_lines(metrics["recovery"])) + "\n")
-    # --- END recovery block ---
     figs = write_figures(metrics, raw, args.out)
     so = metrics["steering_overhead"]
     print(f"ccisac-eval: {metrics['frames']} frames{' (PARTIAL)' if data['partial'] else ''} -> {args.out}: "

@@ -150,12 +150,12 @@ def parse_faults(values: list[str] | None) -> tuple[dict[str, dict], list[KillFa
             parse(flag, merged)  # validates the value and the union (disjoint windows, increasing steps)
             section[key] = merged
         elif syntax == "rate":
-            x = _fault_number(flag, value, "a probability, e.g. 0.3")
+            x = faults.parse_number(flag, value, "a probability, e.g. 0.3")
             if not 0.0 <= x <= 1.0:
                 raise ValueError(f"{flag}: expected a probability in [0, 1], got {value!r}")
             section[key] = x
         elif syntax == "seconds":
-            x = _fault_number(flag, value, "a time [s], e.g. 0.005")
+            x = faults.parse_number(flag, value, "a time [s], e.g. 0.005")
             if not 0.0 <= x <= 1.0:
                 raise ValueError(f"{flag}: expected a time in [0, 1] s, got {value!r}")
             section[key] = x
@@ -163,7 +163,7 @@ def parse_faults(values: list[str] | None) -> tuple[dict[str, dict], list[KillFa
             bits = value.split(":")
             if len(bits) != 2:
                 raise ValueError(f"{flag}: expected PERIOD:DURATION [s], e.g. camera-blackout-every=5:1")
-            period, duration = (_fault_number(flag, b, "PERIOD:DURATION [s]") for b in bits)
+            period, duration = (faults.parse_number(flag, b, "PERIOD:DURATION [s]") for b in bits)
             if not 0.0 < duration < period:
                 raise ValueError(f"{flag}: expected 0 < DURATION < PERIOD, got {value!r}")
             section["fault.camera_blackout_period_s"] = period
@@ -176,7 +176,7 @@ def parse_faults(values: list[str] | None) -> tuple[dict[str, dict], list[KillFa
                 raise ValueError(f"{flag}: expected MODE[:MAX_S] with MODE one of {list(SYNC_OFFSET_MODES)}")
             section["sync_offset_mode"] = mode
             if t:
-                x = _fault_number(flag, t, "MAX_S [s]")
+                x = faults.parse_number(flag, t, "MAX_S [s]")
                 if not 0.0 <= x <= 1.0:
                     raise ValueError(f"{flag}: expected MAX_S in [0, 1] s, got {t!r}")
                 section["sync_offset_max_s"] = x
@@ -187,21 +187,11 @@ def parse_faults(values: list[str] | None) -> tuple[dict[str, dict], list[KillFa
             known = [s.name for s in GRAPH if s.name not in UNKILLABLE]
             if name not in known:
                 raise ValueError(f"{flag}: expected a node of {known} ({', '.join(UNKILLABLE)} cannot be killed)")
-            x = _fault_number(flag, t, "T [s]")
+            x = faults.parse_number(flag, t, "T [s]")
             if not 0.0 <= x <= faults.MAX_FAULT_TIME_S:
                 raise ValueError(f"{flag}: expected 0 <= T <= {faults.MAX_FAULT_TIME_S:g} s, got {t!r}")
             kills.append(KillFault(name, x))
     return params, sorted(kills, key=lambda k: k.t_s)
-
-
-def _fault_number(flag: str, text: str, what: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise ValueError(f"{flag}: expected {what}, got {text!r}") from None
-    if not math.isfinite(x):
-        raise ValueError(f"{flag}: expected {what}, got {text!r}")
-    return x
 
 
 class FaultSupervisor:

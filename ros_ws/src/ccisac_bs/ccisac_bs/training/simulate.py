@@ -164,12 +164,12 @@ def add_vsi_cross_fitted(table: FrameTable, model: V2EDA, fold_models: list[V2ED
     flights), as a new flight would. MMFE then trains on a VSI as good as the one it meets."""
     from .datasets import training_flight_folds
 
-    add_vsi(table, model, batch_size)
     folds = training_flight_folds(table.flight_id, len(fold_models), fractions, seed, np.unique(table.flight_id))
-    for k, fm in enumerate(fold_models):
-        mask = np.isin(table.flight_id, [f for f, i in folds.items() if i == k])
+    fold_of_row = np.array([folds.get(int(f), -1) for f in table.flight_id])
+    for k, m in [(-1, model), *enumerate(fold_models)]:  # -1: validation and test flights
+        mask = fold_of_row == k
         if mask.any():
-            sub = add_vsi(table.select(mask), fm, batch_size)
+            sub = add_vsi(table.select(mask), m, batch_size)
             table.vsi[mask], table.vsi_valid[mask] = sub.vsi, sub.vsi_valid
     return table
 
