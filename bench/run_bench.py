@@ -4,7 +4,8 @@
 Writes ``bench/results.json``:
 
 * ``stage_ms`` -> stage -> {median, p99} [ms], batch 1, one thread, after warm-up:
-  scene_truth (scene_node's per-frame truth: UAV sprite + visible box), render, detect, crop,
+  scene_truth (scene_node's per-frame truth: UAV sprite + visible box), render, detect (the full
+  two-stage detection), detect_tracked (camera_node's tracked frame: stage 2 alone at the held centre), crop,
   jpeg_publish (camera_node's compressed full frame), v2eda, dwell (echo synthesis +
   range-Doppler + CFAR + angle gate + MUSIC of an on-target beam), dwell_synth_cfar (synthesis +
   range-Doppler + CFAR alone: the issue's "one dwell"), dwell_miss (an off-target beam), music,
@@ -38,7 +39,7 @@ HERE = Path(__file__).resolve().parent
 #: Budgets [ms] (issue 8: the paper's Table 1 halved for the models; a dwell and MUSIC <= 1 ms;
 #: a slot inside one frame period at 30 fps).
 BUDGET_MS = {
-    "scene_truth": None, "render": None, "detect": None, "crop": None, "jpeg_publish": None, "v2eda": 0.45,
+    "scene_truth": None, "render": None, "detect": None, "detect_tracked": None, "crop": None, "jpeg_publish": None, "v2eda": 0.45,
     "dwell": 1.0, "dwell_synth_cfar": 1.0, "dwell_miss": 1.0, "music": 1.0, "mmfe": 0.35, "echo_only": None,
     "kf": None, "slot_track": None, "slot_search_s6": 1000.0 / 30.0, "mcap_write": None,
 }
@@ -103,7 +104,17 @@ def stage_timings(n: int) -> dict:
     det = Detector(num_threads=1)
     j = iter(range(10**9))
     out["detect"] = timeit(lambda: det.detect(frames_[next(j) % 10], 0), n)
-    d0, _ = next((d, c) for d, c in (det.detect(f, 0) for f in frames_) if d.detected)
+    # camera_node's tracked frames: stage 2 alone at the centre of the previous detection (TrackedDetector)
+    held = [(f, d) for f, d in ((f, det.detect(f, 0)[0]) for f in frames_) if d.detected]
+    W, H = frames_[0].shape[1], frames_[0].shape[0]
+    q = iter(range(10**9))
+
+    def tracked():
+        f, d = held[next(q) % len(held)]
+        return det.model.detect_at(f, d.x_c * W, d.y_c * H, refine_passes=1)
+
+    out["detect_tracked"] = timeit(tracked, n)
+    d0 = held[0][1]
     out["crop"] = timeit(lambda: make_crop(frames_[0], d0), n)
     from ccisac_bs.models.inference import FrozenV2EDA
 

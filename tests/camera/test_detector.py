@@ -204,3 +204,15 @@ def test_stage2_only_run_keeps_stage1_frozen(tmp_path):
     assert not torch.equal(outs[0]["refine.edge_x.net.4.weight"], ref["refine.edge_x.net.4.weight"])
     with pytest.raises(ValueError, match="stage2_only"):
         train.train(train.TrainConfig(stage2_only=True), tmp_path / "c.pt", scene_config=sc, progress=False)
+
+
+def test_train_cli_rejects_a_bad_occlusion_rate(tmp_path):
+    with pytest.raises(SystemExit, match="--occlusion-rate"):
+        train.main(["--out", str(tmp_path / "w.pt"), "--occlusion-rate", "1.5", "--steps", "1"])
+
+
+def test_eval_cli_rejects_bad_stride_and_track():
+    with pytest.raises(SystemExit, match="--stride"):
+        evaluate.main(["--stride", "0", "--frames", "1"])
+    with pytest.raises(SystemExit, match="--track"):
+        evaluate.main(["--track", "0", "--frames", "1"])

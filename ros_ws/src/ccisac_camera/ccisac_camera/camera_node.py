@@ -12,6 +12,12 @@ publishes, stamped with that capture time:
 * ``/ccisac/camera/image[/compressed]``: the full frame, every ``image_every_n``-th frame,
   as ``publish_image`` says (``compressed`` = JPEG keeps MCAP logs usable).
 
+Detection is detect-then-track (:class:`ccisac_camera.detector.infer.TrackedDetector`): while the UAV is
+held, only the detector's stage 2 runs at the predicted centre, and the full detection every
+``track.full_every`` frames, on a lost track and in the same frame when the tracked score drops below
+``score_threshold``. ``track.full_every: 1`` detects every frame in full. Counts in ``/diagnostics``:
+``detect_tracked``, ``detect_full``, ``detect_fallbacks``.
+
 A camera that falls behind drops frames rather than lag: an instant whose turn comes more
 than ``max_frame_age_s`` after its capture is skipped (counted as ``dropped_frames``; the BS
 then runs that slot without VSI).
@@ -67,6 +73,10 @@ NODE_PARAMS = (
     Param("score_threshold", "detections below this score are 'no detection'", lo=0.0, hi=1.0),
     Param("top_k", "stage-1 cells refined per frame", lo=1, hi=64),
     Param("weights", "detector weights file ('' = the shipped ones)"),
+    Param("track.full_every", "full two-stage detection at least every n frames; in between stage 2 alone at "
+          "the predicted centre while the UAV is held (1 = full detection on every frame)", lo=1, hi=10_000),
+    Param("track.passes", "stage-2 passes of a tracked frame", lo=1, hi=4),
+    Param("track.max_gap_s", "a track older than this is not followed [s]", lo=1e-3, hi=10.0),
     Param("publish_image", "full frames on the graph", choices=("none", "compressed", "raw")),
     Param("image_every_n", "publish every n-th full frame", lo=1, hi=10_000),
     Param("jpeg_quality", "JPEG quality of compressed frames", lo=1, hi=100),
@@ -93,13 +103,17 @@ class CameraNode(Node):
         defaults = {**node_defaults("ccisac_camera", "camera_node"), **(overrides or {})}
         p = declare_parameters(self, NODE_PARAMS, defaults)
         self._init_faults(p)  # before the weights load: a bad fault parameter fails fast
-        from .detector.infer import Detector
+        from .detector.infer import Detector, TrackedDetector
         from .render import Renderer
         from .scene import Scene, SceneConfig
 
         try:
             self.scene = Scene(SceneConfig.from_yaml(seed=int(p["seed"])))
-            self.detector = Detector(p["weights"] or None, float(p["score_threshold"]), int(p["top_k"]), num_threads=1)
+            self.detector = TrackedDetector(
+                Detector(p["weights"] or None, float(p["score_threshold"]), int(p["top_k"]), num_threads=1),
+                full_every=int(p["track.full_every"]), passes=int(p["track.passes"]),
+                max_gap_s=float(p["track.max_gap_s"]),
+            )
         except (ValueError, FileNotFoundError) as exc:
             raise ParameterError(str(exc)) from None
         self.renderer = Renderer(self.scene)
@@ -111,6 +125,7 @@ class CameraNode(Node):
         self.odom: dict[int, object] = {}
         self.cam: dict[int, object] = {}
         self.frames = 0
+        self.flight_id = -1
         self.diag = Diagnostics(self)
         self.rlog = RateLimitedLog(self.get_logger())
         self.pub_det = self.create_publisher(
@@ -213,6 +228,9 @@ class CameraNode(Node):
             occlude(rgb, truth.box_xywh)
             self.diag.count("fault.occluded_frames")
         t1 = time.perf_counter()
+        if truth.flight_id != self.flight_id:  # a new flight: the UAV is elsewhere
+            self.detector.reset()
+            self.flight_id = truth.flight_id
         det, crop = self.detector.detect(rgb, truth.stamp_ns)
         if det.detected and self.miss_rate > 0 and self.fault_rng.random() < self.miss_rate:
             det, crop = Detection.none(truth.stamp_ns), None
@@ -226,6 +244,7 @@ class CameraNode(Node):
         self.frames += 1
         self.diag.count("published")
         self.diag.count("detections", int(det.detected))
+        self.diag.counters.update({f"detect_{k}": v for k, v in self.detector.counts.items()})
         self.diag.latency("render", t1 - t0)
         self.diag.latency("detect", t2 - t1)
 

@@ -6,6 +6,10 @@ camera_node:
     score_threshold: 0.5         # below: the explicit "no detection"
     top_k: 6                     # stage-1 cells refined per frame
     weights: ""                  # empty: the shipped weights (share/ccisac_camera/weights/detector.pt)
+    # detect-then-track (detector/infer.py TrackedDetector; docs/camera.md section 5, docs/perf.md)
+    track.full_every: 10         # full detection at least every 10 frames (3 Hz at 30 fps); 1 = every frame
+    track.passes: 1              # stage-2 passes of a tracked frame (the patch is already near the centre)
+    track.max_gap_s: 0.2         # a track older than this (6 frames at 30 fps) is not followed
     publish_image: compressed    # none | compressed | raw; JPEG keeps MCAP logs usable (~60 KB/frame)
     image_every_n: 1             # publish every n-th full frame
     jpeg_quality: 85

@@ -10,6 +10,10 @@ Protocol
       median IoU is over the frames with a UAV to find (a miss counts as IoU 0).
       mAP@0.5 is the all-point interpolated average precision over every candidate (no threshold).
     * Breakdown: recall (and false positives per frame) per impairment category of the frame.
+    * ``--track N`` evaluates camera_node's detect-then-track (:class:`~.infer.TrackedDetector`, full
+      detection at least every N frames) instead of a full detection per frame. A track needs
+      consecutive frames, so use it with ``--stride 1``, and compare with a ``--stride 1`` run without
+      ``--track`` on the same frames. ``tracked_share`` is the share of frames answered by the track.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import numpy as np
 
 from ..render import Renderer
 from ..scene import Scene, SceneConfig, default_config_path, read_node_params
-from .infer import Detector
+from .infer import Detector, TrackedDetector
 from .train import MIN_VISIBLE_FRACTION, _parse_seeds, gt_box_px
 
 #: IoU for a true positive (PASCAL VOC, mAP@0.5).
@@ -106,24 +110,40 @@ def _no_uav_category(truth, setup) -> list[str]:
 
 
 def evaluate(detector: Detector, seeds: range, frames_per_seed: int, scene_config: SceneConfig | None = None,
-             progress: bool = False) -> dict:
-    """Run the protocol; returns the metrics dict (the ``--json`` output)."""
+             progress: bool = False, stride: int = FRAME_STRIDE, track_full_every: int | None = None) -> dict:
+    """Run the protocol; returns the metrics dict (the ``--json`` output).
+
+    ``stride``: global frames ``0, stride, 2 stride, ...`` of each seed. ``track_full_every``: evaluate a
+    :class:`TrackedDetector` with that ``full_every`` (one per seed, reset at every new flight) instead
+    of one full detection per frame; adds ``tracked_share`` to the result.
+    """
     from tqdm import tqdm
 
     base = scene_config or SceneConfig.from_yaml()
     rows = []
     total = len(seeds) * frames_per_seed
     bar = tqdm(total=total, desc="eval detector", disable=not progress)
+    tracked = 0
     for seed in seeds:
         scene = Scene(replace(base, seed=seed))
         renderer = Renderer(scene, noise_seed=seed)
         cam = scene.camera
+        tracker = None if track_full_every is None else TrackedDetector(detector, full_every=track_full_every)
+        flight = -1
         for j in range(frames_per_seed):
-            truth = scene.truth(j * FRAME_STRIDE)
+            truth = scene.truth(j * stride)
             setup = scene.flight_setup(truth.flight_id)
             rgb = renderer.render(truth)
-            score, box = detector.detect_raw(rgb)
-            det = detector.to_detection(score, box, rgb, truth.stamp_ns)[0]
+            if tracker is None:
+                score, box = detector.detect_raw(rgb)
+                det = detector.to_detection(score, box, rgb, truth.stamp_ns)[0]
+            else:
+                if truth.flight_id != flight:
+                    tracker.reset()
+                    flight = truth.flight_id
+                det = tracker.detect(rgb, truth.stamp_ns)[0]
+                score, box, mode = tracker.last_raw
+                tracked += mode == "tracked"
             gt = gt_box_px(truth, cam.width_px, cam.height_px)
             difficult = truth.in_view and truth.visible_fraction < MIN_VISIBLE_FRACTION
             det_box = None
@@ -149,7 +169,12 @@ def evaluate(detector: Detector, seeds: range, frames_per_seed: int, scene_confi
             })
             bar.update(1)
     bar.close()
-    return summarise(rows)
+    res = summarise(rows)
+    res["stride"] = int(stride)
+    if track_full_every is not None:
+        res["track_full_every"] = int(track_full_every)
+        res["tracked_share"] = tracked / len(rows) if rows else float("nan")
+    return res
 
 
 def summarise(rows: list[dict]) -> dict:
@@ -214,16 +239,24 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=int(p.get("eval_frames", 200)), help="frames per seed")
     ap.add_argument("--weights", default=p.get("weights") or None, help="weights file (default: the shipped ones)")
     ap.add_argument("--score-threshold", type=float, default=float(p.get("score_threshold", 0.5)))
+    ap.add_argument("--stride", type=int, default=FRAME_STRIDE, help="frames between evaluated frames of a seed")
+    ap.add_argument("--track", type=int, default=None, metavar="N",
+                    help="evaluate detect-then-track with a full detection at least every N frames (use --stride 1)")
     ap.add_argument("--json", action="store_true", help="print the metrics as JSON")
     args = ap.parse_args(argv)
     first, last = _parse_seeds(args.seeds)
     if args.frames < 1:
         raise SystemExit(f"--frames: expected >= 1, got {args.frames}")
+    if args.stride < 1:
+        raise SystemExit(f"--stride: expected >= 1 frames, got {args.stride}")
+    if args.track is not None and args.track < 1:
+        raise SystemExit(f"--track: expected >= 1 frames, got {args.track}")
     import torch
 
     torch.set_num_threads(1)
     det = Detector(args.weights, score_threshold=args.score_threshold)
-    res = evaluate(det, range(first, last + 1), args.frames, progress=not args.json and sys.stderr.isatty())
+    res = evaluate(det, range(first, last + 1), args.frames, progress=not args.json and sys.stderr.isatty(),
+                   stride=args.stride, track_full_every=args.track)
     res["seeds"] = f"{first}:{last}"
     if args.json:
         print(json.dumps(res, indent=2))
@@ -232,6 +265,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{res['difficult_frames']} difficult)")
     print(f"recall@0.5 {res['recall']:.4f}  precision@0.5 {res['precision']:.4f}  mAP@0.5 {res['map50']:.4f}  "
           f"median IoU {res['median_iou']:.3f}  FP/frame {res['fp_per_frame']:.4f}")
+    if "tracked_share" in res:
+        print(f"detect-then-track (full detection at least every {res['track_full_every']} frames): "
+              f"{res['tracked_share']:.1%} of the frames answered by the track")
     print(f"{'category':<14}{'frames':>8}{'recall':>10}{'FP/frame':>10}")
     for c, d in res["breakdown"].items():
         rec = f"{d['recall']:.4f}" if "recall" in d else "-"

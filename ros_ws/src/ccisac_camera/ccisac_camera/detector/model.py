@@ -242,11 +242,32 @@ class TwoStageDetector(nn.Module):
         ccx, ccy = centres[i]
         # the dense box head runs on the winner only (the score needs only the backbone)
         box = self.refine.dense_box([m[i:i + 1] for m in maps])["box"][0]
+        return float(scores[i]), self._regress(rgb, ccx, ccy, box, refine_passes)
+
+    @torch.no_grad()
+    def detect_at(self, rgb: np.ndarray, cx: float, cy: float, refine_passes: int = 1):
+        """Stage 2 only, on the patch centred on a prior centre ``(cx, cy)`` [px] (a track's prediction).
+
+        Returns ``(score in [0, 1], box (x0, y0, x1, y1) [px])`` like :meth:`detect_boxes`: the score that
+        a UAV is at the patch centre and the box regressed from that patch (``refine_passes`` as there).
+        About a third of a full detection: no stage 1 and one patch instead of :data:`TOP_K`.
+        """
+        self.eval()
+        ccx, ccy = float(round(cx)), float(round(cy))
+        score_logit, maps = self.refine.score_and_maps(self._patch_tensor(rgb, ccx, ccy))
+        box = self.refine.dense_box(maps)["box"][0]
+        return float(torch.sigmoid(score_logit[0])), self._regress(rgb, ccx, ccy, box, refine_passes)
+
+    def _patch_tensor(self, rgb: np.ndarray, cx: float, cy: float) -> torch.Tensor:
+        return torch.from_numpy(self.patch_at(rgb, cx, cy)[None]).permute(0, 3, 1, 2).float() / 255.0
+
+    def _regress(self, rgb: np.ndarray, ccx: float, ccy: float, box: torch.Tensor, refine_passes: int):
+        """Box [px] from the first pass's ``box`` (units of BOX_UNIT_PX, relative to the patch centre
+        ``(ccx, ccy)``), re-centred and regressed ``refine_passes - 1`` more times."""
         dx, dy, bw, bh = (box * BOX_UNIT_PX).tolist()
         for _ in range(refine_passes - 1):
             ccx, ccy = float(round(ccx + dx)), float(round(ccy + dy))
-            p = torch.from_numpy(self.patch_at(rgb, ccx, ccy)[None]).permute(0, 3, 1, 2).float() / 255.0
-            dx, dy, bw, bh = (self.refine(p)[1][0] * BOX_UNIT_PX).tolist()
+            dx, dy, bw, bh = (self.refine(self._patch_tensor(rgb, ccx, ccy))[1][0] * BOX_UNIT_PX).tolist()
         cx, cy = ccx + dx, ccy + dy
         bw, bh = max(bw, 1.0), max(bh, 1.0)
-        return float(scores[i]), (cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2)
+        return (cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2)

@@ -478,6 +478,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup-steps", type=int, default=defaults.warmup_steps)
     ap.add_argument("--seeds", default=f"{defaults.seed_first}:{defaults.seed_last}",
                     help="training scene seeds FIRST:LAST (inclusive; keep disjoint from the evaluation seeds)")
+    ap.add_argument("--occlusion-rate", type=float, default=None,
+                    help="training scenes: P(a flight has an occluder across the UAV's path) instead of "
+                         "scene_node.yaml's occlusion_rate (more occluded frames to learn from)")
     ap.add_argument("--resume", type=Path, default=None, help="checkpoint (.ckpt) to continue from")
     ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps of this call")
     ap.add_argument("--no-progress", action="store_true")
@@ -491,7 +494,13 @@ def main(argv: list[str] | None = None) -> int:
                       positives_per_frame=args.positives_per_frame, hard_share=args.hard_share,
                       iou_loss_start=args.iou_loss_start, warmup_steps=args.warmup_steps,
                       stage2_only=defaults.stage2_only)
-    hist = train(cfg, args.out, resume=args.resume, progress=not args.no_progress, max_steps=args.max_steps)
+    scene_config = None
+    if args.occlusion_rate is not None:
+        if not 0.0 <= args.occlusion_rate <= 1.0:
+            raise SystemExit(f"--occlusion-rate: expected a probability in [0, 1], got {args.occlusion_rate}")
+        scene_config = SceneConfig.from_yaml(occlusion_rate=args.occlusion_rate)
+    hist = train(cfg, args.out, resume=args.resume, progress=not args.no_progress, max_steps=args.max_steps,
+                 scene_config=scene_config)
     print(f"wrote {args.out} after {hist.get('step')} steps ({hist.get('wall_s', 0):.0f} s)")
     return 0
 
