@@ -39,11 +39,41 @@ def test_full_attention_is_not_constant_across_tokens():
     with torch.no_grad():
         model(*example_inputs("v2eda", batch=3))
     attn1, attn2 = model.last_attention
-    n = cell_offsets(4).shape[0]
-    assert attn1.shape == attn2.shape == (3, n, n)
-    assert torch.allclose(attn1.sum(-1), torch.ones(3, n))
+    t = cell_offsets(4).shape[0] + 1  # 16 cell tokens + the global token
+    assert attn1.shape == attn2.shape == (3, 1, t)
+    assert torch.allclose(attn1.sum(-1), torch.ones(3, 1)) and torch.allclose(attn2.sum(-1), torch.ones(3, 1))
     # a softmax over many tokens that really attends: weights differ across keys
     assert attn1.std(dim=-1).min() > 1e-4 and attn2.std(dim=-1).min() > 1e-4
+
+
+def test_full_tokens_are_the_global_token_then_the_cells():
+    model = V2EDA().eval()
+    box, crop = example_inputs("v2eda", batch=2)
+    with torch.no_grad():
+        geo, sem = model.geo_tokens(box), model.sem_tokens(crop)
+        assert geo.shape == sem.shape == (2, 17, 16)
+        # token 0 is the single-token form of each stream (the whole box; the cell-averaged crop feature)
+        assert torch.allclose(geo[:, 0], model.geo_mlp(model.box_embedding(box)))
+        cells = model.cnn(crop).flatten(2).transpose(1, 2)
+        assert torch.allclose(sem[:, 0], model.sem_mlp(cells.mean(dim=1)), atol=1e-6)
+
+
+def test_full_fusion_is_eq_25_of_the_residual_global_readouts():
+    """With a hard softmax (all weight on one key j), f_1 = g_0 + V1_j1 and f_2 = c_0 + V2_j2 (eqs. (23)-(24)
+    read at the global queries, with residuals), and f_fuse = f_1 * f_2 (eq. (25))."""
+    model = V2EDA().eval()
+    box, crop = example_inputs("v2eda", batch=2)
+    with torch.no_grad():
+        geo, sem = model.geo_tokens(box), model.sem_tokens(crop)
+        model.attention.scale = 1e6
+        f = model.fuse(geo, sem)
+        attn1, attn2 = model.last_attention
+        assert torch.allclose(attn1.amax(-1), torch.ones(2, 1)) and torch.allclose(attn2.amax(-1), torch.ones(2, 1))
+        b = torch.arange(2)
+        j1, j2 = attn1[:, 0].argmax(-1), attn2[:, 0].argmax(-1)
+        f1 = geo[:, 0] + model.w_v_sem(sem)[b, j1]
+        f2 = sem[:, 0] + model.w_v_geo(geo)[b, j2]
+        assert torch.allclose(f, f1 * f2, atol=1e-6)
 
 
 def test_single_token_attention_collapses_to_one():

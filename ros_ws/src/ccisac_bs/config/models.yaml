@@ -7,7 +7,8 @@ ccisac_train:
     epochs: 100                  # paper Sec. VI-A/B
     learning_rate: 1.0e-3        # paper Sec. VI-A/B (Adam)
     batch_size: 64               # documented choice
-    seed: 0
+    seed: 0                      # initialisation, batch order, augmentation (--seed)
+    split_seed: 0                # the train/val/test split and the cross-fit folds (--split-seed)
     split: "flight"              # "flight" (default) or "frame" (the authors' protocol, for comparison)
     split_fractions: [0.7, 0.1, 0.2]   # train / validation (checkpoint choice) / test
     augment: true                # V2EDA: illumination, blur and occlusion impairments (Sec. V-B)

@@ -5,42 +5,55 @@ V2EDA maps the detector's normalised box ``b = [x_c, y_c, w, h]`` (eq. (9)) and 
 of the visual sensing information (VSI), without any depth measurement.
 
 Architecture (``variant="full"``, ``l_vis = 16``, batch ``B``; ``G = 4`` cells per crop side,
-``N = G^2 = 16`` tokens per stream)::
+``N = G^2 = 16`` cell tokens plus one global token per stream, ``T = N + 1``)::
 
-    box b (B, 4) --cell footprints--> b_j (B, N, 4) --W_b^emb, + E_j--> (B, N, l) --ResMLP--> f_geo (B, N, l)
-    crop i_c (B, 3, 64, 64) --CNN--> (B, l, G, G) --flatten--> (B, N, l) --ResMLP--> f_sem (B, N, l)
-    eq. (23): Q1 = f_geo W_Q^geo, K1 = f_geo W_K^geo, V1 = f_sem W_V^sem
-              f_1 = mean_q Softmax(Q1 K1^T / sqrt(l)) V1                    (B, N, N) -> (B, l)
-    eq. (24): Q2 = f_sem W_Q^sem, K2 = f_geo W_K^geo (= K1), V2 = f_geo W_V^geo
-              f_2 = mean_q Softmax(Q2 K2^T / sqrt(l)) V2                    (B, N, N) -> (B, l)
+    box b (B, 4) --W_b^emb--> --ResMLP--> g_0 (B, l)                       global geo token: the whole box
+    box b --cell footprints--> b_j (B, N, 4) --W_b^emb, + E_j--> --ResMLP--> g_1..N   cell geo tokens
+    f_geo = [g_0, g_1..N]                                                   (B, T, l)
+    crop i_c (B, 3, 64, 64) --CNN--> (B, l, G, G) --flatten--> c_1..N (B, N, l); c_0 = mean_j c_j
+    f_sem = ResMLP([c_0, c_1..N])                                           (B, T, l)
+    eq. (23): Q1 = f_geo,0 W_Q^geo, K1 = f_geo W_K^geo, V1 = f_sem W_V^sem
+              f_1 = f_geo,0 + Softmax(Q1 K1^T / sqrt(l)) V1                 weights (B, 1, T) -> (B, l)
+    eq. (24): Q2 = f_sem,0 W_Q^sem, K2 = f_geo W_K^geo (= K1), V2 = f_geo W_V^geo
+              f_2 = f_sem,0 + Softmax(Q2 K2^T / sqrt(l)) V2                 weights (B, 1, T) -> (B, l)
     eq. (25): f_fuse = f_1 * f_2 (element-wise)                             (B, l)
     W^pro:    (a, b) = Sigmoid(MLP_{l-8-2}(f_fuse))                         (B, 2), in [0, 1]
     eqs. (26)-(27): theta = a (theta_max - theta_min) + theta_min, likewise phi [rad]
 
 Why the token sets (REFERENCE.md section 2): the authors' code gives each stream ONE token, so each
 softmax is over a single score and equals 1; both blocks collapse to their value projections and
-W_Q, W_K never receive a gradient. Here both streams carry ``N`` tokens that are spatially aligned:
-sem token ``j`` is the CNN feature of crop cell ``j`` (a ``G x G`` grid over the crop), and geo token
-``j`` embeds the image footprint of the same cell, ``b_j = [x_c + u_j w, y_c + v_j h, w/G, h/G]``
+W_Q, W_K never receive a gradient. Here both streams carry ``T`` tokens that are spatially aligned:
+sem token ``j >= 1`` is the CNN feature of crop cell ``j`` (a ``G x G`` grid over the crop), and geo
+token ``j`` embeds the image footprint of the same cell, ``b_j = [x_c + u_j w, y_c + v_j h, w/G, h/G]``
 with the cell-centre offsets ``u_j, v_j`` in ``(-1/2, 1/2)`` (the crop is the tight box crop of eq. (10)),
 plus a learned cell embedding ``E_j`` (N, l): boxes are a few percent of the image wide, so the
 footprints alone differ too little for the scores to separate the cells at initialisation. With that
-alignment the paper's own choice of queries/keys/values is meaningful:
-eq. (23) lets the geometry decide which cells' semantics to retrieve (geo-geo scores, sem values of
-the same cells); eq. (24) is the usual cross-attention in which semantic queries retrieve geometry.
-Each block outputs ``N`` query tokens, mean-pooled to the paper's ``f in R^{l_vis}``.
+alignment the paper's own choice of queries/keys/values is meaningful: eq. (23) lets the geometry
+decide which cells' semantics to retrieve (geo-geo scores, sem values); eq. (24) is the usual
+cross-attention in which semantic queries retrieve geometry.
+
+Token 0 of each stream is the global token (the whole box; the crop feature averaged over the cells,
+which is the authors' single token) and it is the query whose output is read, like a ``[CLS]`` token;
+each block adds the usual Transformer residual connection to its query. So the single-token form is
+the special case "all weight on token 0, no residual", and the attention can add what the cells say
+on top of it. Two other readouts were trained first (30-epoch runs, same data and seed, validation
+flights; docs/models.md): the mean over all ``N`` cell queries without residual (the first shipped
+form, 1.55 / 3.53 deg az / el) lost to the single-token form (1.48 / 3.10); this form reached 1.23 / 3.22.
 
 Notes against the paper's text: Alg. 1 lists ``W_K^sem`` among the parameters, but eqs. (23)-(24)
 never use it (eq. (24) reuses ``K_1``); we follow the equations, so that matrix does not exist here.
 The paper calls the output map ``W^pro`` a linear projection; like the authors' code we use a
-16-8-2 MLP (REFERENCE.md section 2).
+16-8-2 MLP (REFERENCE.md section 2). The residual connection and the global readout token are ours
+(the paper's eqs. (23)-(24) have neither; its single-token blocks need neither).
 
 Ablations (paper Sec. VI-A and the issue), selected by ``variant``:
 
 * ``"nocrop"``: box only (w/o ``i_c``): ``f_fuse = ResMLP(W_b^emb b)`` (one token), no CNN.
-* ``"concat"``: w/o fusion: ``f_fuse = Linear_{2l->l}([mean f_geo, mean f_sem])`` instead of the CA.
+* ``"concat"``: w/o fusion: ``f_fuse = Linear_{2l->l}([mean f_geo, mean f_sem])`` over the ``N`` cell
+  tokens, instead of the CA.
 * ``"single-token"``: the authors' degenerate CA: one geo token ``ResMLP(W_b^emb b)`` and one sem
-  token (the CNN map averaged over cells), so every softmax is 1.
+  token (the CNN map averaged over cells), so every softmax is 1, and no residual:
+  ``f_fuse = (c_0 W_V^sem) * (g_0 W_V^geo)``.
 
 Hand-written (about 9 K parameters) because no library ships this model; the blocks are torch's.
 """
@@ -122,10 +135,10 @@ class CropCNN(nn.Module):
 
 
 class CrossAttention(nn.Module):
-    """One CA block of eqs. (23)-(24): ``mean_q Softmax(Q K^T / sqrt(l)) V``.
+    """One CA block of eqs. (23)-(24) read at one query: ``Softmax(q K^T / sqrt(l)) V``.
 
-    ``Q`` (B, Nq, l), ``K`` (B, Nk, l), ``V`` (B, Nk, l) are already projected; returns the pooled
-    feature ``(B, l)`` and the attention weights ``(B, Nq, Nk)`` (rows sum to 1).
+    ``q`` (B, 1, l), ``K`` (B, T, l), ``V`` (B, T, l) are already projected; returns the attended
+    feature ``(B, l)`` and the attention weights ``(B, 1, T)`` (they sum to 1).
     """
 
     def __init__(self, l_vis: int):
@@ -134,7 +147,7 @@ class CrossAttention(nn.Module):
 
     def forward(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         attn = torch.softmax(torch.matmul(q, k.transpose(-1, -2)) * self.scale, dim=-1)
-        return torch.matmul(attn, v).mean(dim=1), attn
+        return torch.matmul(attn, v)[:, 0], attn
 
 
 def cell_offsets(grid_cells: int) -> torch.Tensor:
@@ -189,27 +202,40 @@ class V2EDA(nn.Module):
         return torch.cat([centre, (wh / self.config.grid_cells).expand_as(centre)], dim=-1)
 
     def geo_tokens(self, box: torch.Tensor) -> torch.Tensor:
-        """f_geo: (B, N, l) for ``"full"``/``"concat"``, (B, 1, l) for the single-token forms."""
-        if self.config.variant in ("full", "concat"):
-            return self.geo_mlp(self.box_embedding(self.cell_boxes(box)) + self.cell_embedding)
-        return self.geo_mlp(self.box_embedding(box))[:, None]
+        """f_geo: (B, N + 1, l) global + cell tokens for ``"full"``, (B, N, l) cell tokens for
+        ``"concat"``, (B, 1, l) for the single-token forms."""
+        if self.config.variant in ("nocrop", "single-token"):
+            return self.geo_mlp(self.box_embedding(box))[:, None]  # g_0 alone
+        cells = self.geo_mlp(self.box_embedding(self.cell_boxes(box)) + self.cell_embedding)  # g_1..N
+        if self.config.variant == "concat":
+            return cells
+        return torch.cat([self.geo_mlp(self.box_embedding(box))[:, None], cells], dim=1)  # [g_0, g_1..N]
 
     def sem_tokens(self, crop: torch.Tensor) -> torch.Tensor:
-        """f_sem: (B, N, l) (one token per crop cell), (B, 1, l) for ``"single-token"``."""
+        """f_sem: (B, N + 1, l) global + cell tokens for ``"full"``, (B, N, l) for ``"concat"``,
+        (B, 1, l) for ``"single-token"``."""
         fmap = self.cnn(crop)  # (B, l, G, G)
-        tokens = fmap.flatten(2).transpose(1, 2)  # (B, N, l), cell j = row * G + col
+        cells = fmap.flatten(2).transpose(1, 2)  # (B, N, l), cell j = row * G + col
+        whole = cells.mean(dim=1, keepdim=True)  # c_0
         if self.config.variant == "single-token":
-            tokens = tokens.mean(dim=1, keepdim=True)
+            tokens = whole
+        elif self.config.variant == "full":
+            tokens = torch.cat([whole, cells], dim=1)
+        else:
+            tokens = cells
         return self.sem_mlp(tokens)
 
     def fuse(self, f_geo: torch.Tensor, f_sem: torch.Tensor) -> torch.Tensor:
-        """Eqs. (23)-(25) (or the concatenation ablation): (B, N, l) x 2 -> f_fuse (B, l)."""
+        """Eqs. (23)-(25) (or the concatenation ablation): (B, T, l) x 2 -> f_fuse (B, l)."""
         if self.config.variant == "concat":
             return self.concat_fusion(torch.cat([f_geo.mean(dim=1), f_sem.mean(dim=1)], dim=-1))
+        g0, c0 = f_geo[:, :1], f_sem[:, :1]  # the global tokens: the queries that are read
         k = self.w_k_geo(f_geo)  # K1 = K2 = f_geo W_K^geo
-        f1, attn1 = self.attention(self.w_q_geo(f_geo), k, self.w_v_sem(f_sem))  # eq. (23)
-        f2, attn2 = self.attention(self.w_q_sem(f_sem), k, self.w_v_geo(f_geo))  # eq. (24)
+        f1, attn1 = self.attention(self.w_q_geo(g0), k, self.w_v_sem(f_sem))  # eq. (23)
+        f2, attn2 = self.attention(self.w_q_sem(c0), k, self.w_v_geo(f_geo))  # eq. (24)
         self.last_attention = (attn1.detach(), attn2.detach())
+        if self.config.variant == "full":  # residual connections to the queries
+            f1, f2 = f1 + g0[:, 0], f2 + c0[:, 0]
         return f1 * f2  # eq. (25)
 
     def forward(self, box: torch.Tensor, crop: torch.Tensor | None = None) -> torch.Tensor:

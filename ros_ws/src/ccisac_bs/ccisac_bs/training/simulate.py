@@ -218,7 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         folds = [load_weights("v2eda", d)[0] for d in args.cross_fit]
         train_cfg = load_training_config()
         table = add_vsi_cross_fitted(load_table(args.add_vsi), model, folds,
-                                     fractions=tuple(train_cfg["split_fractions"]), seed=int(train_cfg["seed"]))
+                                     fractions=tuple(train_cfg["split_fractions"]), seed=int(train_cfg.get("split_seed", train_cfg["seed"])))
     else:
         table = add_vsi(load_table(args.add_vsi), model)
     save_table(table, Path(args.add_vsi))

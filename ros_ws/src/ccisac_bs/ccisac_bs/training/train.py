@@ -290,7 +290,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=int(cfg["epochs"]))
     ap.add_argument("--lr", type=float, default=float(cfg["learning_rate"]))
     ap.add_argument("--batch-size", type=int, default=int(cfg["batch_size"]))
-    ap.add_argument("--seed", type=int, default=int(cfg["seed"]))
+    ap.add_argument("--seed", type=int, default=int(cfg["seed"]), help="initialisation, batch order, augmentation")
+    ap.add_argument("--split-seed", type=int, default=int(cfg.get("split_seed", cfg["seed"])),
+                    help="the train/val/test split (and the cross-fit folds); keep it to compare seeds of a model")
     ap.add_argument("--split", choices=("flight", "frame"), default=cfg["split"])
     ap.add_argument("--no-augment", dest="augment", action="store_false", default=bool(cfg["augment"]))
     ap.add_argument("--threads", type=int, default=int(cfg["threads"]))
@@ -307,13 +309,13 @@ def main(argv: list[str] | None = None) -> int:
     table = datasets.FrameTable.concatenate([datasets.load_any(p) for p in args.data])
     fractions = tuple(cfg["split_fractions"])
     if args.model == "eval":
-        res = evaluate_tracking(table, args.weights, split=args.split, fractions=fractions, seed=args.seed)
+        res = evaluate_tracking(table, args.weights, split=args.split, fractions=fractions, seed=args.split_seed)
         print(json.dumps(res, indent=2))
         return 0
     if not 0.0 <= args.echo_loss_augment <= 1.0:
         ap.error(f"--echo-loss-augment: expected a probability in [0, 1], got {args.echo_loss_augment}")
     data = prepare(args.model, table, seed=args.seed)
-    masks = make_masks(data, args.split, fractions, args.seed)
+    masks = make_masks(data, args.split, fractions, args.split_seed)
     fold = None
     if args.cross_fit_fold:
         try:
@@ -324,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error(f"--cross-fit-fold: expected K/N with N >= 2 and 0 <= K < N, got {args.cross_fit_fold!r}")
         if args.split != "flight":
             ap.error("--cross-fit-fold needs --split flight")
-        folds = datasets.training_flight_folds(data["flight_id"], n, fractions, args.seed, data["all_flights"])
+        folds = datasets.training_flight_folds(data["flight_id"], n, fractions, args.split_seed, data["all_flights"])
         held = np.isin(data["flight_id"], [f for f, i in folds.items() if i == k])
         masks = (masks[0] & ~held, masks[1], masks[2])
         fold = [k, n]
@@ -335,6 +337,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out) if args.out else (SOURCE_WEIGHTS_DIR if args.ship else Path("runs/train"))
     info = {"data": [str(p) for p in args.data], "split": args.split, "split_fractions": list(fractions),
             "epochs": args.epochs, "learning_rate": args.lr, "batch_size": args.batch_size, "seed": args.seed,
+            "split_seed": args.split_seed,
             "augment": args.augment, "echo_loss_augment": args.echo_loss_augment, "cross_fit_fold": fold,
             "train_seconds": round(time.perf_counter() - t0, 1),
             "n_flights": int(len(np.unique(data["flight_id"]))), "n_samples": int(len(data["target"]))}
