@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -126,6 +127,12 @@ class CameraNode(Node):
         self.cam: dict[int, object] = {}
         self.frames = 0
         self.flight_id = -1
+        # the compressed full frame is encoded and published on a worker thread (cv2.imencode releases the GIL),
+        # off the detection's critical path; one frame in flight at most, so frames stay in order
+        self._image_pool = (
+            ThreadPoolExecutor(1, thread_name_prefix="camera_image") if self.publish_image == "compressed" else None
+        )
+        self._image_future: Future | None = None
         self.diag = Diagnostics(self)
         self.rlog = RateLimitedLog(self.get_logger())
         self.pub_det = self.create_publisher(
@@ -240,13 +247,37 @@ class CameraNode(Node):
         if crop is not None:
             self.pub_crop.publish(convert.crop_to_msg(crop))
         if self.pub_img is not None and self.frames % self.image_every_n == 0:
-            self.pub_img.publish(self._image_msg(truth.stamp_ns, rgb))
+            self._publish_image(truth.stamp_ns, rgb)
         self.frames += 1
         self.diag.count("published")
         self.diag.count("detections", int(det.detected))
         self.diag.counters.update({f"detect_{k}": v for k, v in self.detector.counts.items()})
         self.diag.latency("render", t1 - t0)
         self.diag.latency("detect", t2 - t1)
+
+    def _publish_image(self, stamp_ns: int, rgb: np.ndarray) -> None:
+        """Publish the full frame: raw at once; compressed on the worker thread, after the previous one."""
+        if self._image_pool is None:
+            self.pub_img.publish(self._image_msg(stamp_ns, rgb))
+            return
+        self._wait_image()
+        self._image_future = self._image_pool.submit(lambda: self.pub_img.publish(self._image_msg(stamp_ns, rgb)))
+
+    def _wait_image(self) -> None:
+        if self._image_future is None:
+            return
+        try:
+            self._image_future.result()
+        except Exception as exc:  # noqa: BLE001 - a failed encode/publish is counted, never raised
+            self.diag.count("image_errors")
+            self.rlog.warn("image", f"full frame: not published: {exc}")
+        self._image_future = None
+
+    def destroy_node(self):
+        if self._image_pool is not None:
+            self._wait_image()
+            self._image_pool.shutdown(wait=True)
+        return super().destroy_node()
 
     def _image_msg(self, stamp_ns: int, rgb: np.ndarray):
         if self.publish_image == "raw":
