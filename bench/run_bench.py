@@ -164,25 +164,28 @@ def stage_timings(n: int) -> dict:
     return out
 
 
-def e2e(fps: float, seconds: float, out_dir: Path) -> dict:
-    run = out_dir / f"fps{int(fps)}"
+def e2e(fps: float, seconds: float, out_dir: Path, extra_args: tuple[str, ...] = (), name: str | None = None) -> dict:
+    """One run of the whole graph as processes (``ccisac-launch``; ``extra_args`` passed on)."""
+    run = out_dir / (name or f"fps{int(fps)}")
     cmd = [sys.executable, "-m", "ccisac_bs.tools.launch", "--duration", str(seconds), "--fps", str(fps),
-           "--out", str(run)]
+           "--out", str(run), *extra_args]
     subprocess.run(cmd, check=False, capture_output=True, timeout=seconds + 120)
     s = json.loads((run / "summary.json").read_text())
     from ccisac_msgs_py import mcap_io, topics
 
-    camera_dropped = 0
+    camera: dict[str, float] = {}
     for rec in mcap_io.read_messages(run / "graph.mcap", [topics.DIAGNOSTICS_TOPIC.name]):
         for st in rec.deserialize().status:
             if st.name.endswith("camera_node"):
-                camera_dropped = int(next((kv.value for kv in st.values if kv.key == "dropped_frames"), camera_dropped))
+                camera.update({kv.key: kv.value for kv in st.values})  # the last report holds the totals
+    camera_dropped = int(float(camera.get("dropped_frames", 0)))
     res = s.get("node_resources", {})
     return {
         "p50_ms": s["latency_ms"]["p50"], "p99_ms": s["latency_ms"]["p99"], "max_ms": s["latency_ms"]["max"],
         "frames": s["frames"], "dropped_frames": s["dropped_frames"], "camera_dropped": camera_dropped,
         "detections": s["detections"], "peak_rss_mb_total": round(sum(r["peak_rss_mb"] for r in res.values()), 1),
         "nodes": res, "exit_codes": s["node_exit_codes"],
+        "camera": {k: v for k, v in camera.items() if k.startswith(("detect_", "latency_ms.", "published"))},
     }
 
 
