@@ -39,7 +39,8 @@ HERE = Path(__file__).resolve().parent
 #: Budgets [ms] (issue 8: the paper's Table 1 halved for the models; a dwell and MUSIC <= 1 ms;
 #: a slot inside one frame period at 30 fps).
 BUDGET_MS = {
-    "scene_truth": None, "render": None, "detect": None, "detect_tracked": None, "crop": None, "jpeg_publish": None, "v2eda": 0.45,
+    "scene_truth": None, "render": None, "detect": None, "detect_tracked": None, "crop": None, "jpeg_publish": None,
+    "v2eda": 0.45,
     "dwell": 1.0, "dwell_synth_cfar": 1.0, "dwell_miss": 1.0, "music": 1.0, "mmfe": 0.35, "echo_only": None,
     "kf": None, "slot_track": None, "slot_search_s6": 1000.0 / 30.0, "mcap_write": None,
 }
@@ -241,7 +242,15 @@ def main(argv=None) -> int:
                 print(f"e2e {fps:.0f} fps: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms (budget {budget:.1f}), "
                       f"max {r['max_ms']:.1f} ms, dropped {r['dropped_frames']} slots / {r['camera_dropped']} camera "
                       f"frames of {r['frames']}, peak RSS {r['peak_rss_mb_total']:.0f} MB (budget 2048)")
-    results["offline_x_realtime"] = None  # only with --offline (a quick paper run takes minutes)
+    # a part not measured this time (--skip-e2e, no --offline) is carried over from the previous results file,
+    # marked as such, so that the file always holds every figure
+    prev = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    if args.skip_e2e and prev.get("e2e"):
+        results["e2e"] = {**prev["e2e"], "carried_over": True}
+    results["offline_x_realtime"] = None
+    if not args.offline and prev.get("offline"):
+        results["offline_x_realtime"] = prev.get("offline_x_realtime")
+        results["offline"] = {**prev["offline"], "carried_over": True}
     if args.offline:
         off = offline()
         results["offline_x_realtime"] = off["x_realtime"]

@@ -217,8 +217,9 @@ def main(argv: list[str] | None = None) -> int:
             ap.error("--cross-fit: expected the folders of N >= 2 fold models")
         folds = [load_weights("v2eda", d)[0] for d in args.cross_fit]
         train_cfg = load_training_config()
+        split_seed = int(train_cfg.get("split_seed", train_cfg["seed"]))
         table = add_vsi_cross_fitted(load_table(args.add_vsi), model, folds,
-                                     fractions=tuple(train_cfg["split_fractions"]), seed=int(train_cfg.get("split_seed", train_cfg["seed"])))
+                                     fractions=tuple(train_cfg["split_fractions"]), seed=split_seed)
     else:
         table = add_vsi(load_table(args.add_vsi), model)
     save_table(table, Path(args.add_vsi))
