@@ -118,3 +118,27 @@ def test_detect_at_the_true_centre_finds_the_uav(detector, sequence):
     gt = gt_box_px(truth, scene.camera.width_px, scene.camera.height_px)
     score, box = detector.model.detect_at(rgb, (gt[0] + gt[2]) / 2 + 7.0, (gt[1] + gt[3]) / 2 - 5.0)
     assert score >= 0.5 and iou(box, gt) >= 0.7
+
+
+@pytest.mark.parametrize("cx, cy", [(-500.0, 200.0), (2000.0, 300.0), (400.0, -900.0), (5000.0, 5000.0),
+                                    (990.0, 270.0), (-40.0, 560.0)])
+def test_a_prediction_outside_the_frame_still_gives_a_patch(detector, sequence, cx, cy):
+    """A UAV flying out of view makes the constant-velocity prediction leave the frame."""
+    from ccisac_camera.detector.model import PATCH_PX, TwoStageDetector
+
+    _, seq = sequence
+    rgb = seq[0][1]
+    assert TwoStageDetector.patch_at(rgb, cx, cy).shape == (PATCH_PX, PATCH_PX, 3)
+    score, box = detector.model.detect_at(rgb, cx, cy, refine_passes=2)
+    assert 0.0 <= score <= 1.0 and len(box) == 4
+
+
+def test_the_tracker_follows_a_uav_out_of_the_frame(detector, sequence):
+    _, seq = sequence
+    tracker = TrackedDetector(detector, full_every=10)
+    (t0, rgb), (t1, _) = seq[0], seq[1]
+    h, w = rgb.shape[:2]
+    # a held track racing to the right: the prediction for the next frame is far outside
+    tracker._prev, tracker._last = (t0.stamp_ns - 33_000_000, w - 50.0, h / 2), (t0.stamp_ns, w + 400.0, h / 2)
+    tracker.detect(rgb, t1.stamp_ns)  # no exception; falls back to the full detection if stage 2 sees no UAV
+    assert tracker.counts["tracked"] + tracker.counts["full"] == 1

@@ -53,3 +53,25 @@ def test_a_failed_encode_is_counted_and_the_camera_goes_on(ros_context):
         node.destroy_node()
     assert len(sent) == 3 and node.diag.counters["image_errors"] == 1
     assert node.diag.counters["published"] == 4  # every detection went out
+
+
+def test_a_detector_failure_is_counted_and_the_frame_gets_no_detection(ros_context):
+    node, _ = _node(ros_context, publish_image="compressed")
+    scene = Scene(SceneConfig.from_yaml(seed=3))
+    dets = []
+    node.pub_det.publish = dets.append
+    real = node.detector.detect
+
+    def broken_once(rgb, stamp_ns):
+        if not dets:
+            raise RuntimeError("detector bug")
+        return real(rgb, stamp_ns)
+
+    node.detector.detect = broken_once
+    try:
+        for k in range(3):
+            node._frame(scene.truth(k))
+    finally:
+        node.destroy_node()
+    assert node.diag.counters["detect_errors"] == 1 and len(dets) == 3
+    assert not convert.detection_from_msg(dets[0]).detected

@@ -238,7 +238,13 @@ class CameraNode(Node):
         if truth.flight_id != self.flight_id:  # a new flight: the UAV is elsewhere
             self.detector.reset()
             self.flight_id = truth.flight_id
-        det, crop = self.detector.detect(rgb, truth.stamp_ns)
+        try:
+            det, crop = self.detector.detect(rgb, truth.stamp_ns)
+        except Exception as exc:  # noqa: BLE001 - one failed frame must not stop the camera
+            self.detector.reset()
+            det, crop = Detection.none(truth.stamp_ns), None
+            self.diag.count("detect_errors")
+            self.rlog.warn("detect", f"detector failed on frame {truth.stamp_ns}: {exc!r}; published 'no detection'")
         if det.detected and self.miss_rate > 0 and self.fault_rng.random() < self.miss_rate:
             det, crop = Detection.none(truth.stamp_ns), None
             self.diag.count("fault.detector_misses")

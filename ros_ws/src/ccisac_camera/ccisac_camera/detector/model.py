@@ -206,11 +206,15 @@ class TwoStageDetector(nn.Module):
 
     @staticmethod
     def patch_at(rgb: np.ndarray, cx: float, cy: float) -> np.ndarray:
-        """The PATCH_PX square patch of a frame centred on (cx, cy) [px] (edge-replicated outside the frame)."""
+        """The PATCH_PX square patch of a frame centred on (cx, cy) [px] (edge-replicated outside the frame).
+
+        A window that would not overlap the frame at all is moved until it holds one frame pixel.
+        """
         import cv2
 
-        x0, y0 = int(round(cx)) - PATCH_PX // 2, int(round(cy)) - PATCH_PX // 2
         h, w = rgb.shape[:2]
+        x0 = min(max(int(round(cx)) - PATCH_PX // 2, 1 - PATCH_PX), w - 1)
+        y0 = min(max(int(round(cy)) - PATCH_PX // 2, 1 - PATCH_PX), h - 1)
         pad = (max(0, -y0), max(0, y0 + PATCH_PX - h), max(0, -x0), max(0, x0 + PATCH_PX - w))
         sub = rgb[max(0, y0):min(h, y0 + PATCH_PX), max(0, x0):min(w, x0 + PATCH_PX)]
         if any(pad):
@@ -246,14 +250,17 @@ class TwoStageDetector(nn.Module):
 
     @torch.no_grad()
     def detect_at(self, rgb: np.ndarray, cx: float, cy: float, refine_passes: int = 1):
-        """Stage 2 only, on the patch centred on a prior centre ``(cx, cy)`` [px] (a track's prediction).
+        """Stage 2 only, on the patch centred on a prior centre ``(cx, cy)`` [px] (a track's prediction;
+        clamped to the frame, so a prediction outside it uses the patch at the nearest border pixel).
 
         Returns ``(score in [0, 1], box (x0, y0, x1, y1) [px])`` like :meth:`detect_boxes`: the score that
         a UAV is at the patch centre and the box regressed from that patch (``refine_passes`` as there).
         About a third of a full detection: no stage 1 and one patch instead of :data:`TOP_K`.
         """
         self.eval()
-        ccx, ccy = float(round(cx)), float(round(cy))
+        h, w = rgb.shape[:2]
+        # a prediction can leave the frame (a UAV flying out): the patch stays centred on the frame
+        ccx, ccy = float(round(min(max(cx, 0.0), w - 1.0))), float(round(min(max(cy, 0.0), h - 1.0)))
         score_logit, maps = self.refine.score_and_maps(self._patch_tensor(rgb, ccx, ccy))
         box = self.refine.dense_box(maps)["box"][0]
         return float(torch.sigmoid(score_logit[0])), self._regress(rgb, ccx, ccy, box, refine_passes)
