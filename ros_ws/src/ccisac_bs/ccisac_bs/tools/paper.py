@@ -183,7 +183,7 @@ def load_config() -> dict:
     cfg = load_training_config(node=CONFIG_NODE)
     train, sim = load_training_config(), load_training_config(node="ccisac_simulate")
     cfg.update({"split_fractions": tuple(train["split_fractions"]),
-                "split_seed": int(train.get("split_seed", train["seed"])),
+                "split_seed": int(train["split_seed"]),
                 "n_flights": int(sim["flights"]), "frame_stride": int(sim["frame_stride"]),
                 "scene_seed": int(sim["seed"]), "base_snr_db": float(sim["snr_db"])})
     for c in cfg["cases"]:

@@ -217,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
             ap.error("--cross-fit: expected the folders of N >= 2 fold models")
         folds = [load_weights("v2eda", d)[0] for d in args.cross_fit]
         train_cfg = load_training_config()
-        split_seed = int(train_cfg.get("split_seed", train_cfg["seed"]))
+        split_seed = int(train_cfg["split_seed"])
         table = add_vsi_cross_fitted(load_table(args.add_vsi), model, folds,
                                      fractions=tuple(train_cfg["split_fractions"]), seed=split_seed)
     else:

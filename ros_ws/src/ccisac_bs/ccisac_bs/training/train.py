@@ -291,7 +291,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--lr", type=float, default=float(cfg["learning_rate"]))
     ap.add_argument("--batch-size", type=int, default=int(cfg["batch_size"]))
     ap.add_argument("--seed", type=int, default=int(cfg["seed"]), help="initialisation, batch order, augmentation")
-    ap.add_argument("--split-seed", type=int, default=int(cfg.get("split_seed", cfg["seed"])),
+    ap.add_argument("--split-seed", type=int, default=int(cfg["split_seed"]),
                     help="the train/val/test split (and the cross-fit folds); keep it to compare seeds of a model")
     ap.add_argument("--split", choices=("flight", "frame"), default=cfg["split"])
     ap.add_argument("--no-augment", dest="augment", action="store_false", default=bool(cfg["augment"]))
