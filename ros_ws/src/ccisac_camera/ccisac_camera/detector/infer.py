@@ -24,6 +24,14 @@ WEIGHTS_NAME = "detector.pt"
 DEFAULT_SCORE_THRESHOLD = 0.5
 
 
+def as_frame(rgb) -> np.ndarray:
+    """The frame as a uint8 (H, W, 3) array, or a ContractError naming what it got."""
+    img = np.asarray(rgb)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise ContractError(f"rgb: expected a uint8 (H, W, 3) frame, got {img.dtype} {img.shape}")
+    return img
+
+
 def default_weights_path() -> Path:
     """The shipped weights: installed share dir first, then the source tree."""
     from ccisac_msgs_py.paths import share_dir
@@ -69,9 +77,7 @@ class Detector:
 
     def detect_raw(self, rgb: np.ndarray):
         """(score, box (x0, y0, x1, y1) [px] or None) of the best candidate, before thresholding."""
-        img = np.asarray(rgb)
-        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-            raise ContractError(f"rgb: expected a uint8 (H, W, 3) frame, got {img.dtype} {img.shape}")
+        img = as_frame(rgb)
         return self.model.detect_boxes(img, top_k=self.top_k)
 
     def detect(self, rgb: np.ndarray, stamp_ns: int = 0) -> tuple[Detection, Crop | None]:
@@ -148,9 +154,7 @@ class TrackedDetector:
 
     def detect_raw(self, rgb: np.ndarray, stamp_ns: int):
         """(score, box [px] or None, mode) with mode ``"tracked"`` or ``"full"``, before thresholding."""
-        img = np.asarray(rgb)
-        if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-            raise ContractError(f"rgb: expected a uint8 (H, W, 3) frame, got {img.dtype} {img.shape}")
+        img = as_frame(rgb)
         prior = self.predicted_centre(stamp_ns) if self._since_full + 1 < self.full_every else None
         if prior is not None:
             score, box = self.detector.model.detect_at(img, *prior, refine_passes=self.passes)
