@@ -82,6 +82,10 @@ SNR_STEP_RANGE_DB = (-200.0, 100.0)
 #: The timer fires at the oldest pending slot's deadline, not periodically: a periodic 2 ms timer cost
 #: ~40 % of a core (idle bs_node) in executor wake-ups on this host, the deadline timer ~2 % (docs/perf.md).
 MIN_TIMER_S = 0.0005
+#: Period [s] of the deadline timer while nothing waits. It is never cancelled: a cancel from one callback
+#: can meet the executor taking the same timer as ready ("timer is canceled", RCLError), which a
+#: multi-threaded executor (ccisac-launch --single-process) hit; an idle wake-up per second costs nothing.
+IDLE_TIMER_S = 1.0
 
 
 class BsNode(Node):
@@ -131,8 +135,7 @@ class BsNode(Node):
         self.create_subscription(topics.TRUTH.msg_class, topics.TRUTH.name, self._on_truth, topics.TRUTH.qos.to_rclpy())
         self.create_subscription(topics.VSI.msg_class, topics.VSI.name, self._on_vsi, topics.VSI.qos.to_rclpy())
         # One-shot style deadline timer: armed for the oldest pending slot's vsi_wait_s deadline (_arm_timer).
-        self.wait_timer = self.create_timer(max(self.vsi_wait_s, MIN_TIMER_S), self._on_timer)
-        self.wait_timer.cancel()
+        self.wait_timer = self.create_timer(IDLE_TIMER_S, self._on_timer)
         self.get_logger().info(f"bs_node: level s={self.physics.codebook.level}, method {self.method.cli_name}")
 
     def _init_faults(self, p: dict) -> None:
@@ -204,9 +207,10 @@ class BsNode(Node):
         self._run_ready()
 
     def _arm_timer(self) -> None:
-        """Arm the wait timer for the oldest pending slot's deadline (arrival + vsi_wait_s); off when none."""
+        """Arm the wait timer for the oldest pending slot's deadline (arrival + vsi_wait_s); idle when none."""
         if not self.pending:
-            self.wait_timer.cancel()
+            self.wait_timer.timer_period_ns = int(IDLE_TIMER_S * 1e9)
+            self.wait_timer.reset()
             return
         _, arrived = next(iter(self.pending.values()))
         remaining = arrived + self.vsi_wait_s - time.monotonic()

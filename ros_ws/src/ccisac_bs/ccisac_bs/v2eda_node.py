@@ -30,6 +30,10 @@ from ccisac_msgs_py.types import VSI
 
 #: Shortest period [s] the crop-wait deadline timer is armed with (a deadline already due fires this soon).
 MIN_TIMER_S = 0.0005
+#: Period [s] of the deadline timer while nothing waits. It is never cancelled: a cancel from one callback
+#: can meet the executor taking the same timer as ready ("timer is canceled", RCLError), which a
+#: multi-threaded executor (ccisac-launch --single-process) hit; an idle wake-up per second costs nothing.
+IDLE_TIMER_S = 1.0
 
 PARAMS = (
     Param("model", "V2EDA variant to run", choices=("v2eda", "v2eda-nocrop", "v2eda-concat", "v2eda-single-token")),
@@ -69,10 +73,9 @@ class V2edaNode(Node):
             topics.DETECTION.msg_class, topics.DETECTION.name, self._on_detection, topics.DETECTION.qos.to_rclpy()
         )
         self.create_subscription(topics.CROP.msg_class, topics.CROP.name, self._on_crop, topics.CROP.qos.to_rclpy())
-        # Deadline timer (as bs_node's): armed for the oldest waiting detection's crop_wait_s, off when none
+        # Deadline timer (as bs_node's): armed for the oldest waiting detection's crop_wait_s, idle (1 s) when none
         # waits; the periodic 5 ms timer cost ~20 % of a core (idle v2eda_node) in wake-ups (docs/perf.md).
-        self.expire_timer = self.create_timer(max(self.crop_wait_s, MIN_TIMER_S), self._on_expire_timer)
-        self.expire_timer.cancel()
+        self.expire_timer = self.create_timer(IDLE_TIMER_S, self._on_expire_timer)
 
     def _on_detection(self, msg) -> None:
         det = self.guard.decode(topics.DETECTION, msg)
@@ -125,7 +128,8 @@ class V2edaNode(Node):
     def _arm_expiry(self) -> None:
         """Arm the expiry timer for the oldest waiting detection's deadline (arrival + crop_wait_s)."""
         if not self.detections:
-            self.expire_timer.cancel()
+            self.expire_timer.timer_period_ns = int(IDLE_TIMER_S * 1e9)
+            self.expire_timer.reset()
             return
         first = min(arrived for _, arrived in self.detections.values())
         remaining = first + self.crop_wait_s - time.monotonic()
