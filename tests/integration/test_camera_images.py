@@ -75,3 +75,24 @@ def test_a_detector_failure_is_counted_and_the_frame_gets_no_detection(ros_conte
         node.destroy_node()
     assert node.diag.counters["detect_errors"] == 1 and len(dets) == 3
     assert not convert.detection_from_msg(dets[0]).detected
+
+
+def test_flips_parameter_reaches_the_detector_and_a_non_bool_is_rejected(ros_context):
+    import pytest
+
+    from ccisac_msgs_py.node_runtime import ParameterError
+
+    node, _ = _node(ros_context, publish_image="compressed", flips=False)
+    try:
+        assert node.detector.detector.flips is False
+    finally:
+        node.destroy_node()
+    node, _ = _node(ros_context, publish_image="compressed")
+    try:
+        assert node.detector.detector.flips is True  # the YAML default
+    finally:
+        node.destroy_node()
+    from ccisac_camera.camera_node import NODE_CLASS
+
+    with pytest.raises(ParameterError, match="flips"):
+        NODE_CLASS({"flips": "yes"}, context=ros_context)

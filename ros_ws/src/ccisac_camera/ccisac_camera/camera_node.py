@@ -73,6 +73,8 @@ NODE_PARAMS = (
     Param("seed", "scenario seed of the world to render (= scene_node's seed)", lo=0, hi=2**31 - 1),
     Param("score_threshold", "detections below this score are 'no detection'", lo=0.0, hi=1.0),
     Param("top_k", "stage-1 cells refined per frame", lo=1, hi=64),
+    Param("flips", "true: the re-centred stage-2 pass averages the patch and its 3 flips (box and score); "
+          "false: one patch, first-pass score (cheaper)"),
     Param("weights", "detector weights file ('' = the shipped ones)"),
     Param("track.full_every", "full two-stage detection at least every n frames; in between stage 2 alone at "
           "the predicted centre while the UAV is held (1 = full detection on every frame)", lo=1, hi=10_000),
@@ -108,10 +110,13 @@ class CameraNode(Node):
         from .render import Renderer
         from .scene import Scene, SceneConfig
 
+        if not isinstance(p["flips"], bool):
+            raise ParameterError(f"parameter 'flips': expected true or false, got {p['flips']!r}")
         try:
             self.scene = Scene(SceneConfig.from_yaml(seed=int(p["seed"])))
             self.detector = TrackedDetector(
-                Detector(p["weights"] or None, float(p["score_threshold"]), int(p["top_k"]), num_threads=1),
+                Detector(p["weights"] or None, float(p["score_threshold"]), int(p["top_k"]), num_threads=1,
+                         flips=p["flips"]),
                 full_every=int(p["track.full_every"]), passes=int(p["track.passes"]),
                 max_gap_s=float(p["track.max_gap_s"]),
             )

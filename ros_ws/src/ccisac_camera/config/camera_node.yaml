@@ -5,6 +5,7 @@ camera_node:
     seed: 0                      # scenario seed of the world to render (= scene_node's seed)
     score_threshold: 0.5         # below: the explicit "no detection"
     top_k: 6                     # stage-1 cells refined per frame
+    flips: true                  # re-centred pass on the patch + its 3 flips, averaged (docs/camera.md section 5)
     weights: ""                  # empty: the shipped weights (share/ccisac_camera/weights/detector.pt)
     # detect-then-track (detector/infer.py TrackedDetector; docs/camera.md section 5, docs/perf.md)
     track.full_every: 10         # full detection at least every 10 frames (3 Hz at 30 fps); 1 = every frame

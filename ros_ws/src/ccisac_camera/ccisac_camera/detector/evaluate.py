@@ -242,6 +242,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stride", type=int, default=FRAME_STRIDE, help="frames between evaluated frames of a seed")
     ap.add_argument("--track", type=int, default=None, metavar="N",
                     help="evaluate detect-then-track with a full detection at least every N frames (use --stride 1)")
+    ap.add_argument("--no-flips", action="store_true",
+                    help="ablation: the re-centred pass on the patch alone, scored by the first pass "
+                         "(the detector before the flip-averaged pass)")
     ap.add_argument("--json", action="store_true", help="print the metrics as JSON")
     args = ap.parse_args(argv)
     first, last = _parse_seeds(args.seeds)
@@ -254,10 +257,11 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    det = Detector(args.weights, score_threshold=args.score_threshold)
+    det = Detector(args.weights, score_threshold=args.score_threshold, flips=not args.no_flips)
     res = evaluate(det, range(first, last + 1), args.frames, progress=not args.json and sys.stderr.isatty(),
                    stride=args.stride, track_full_every=args.track)
     res["seeds"] = f"{first}:{last}"
+    res["flips"] = det.flips
     if args.json:
         print(json.dumps(res, indent=2))
         return 0

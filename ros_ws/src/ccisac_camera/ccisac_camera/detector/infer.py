@@ -16,7 +16,7 @@ import torch
 from ccisac_msgs_py.types import ContractError, Crop, Detection
 
 from ..crops import make_crop
-from .model import TOP_K, TwoStageDetector
+from .model import RECENTRED_FLIPS, TOP_K, TwoStageDetector
 
 #: File name of the shipped weights.
 WEIGHTS_NAME = "detector.pt"
@@ -52,10 +52,11 @@ def default_weights_path() -> Path:
 
 
 class Detector:
-    """The trained two-stage detector (torch, CPU)."""
+    """The trained two-stage detector (torch, CPU). ``flips``: the flip-averaged re-centred pass
+    (:data:`~.model.RECENTRED_FLIPS`; False only for the ablation, ``ccisac-eval-detector --no-flips``)."""
 
     def __init__(self, weights: str | Path | None = None, score_threshold: float = DEFAULT_SCORE_THRESHOLD,
-                 top_k: int = TOP_K, num_threads: int | None = None):
+                 top_k: int = TOP_K, num_threads: int | None = None, flips: bool = RECENTRED_FLIPS):
         if not 0.0 <= score_threshold <= 1.0:
             raise ValueError(f"score_threshold: expected a value in [0, 1], got {score_threshold}")
         if top_k < 1:
@@ -74,11 +75,12 @@ class Detector:
         self.weights_path = path
         self.score_threshold = float(score_threshold)
         self.top_k = int(top_k)
+        self.flips = bool(flips)
 
     def detect_raw(self, rgb: np.ndarray):
         """(score, box (x0, y0, x1, y1) [px] or None) of the best candidate, before thresholding."""
         img = as_frame(rgb)
-        return self.model.detect_boxes(img, top_k=self.top_k)
+        return self.model.detect_boxes(img, top_k=self.top_k, flips=self.flips)
 
     def detect(self, rgb: np.ndarray, stamp_ns: int = 0) -> tuple[Detection, Crop | None]:
         """Eq. (9) detection (normalised, clamped to the image) and the eq. (10) 64x64 crop."""
@@ -157,7 +159,8 @@ class TrackedDetector:
         img = as_frame(rgb)
         prior = self.predicted_centre(stamp_ns) if self._since_full + 1 < self.full_every else None
         if prior is not None:
-            score, box = self.detector.model.detect_at(img, *prior, refine_passes=self.passes)
+            score, box = self.detector.model.detect_at(img, *prior, refine_passes=self.passes,
+                                                         flips=self.detector.flips)
             if score >= self.detector.score_threshold:
                 self.counts["tracked"] += 1
                 self._since_full += 1

@@ -18,8 +18,11 @@ Stage 2, :class:`RefineNet`
 
 :class:`TwoStageDetector` runs stage 1 on the whole frame, refines the :data:`TOP_K` best cells and keeps
 the highest stage-2 score; the winner's patch is re-centred on its box and regressed once more
-(:data:`REFINE_PASSES`, iterative refinement as in cascade detectors). Below the score threshold the frame
-gets the explicit "no detection".
+(:data:`REFINE_PASSES`, iterative refinement as in cascade detectors). The re-centred pass runs on the patch
+and its three flips (:data:`RECENTRED_FLIPS`, flip test-time augmentation): the box is the mean of the four
+un-flipped boxes, and the score is their mean score, "a UAV is at the centre of the re-centred patch", which
+no longer depends on how far the stage-1 cell was from the UAV. Below the score threshold the frame gets the
+explicit "no detection".
 """
 
 from __future__ import annotations
@@ -42,6 +45,10 @@ BOX_UNIT_PX = 16.0
 TOP_K = 6
 #: Stage-2 passes on the best candidate (iterative box refinement).
 REFINE_PASSES = 2
+#: The re-centred passes average the patch and its horizontal, vertical and double flips (box and score).
+#: Chosen on the validation seeds 8000..8019 (docs/camera.md section 8): +7 of 2357 UAVs found, fewer
+#: false positives, median IoU 0.937 -> 0.941, for three more stage-2 patches per full detection.
+RECENTRED_FLIPS = True
 #: Width of a stage-2 edge bin [px] (the stride of the finest decoder map).
 EDGE_BIN_PX = 2
 #: Edge bins outside the patch on each side (a box edge may lie slightly beyond a patch).
@@ -222,11 +229,14 @@ class TwoStageDetector(nn.Module):
         return sub
 
     @torch.no_grad()
-    def detect_boxes(self, rgb: np.ndarray, top_k: int = TOP_K, refine_passes: int = REFINE_PASSES):
+    def detect_boxes(self, rgb: np.ndarray, top_k: int = TOP_K, refine_passes: int = REFINE_PASSES,
+                     flips: bool = RECENTRED_FLIPS):
         """Best candidate of a frame: (score in [0, 1], box (x0, y0, x1, y1) [px]) or (0.0, None).
 
         ``refine_passes`` > 1 re-centres the stage-2 patch on the refined box and regresses again
-        (iterative box refinement, as in cascade detectors); the score is the first pass's.
+        (iterative box refinement, as in cascade detectors). With ``flips`` the score is the last pass's,
+        the mean over the patch and its flips, as the box (:meth:`_regress`), and the first pass only ranks
+        the candidates; without, the score is the first pass's.
         """
         self.eval()
         logits = self.coarse(self.coarse_input(rgb))[0, 0]
@@ -246,16 +256,17 @@ class TwoStageDetector(nn.Module):
         ccx, ccy = centres[i]
         # the dense box head runs on the winner only (the score needs only the backbone)
         box = self.refine.dense_box([m[i:i + 1] for m in maps])["box"][0]
-        return float(scores[i]), self._regress(rgb, ccx, ccy, box, refine_passes)
+        return self._regress(rgb, ccx, ccy, float(scores[i]), box, refine_passes, flips)
 
     @torch.no_grad()
-    def detect_at(self, rgb: np.ndarray, cx: float, cy: float, refine_passes: int = 1):
+    def detect_at(self, rgb: np.ndarray, cx: float, cy: float, refine_passes: int = 1,
+                  flips: bool = RECENTRED_FLIPS):
         """Stage 2 only, on the patch centred on a prior centre ``(cx, cy)`` [px] (a track's prediction;
         clamped to the frame, so a prediction outside it uses the patch at the nearest border pixel).
 
         Returns ``(score in [0, 1], box (x0, y0, x1, y1) [px])`` like :meth:`detect_boxes`: the score that
-        a UAV is at the patch centre and the box regressed from that patch (``refine_passes`` as there).
-        About a third of a full detection: no stage 1 and one patch instead of :data:`TOP_K`.
+        a UAV is at the patch centre and the box regressed from that patch (``refine_passes`` and ``flips``
+        as there; with one pass, one patch and no flips). About a fifth of a full detection standalone.
         """
         self.eval()
         h, w = rgb.shape[:2]
@@ -263,18 +274,40 @@ class TwoStageDetector(nn.Module):
         ccx, ccy = float(round(min(max(cx, 0.0), w - 1.0))), float(round(min(max(cy, 0.0), h - 1.0)))
         score_logit, maps = self.refine.score_and_maps(self._patch_tensor(rgb, ccx, ccy))
         box = self.refine.dense_box(maps)["box"][0]
-        return float(torch.sigmoid(score_logit[0])), self._regress(rgb, ccx, ccy, box, refine_passes)
+        return self._regress(rgb, ccx, ccy, float(torch.sigmoid(score_logit[0])), box, refine_passes, flips)
 
     def _patch_tensor(self, rgb: np.ndarray, cx: float, cy: float) -> torch.Tensor:
         return torch.from_numpy(self.patch_at(rgb, cx, cy)[None]).permute(0, 3, 1, 2).float() / 255.0
 
-    def _regress(self, rgb: np.ndarray, ccx: float, ccy: float, box: torch.Tensor, refine_passes: int):
-        """Box [px] from the first pass's ``box`` (units of BOX_UNIT_PX, relative to the patch centre
-        ``(ccx, ccy)``), re-centred and regressed ``refine_passes - 1`` more times."""
+    @torch.no_grad()
+    def _recentred_pass(self, rgb: np.ndarray, cx: float, cy: float, flips: bool) -> tuple[float, list[float]]:
+        """Stage 2 on the patch centred on ``(cx, cy)`` [px]: (score, [dx, dy, w, h] [px]).
+
+        Without ``flips``: the patch alone, its box only (score NaN: the caller keeps the first pass's).
+        With ``flips`` the patch and its horizontal, vertical and double flips go through stage 2 as one
+        batch of 4; each flipped box is mapped back (the flipped axis' offset changes sign) and the four
+        boxes and scores are averaged (flip test-time augmentation).
+        """
+        x = self._patch_tensor(rgb, cx, cy)
+        if not flips:
+            box = self.refine.dense_box(self.refine.score_and_maps(x)[1])["box"]
+            return float("nan"), (box[0] * BOX_UNIT_PX).tolist()
+        score, box = self.refine(torch.cat([x, x.flip(3), x.flip(2), x.flip(2).flip(3)]))
+        sign = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])  # (dx, dy) of each flip
+        box = torch.cat([box[:, :2] * sign, box[:, 2:]], dim=1)
+        return float(torch.sigmoid(score).mean()), (box.mean(dim=0) * BOX_UNIT_PX).tolist()
+
+    def _regress(self, rgb: np.ndarray, ccx: float, ccy: float, score: float, box: torch.Tensor,
+                 refine_passes: int, flips: bool):
+        """(score, box [px]) from the first pass's ``score`` and ``box`` (units of BOX_UNIT_PX, relative to the
+        patch centre ``(ccx, ccy)``), re-centred and regressed ``refine_passes - 1`` more times
+        (:meth:`_recentred_pass`). With ``flips`` the score is the last pass's; without, the first pass's
+        (the detector before the flip-averaged pass)."""
         dx, dy, bw, bh = (box * BOX_UNIT_PX).tolist()
         for _ in range(refine_passes - 1):
             ccx, ccy = float(round(ccx + dx)), float(round(ccy + dy))
-            dx, dy, bw, bh = (self.refine(self._patch_tensor(rgb, ccx, ccy))[1][0] * BOX_UNIT_PX).tolist()
+            last, (dx, dy, bw, bh) = self._recentred_pass(rgb, ccx, ccy, flips)
+            score = last if flips else score
         cx, cy = ccx + dx, ccy + dy
         bw, bh = max(bw, 1.0), max(bh, 1.0)
-        return (cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2)
+        return score, (cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2)
