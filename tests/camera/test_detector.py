@@ -35,6 +35,42 @@ def _tiny_run(tmp_path: Path, name: str, steps: int):
     return torch.load(tmp_path / name, weights_only=True)
 
 
+def test_flip_averaged_pass_is_mirror_equivariant():
+    """The re-centred pass averages the patch and its 3 flips: on a mirrored frame it gives the mirrored box
+    and the same score (the 4 flips are the same set), whatever the weights."""
+    torch.manual_seed(3)
+    net = model.TwoStageDetector().eval()
+    rgb = np.random.default_rng(3).integers(0, 255, (540, 960, 3), dtype=np.uint8)
+    mirror = np.ascontiguousarray(rgb[:, ::-1])
+    with torch.no_grad():
+        s, (dx, dy, w, h) = net._recentred_pass(rgb, 300.0, 200.0, flips=True)
+        sm, (dxm, dym, wm, hm) = net._recentred_pass(mirror, 960 - 300.0, 200.0, flips=True)
+        s1, (dx1, _, _, _) = net._recentred_pass(rgb, 300.0, 200.0, flips=False)
+        s1m, (dx1m, _, _, _) = net._recentred_pass(mirror, 960 - 300.0, 200.0, flips=False)
+    assert sm == pytest.approx(s, abs=1e-6) and 0.0 <= s <= 1.0
+    assert dxm == pytest.approx(-dx, abs=1e-4) and (dym, wm, hm) == pytest.approx((dy, w, h), abs=1e-4)
+    assert np.isnan(s1) and np.isnan(s1m)  # without flips the first pass's score is kept
+    assert abs(dx1m + dx1) > 1e-4  # the single patch is not equivariant: the averaging is what makes it so
+
+
+def test_detect_boxes_with_and_without_flips():
+    """Without flips: the first pass's score and the single re-centred patch's box (the earlier detector);
+    with flips: the score of the flip-averaged re-centred pass."""
+    torch.manual_seed(4)
+    net = model.TwoStageDetector().eval()
+    rgb = np.random.default_rng(4).integers(0, 255, (540, 960, 3), dtype=np.uint8)
+    s0, b0 = net.detect_boxes(rgb, flips=False)
+    s1, b1 = net.detect_boxes(rgb, flips=True)
+    first = net.detect_boxes(rgb, refine_passes=1)  # no re-centred pass: the first pass alone
+    assert s0 == pytest.approx(first[0])
+    cx, cy = round((first[1][0] + first[1][2]) / 2), round((first[1][1] + first[1][3]) / 2)
+    s_ref, (dx, dy, w, h) = net._recentred_pass(rgb, float(cx), float(cy), flips=True)
+    assert s1 == pytest.approx(s_ref)
+    assert b1 == pytest.approx((cx + dx - max(w, 1) / 2, cy + dy - max(h, 1) / 2,
+                                cx + dx + max(w, 1) / 2, cy + dy + max(h, 1) / 2))
+    assert b0 != pytest.approx(b1)
+
+
 def test_training_step_is_deterministic_and_resumable(tmp_path):
     a = _tiny_run(tmp_path, "a.pt", 2)
     b = _tiny_run(tmp_path, "b.pt", 2)
@@ -209,6 +245,81 @@ def test_stage2_only_run_keeps_stage1_frozen(tmp_path):
 def test_train_cli_rejects_a_bad_occlusion_rate(tmp_path):
     with pytest.raises(SystemExit, match="--occlusion-rate"):
         train.main(["--out", str(tmp_path / "w.pt"), "--occlusion-rate", "1.5", "--steps", "1"])
+
+
+def test_train_cli_rejects_a_bad_occluded_share(tmp_path):
+    with pytest.raises(SystemExit, match="--occluded-share"):
+        train.main(["--out", str(tmp_path / "w.pt"), "--occluded-share", "-0.1", "--steps", "1"])
+
+
+def test_occluder_frames_are_the_frames_at_the_occluder():
+    alpha = np.zeros((540, 960), np.float32)
+    alpha[200:260, 400:420] = 1.0  # a pole segment
+    setup = type("S", (), {"occluder_alpha": alpha})
+    edge = 419.0  # last occluded column
+    uv = np.array([[410.0, 230.0], [edge + train.OCCLUDER_NEAR_PX - 2, 230.0],
+                   [edge + train.OCCLUDER_NEAR_PX + 4, 230.0], [100.0, 100.0], [410.0, 230.0]])
+    on = np.array([0, 1, 2, 3])  # frame 4 is not on the image
+    assert train.occluder_frames(setup, uv, on).tolist() == [0, 1]
+    assert len(train.occluder_frames(type("N", (), {"occluder_alpha": None}), uv, on)) == 0
+
+
+def test_frames_with_occluded_share_come_from_the_occluder():
+    from ccisac_camera.scene import SceneConfig
+
+    src = train.FrameSource(SceneConfig(frames_per_flight=120, occlusion_rate=1.0, bird_rate=0.0), 3, 3)
+    rng = np.random.default_rng(4)
+    hidden = [t.visible_fraction < 0.99 for _ in range(3)
+              for _, t, _ in src.frames(rng, 8, on_image_share=1.0, occluded_share=1.0) if t.in_view]
+    base = [t.visible_fraction < 0.99 for _ in range(3)
+            for _, t, _ in src.frames(rng, 8, on_image_share=1.0) if t.in_view]
+    assert np.mean(hidden) > np.mean(base) + 0.2
+
+
+def test_refine_samples_keep_negatives_off_a_difficult_uav():
+    """A mostly hidden UAV (no box to find) is neither a positive nor a negative, as in the evaluation."""
+    rng = np.random.default_rng(1)
+    rgb = np.zeros((540, 960, 3), np.uint8)
+
+    class _T:
+        frame_index = 0
+        in_view = True
+        visible_fraction = 0.1
+        box_xywh = (0.5, 0.5, 20 / 960, 10 / 540)
+
+    class _S:
+        birds = ()
+
+    assert train.gt_box_px(_T, 960, 540) is None
+    peaks = [(480.0, 270.0), (490.0, 262.0), (100.0, 100.0)]
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        patches, labels, _ = train.refine_samples(rng, rgb, _T, _S, None, peaks)
+        assert labels and set(labels) == {0.0}
+        # the two peaks on the hidden UAV are skipped; the far one is a negative
+        assert len(patches) >= 1
+    rgb2 = rgb.copy()
+    rgb2[265:275, 470:490] = 255  # mark the hidden UAV: no negative patch may hold it at its centre
+    patches, _, _ = train.refine_samples(np.random.default_rng(0), rgb2, _T, _S, None, peaks)
+    c = model.PATCH_PX // 2
+    assert all(p[c, c].max() == 0 for p in patches)
+
+
+def test_average_weights_cli(tmp_path):
+    torch.manual_seed(0)
+    a, b = model.TwoStageDetector().state_dict(), model.TwoStageDetector().state_dict()
+    torch.save(a, tmp_path / "a.pt")
+    torch.save(b, tmp_path / "b.pt")
+    assert train.main(["average", str(tmp_path / "a.pt"), str(tmp_path / "b.pt"), "--out", str(tmp_path / "s.pt")]) == 0
+    soup = torch.load(tmp_path / "s.pt", weights_only=True)
+    w = "refine.mlp.3.weight"
+    assert torch.allclose(soup[w], (a[w] + b[w]) / 2) and not torch.equal(a[w], b[w])
+    Detector(tmp_path / "s.pt")  # loads as detector weights
+    with pytest.raises(SystemExit, match="at least 2"):
+        train.main(["average", str(tmp_path / "a.pt"), "--out", str(tmp_path / "t.pt")])
+    torch.save({"x": torch.zeros(1)}, tmp_path / "other.pt")
+    with pytest.raises(SystemExit, match="other.pt: not the same detector layout"):
+        train.main(["average", str(tmp_path / "a.pt"), str(tmp_path / "other.pt"), "--out", str(tmp_path / "t.pt")])
 
 
 def test_eval_cli_rejects_bad_stride_and_track():

@@ -23,6 +23,12 @@ Recipe (defaults in ``config/camera_node.yaml``, key ``train_*``; the shipped we
       box head of :class:`~.model.RefineNet` (``--init`` loads the tensors that match, :func:`~.model.load_compatible`).
     * Stage-2 box loss: smooth-L1 and ``1 - IoU`` on the decoded box, Distribution Focal Loss on the four edge
       distributions (:func:`edge_dfl_loss`) and BCE on the box mask (:func:`box_mask_target`).
+    * Occluded frames (``--occluded-share``): that share of the on-image frames of a flight with an occluder
+      comes from the frames at the occluder (:func:`occluder_frames`). A mostly hidden UAV (visible fraction
+      below :data:`MIN_VISIBLE_FRACTION`) is "difficult" as in the evaluation: no stage-2 positive and no
+      negative on it.
+    * Weight averaging (``ccisac-train-detector average W1 W2 ... --out F``, :func:`average_weights`): the
+      shipped weights are the uniform average of runs fine-tuned from the same weights (a model soup).
     * Seeded: the data of step ``i`` is drawn from ``numpy.random.default_rng((seed, i))``, so a run
       resumed from a checkpoint (``--resume``) continues with exactly the data it would have seen.
 """
@@ -86,6 +92,9 @@ HEATMAP_SIGMA_CELLS = 0.8
 HARD_CANDIDATES = 4
 #: Jitter [px] of the extra positives (``positives_per_frame`` > 1): re-centred patches as in pass 2.
 RECENTRED_JITTER_PX = 4
+#: A frame is "at the occluder" (``TrainConfig.occluded_share``) when the occluder lies within this distance
+#: [px] of the UAV's projected centre: about half the box of the default airframe at the scenario's ranges.
+OCCLUDER_NEAR_PX = 16
 
 
 @dataclass
@@ -109,6 +118,9 @@ class TrainConfig:
     #: Train stage 2 only: stage 1 and the first STAGE2_FROZEN_LAYERS stage-2 layers frozen (weights and
     #: BatchNorm statistics), no stage-1 loss.
     stage2_only: bool = False
+    #: Share of the on-image frames of a flight with an occluder drawn from the frames where the UAV is at
+    #: the occluder (:func:`occluder_frames`); partly hidden UAVs are otherwise a few % of such a flight.
+    occluded_share: float = 0.0
 
     @classmethod
     def from_yaml(cls, path=None) -> TrainConfig:
@@ -170,11 +182,14 @@ class FrameSource:
             self._cache[seed] = (sc, Renderer(sc, noise_seed=seed))
         return self._cache[seed]
 
-    def frames(self, rng: np.random.Generator, n: int, on_image_share: float = 0.75, hard_share: float = 0.0):
+    def frames(self, rng: np.random.Generator, n: int, on_image_share: float = 0.75, hard_share: float = 0.0,
+               occluded_share: float = 0.0):
         """``n`` (rgb, truth, setup) triples from two random flights.
 
         With ``hard_share`` > 0, that share of the on-image frames is the hardest of :data:`HARD_CANDIDATES`
-        random on-image frames (:func:`hardness`: small, flat, border-cut or occluded UAVs).
+        random on-image frames (:func:`hardness`: small, flat, border-cut or occluded UAVs). With
+        ``occluded_share`` > 0 and a flight with an occluder, that share of its on-image frames is drawn
+        first from the frames at the occluder (:func:`occluder_frames`).
         """
         out = []
         for j in range(2):
@@ -184,9 +199,14 @@ class FrameSource:
             setup = sc.flight_setup(fid)
             uv, depth = sc.camera.project(setup.flight.position_enu_m)
             on = np.flatnonzero(sc.camera.in_image(uv) & (depth > 0))
+            at_occluder = occluder_frames(setup, uv, on) if occluded_share > 0 else on[:0]
             m = n // 2 if j == 0 else n - n // 2
             for _ in range(m):
                 if len(on) and rng.random() < on_image_share:
+                    if len(at_occluder) and rng.random() < occluded_share:
+                        truth = sc.truth(fid * sc.frames_per_flight + int(rng.choice(at_occluder)))
+                        out.append((rd.render(truth), truth, setup))
+                        continue
                     if hard_share > 0 and rng.random() < hard_share:
                         cands = [sc.truth(fid * sc.frames_per_flight + int(rng.choice(on)))
                                  for _ in range(HARD_CANDIDATES)]
@@ -199,6 +219,22 @@ class FrameSource:
                 truth = sc.truth(fid * sc.frames_per_flight + i)
                 out.append((rd.render(truth), truth, setup))
         return out
+
+
+def occluder_frames(setup, uv: np.ndarray, on: np.ndarray) -> np.ndarray:
+    """The frames of ``on`` (indices into the flight) whose projected UAV centre ``uv[k]`` [px] lies within
+    :data:`OCCLUDER_NEAR_PX` of the flight's occluder (empty without one): where the UAV is partly hidden,
+    or about to be."""
+    if setup.occluder_alpha is None or len(on) == 0:
+        return on[:0]
+    import cv2
+
+    side = 2 * OCCLUDER_NEAR_PX + 1
+    near = cv2.dilate((setup.occluder_alpha > 0.05).astype(np.uint8), np.ones((side, side), np.uint8))
+    h, w = near.shape
+    x = np.clip(np.round(uv[on, 0]).astype(int), 0, w - 1)
+    y = np.clip(np.round(uv[on, 1]).astype(int), 0, h - 1)
+    return on[near[y, x] > 0]
 
 
 def hardness(truth, width_px: int, height_px: int) -> float:
@@ -301,10 +337,17 @@ def refine_samples(rng, rgb, truth, setup, box, peaks, positives: int = 1):
 
     ``positives`` > 1 adds positives around the true centre: alternately jittered by up to
     :data:`RECENTRED_JITTER_PX` (what the refinement pass sees) and by up to :data:`POSITIVE_JITTER_PX`.
+    A UAV in view but mostly hidden (``box`` None, visible fraction below :data:`MIN_VISIBLE_FRACTION`) is
+    "difficult" as in the evaluation: no positive, and no negative within :data:`NEGATIVE_MIN_DIST_PX` of it.
     """
     H, W = rgb.shape[:2]
     patches, labels, targets = [], [], []
     centre = None
+    if box is None and truth.in_view:  # difficult: neither a UAV to find nor background
+        xc, yc = truth.box_xywh[0] * W, truth.box_xywh[1] * H
+        ignore = np.array([xc, yc])
+    else:
+        ignore = None
     if box is not None:
         centre = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
         c = centre + rng.uniform(-POSITIVE_JITTER_PX, POSITIVE_JITTER_PX, 2)
@@ -322,7 +365,9 @@ def refine_samples(rng, rgb, truth, setup, box, peaks, positives: int = 1):
             labels.append(1.0)
             targets.append([(centre[0] - c[0]) / BOX_UNIT_PX, (centre[1] - c[1]) / BOX_UNIT_PX,
                             (box[2] - box[0]) / BOX_UNIT_PX, (box[3] - box[1]) / BOX_UNIT_PX])
-    negs = [p for p in peaks if centre is None or np.hypot(p[0] - centre[0], p[1] - centre[1]) > NEGATIVE_MIN_DIST_PX]
+    keep_off = centre if centre is not None else ignore
+    negs = [p for p in peaks
+            if keep_off is None or np.hypot(p[0] - keep_off[0], p[1] - keep_off[1]) > NEGATIVE_MIN_DIST_PX]
     negs = negs[:2]
     k = truth.frame_index
     for bird in setup.birds:
@@ -332,7 +377,7 @@ def refine_samples(rng, rgb, truth, setup, box, peaks, positives: int = 1):
     while len(negs) < 3:
         negs.append((float(rng.integers(0, W)), float(rng.integers(0, H))))
     for p in negs:
-        if centre is not None and np.hypot(p[0] - centre[0], p[1] - centre[1]) <= NEGATIVE_MIN_DIST_PX:
+        if keep_off is not None and np.hypot(p[0] - keep_off[0], p[1] - keep_off[1]) <= NEGATIVE_MIN_DIST_PX:
             continue
         patches.append(TwoStageDetector.patch_at(rgb, p[0], p[1]))
         labels.append(0.0)
@@ -395,7 +440,8 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, scene_config:
     history = {}
     for step in bar:
         rng = np.random.default_rng((cfg.seed, step))
-        frames = source.frames(rng, cfg.frames_per_step, hard_share=cfg.hard_share)
+        frames = source.frames(rng, cfg.frames_per_step, hard_share=cfg.hard_share,
+                               occluded_share=cfg.occluded_share)
         xs, ys, patches, labels, targets = [], [], [], [], []
         for rgb, truth, setup in frames:
             box = gt_box_px(truth, rgb.shape[1], rgb.shape[0])
@@ -451,10 +497,27 @@ def train(cfg: TrainConfig, out: Path, resume: Path | None = None, scene_config:
     return history
 
 
+def average_weights(paths: list[Path]) -> dict:
+    """Uniform average of detector weight files ("model soup", Wortsman et al. 2022): every floating-point
+    tensor (BatchNorm statistics included) is the mean over ``paths``; integer ones (BatchNorm step counts)
+    come from the first. Meant for runs fine-tuned from the same weights, which stay in one loss basin."""
+    if len(paths) < 2:
+        raise ValueError(f"average: expected at least 2 weight files, got {len(paths)}")
+    states = [torch.load(p, map_location="cpu", weights_only=True) for p in paths]
+    keys = set(states[0])
+    for p, st in zip(paths[1:], states[1:]):
+        if set(st) != keys or any(st[k].shape != states[0][k].shape for k in keys):
+            raise ValueError(f"{p}: not the same detector layout as {paths[0]}")
+    return {k: (sum(st[k] for st in states) / len(states) if v.dtype.is_floating_point else v)
+            for k, v in states[0].items()}
+
+
 def main(argv: list[str] | None = None) -> int:
     import sys
 
     args_in = list(sys.argv[1:] if argv is None else argv)
+    if args_in[:1] == ["average"]:
+        return _average_main(args_in[1:])
     finetune, refine = "--finetune" in args_in, "--refine" in args_in
     if finetune and refine:
         raise SystemExit("--finetune and --refine: expected one of them")
@@ -481,6 +544,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--occlusion-rate", type=float, default=None,
                     help="training scenes: P(a flight has an occluder across the UAV's path) instead of "
                          "scene_node.yaml's occlusion_rate (more occluded frames to learn from)")
+    ap.add_argument("--occluded-share", type=float, default=defaults.occluded_share,
+                    help="share of the on-image frames of a flight with an occluder drawn at the occluder")
     ap.add_argument("--resume", type=Path, default=None, help="checkpoint (.ckpt) to continue from")
     ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps of this call")
     ap.add_argument("--no-progress", action="store_true")
@@ -493,7 +558,9 @@ def main(argv: list[str] | None = None) -> int:
                       seed_first=first, seed_last=last, init=str(args.init or ""),
                       positives_per_frame=args.positives_per_frame, hard_share=args.hard_share,
                       iou_loss_start=args.iou_loss_start, warmup_steps=args.warmup_steps,
-                      stage2_only=defaults.stage2_only)
+                      stage2_only=defaults.stage2_only, occluded_share=args.occluded_share)
+    if not 0.0 <= cfg.occluded_share <= 1.0:
+        raise SystemExit(f"--occluded-share: expected a share in [0, 1], got {cfg.occluded_share}")
     scene_config = None
     if args.occlusion_rate is not None:
         if not 0.0 <= args.occlusion_rate <= 1.0:
@@ -502,6 +569,22 @@ def main(argv: list[str] | None = None) -> int:
     hist = train(cfg, args.out, resume=args.resume, progress=not args.no_progress, max_steps=args.max_steps,
                  scene_config=scene_config)
     print(f"wrote {args.out} after {hist.get('step')} steps ({hist.get('wall_s', 0):.0f} s)")
+    return 0
+
+
+def _average_main(argv: list[str]) -> int:
+    ap = argparse.ArgumentParser(prog="ccisac-train-detector average",
+                                 description="write the uniform average of detector weight files (a model soup)")
+    ap.add_argument("weights", type=Path, nargs="+", help="weight files (.pt) fine-tuned from the same weights")
+    ap.add_argument("--out", type=Path, required=True, help="weights file to write")
+    args = ap.parse_args(argv)
+    try:
+        avg = average_weights(args.weights)
+    except (ValueError, FileNotFoundError) as exc:
+        raise SystemExit(f"average: {exc}") from None
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(avg, args.out)
+    print(f"wrote {args.out}: the average of {len(args.weights)} weight files")
     return 0
 
 
