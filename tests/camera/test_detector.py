@@ -144,18 +144,17 @@ def test_finetune_from_init_weights_is_deterministic(tmp_path):
     assert (outs[0][w] - init.state_dict()[w]).abs().max() < (outs[0][w] - fresh[w]).abs().max()
 
 
+def _fake_frame(visible_fraction: float, w_px: float, h_px: float):
+    """A truth (UAV in view at the frame centre, a w x h px box) and a flight setup without birds."""
+    truth = type("_T", (), {"frame_index": 0, "in_view": True, "visible_fraction": visible_fraction,
+                            "box_xywh": (0.5, 0.5, w_px / 960, h_px / 540)})
+    return truth, type("_S", (), {"birds": ()})
+
+
 def test_refine_samples_extra_positives_and_hardness():
     rng = np.random.default_rng(0)
     rgb = np.zeros((540, 960, 3), np.uint8)
-
-    class _T:
-        frame_index = 0
-        in_view = True
-        visible_fraction = 1.0
-        box_xywh = (0.5, 0.5, 20 / 960, 6 / 540)
-
-    class _S:
-        birds = ()
+    _T, _S = _fake_frame(1.0, 20, 6)
 
     box = train.gt_box_px(_T, 960, 540)
     patches, labels, targets = train.refine_samples(rng, rgb, _T, _S, box, [], positives=3)
@@ -278,17 +277,8 @@ def test_frames_with_occluded_share_come_from_the_occluder():
 
 def test_refine_samples_keep_negatives_off_a_difficult_uav():
     """A mostly hidden UAV (no box to find) is neither a positive nor a negative, as in the evaluation."""
-    rng = np.random.default_rng(1)
     rgb = np.zeros((540, 960, 3), np.uint8)
-
-    class _T:
-        frame_index = 0
-        in_view = True
-        visible_fraction = 0.1
-        box_xywh = (0.5, 0.5, 20 / 960, 10 / 540)
-
-    class _S:
-        birds = ()
+    _T, _S = _fake_frame(0.1, 20, 10)
 
     assert train.gt_box_px(_T, 960, 540) is None
     peaks = [(480.0, 270.0), (490.0, 262.0), (100.0, 100.0)]

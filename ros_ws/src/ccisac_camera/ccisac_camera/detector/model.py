@@ -266,7 +266,8 @@ class TwoStageDetector(nn.Module):
 
         Returns ``(score in [0, 1], box (x0, y0, x1, y1) [px])`` like :meth:`detect_boxes`: the score that
         a UAV is at the patch centre and the box regressed from that patch (``refine_passes`` and ``flips``
-        as there; with one pass, one patch and no flips). About a fifth of a full detection standalone.
+        as there; with one pass, one patch and no flips). Several times cheaper than a full detection
+        (bench/results.json: ``detect_tracked`` vs ``detect``).
         """
         self.eval()
         h, w = rgb.shape[:2]
