@@ -291,8 +291,7 @@ class TwoStageDetector(nn.Module):
         """
         x = self._patch_tensor(rgb, cx, cy)
         if not flips:
-            box = self.refine.dense_box(self.refine.score_and_maps(x)[1])["box"]
-            return float("nan"), (box[0] * BOX_UNIT_PX).tolist()
+            return float("nan"), (self.refine(x)[1][0] * BOX_UNIT_PX).tolist()
         score, box = self.refine(torch.cat([x, x.flip(3), x.flip(2), x.flip(2).flip(3)]))
         sign = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])  # (dx, dy) of each flip
         box = torch.cat([box[:, :2] * sign, box[:, 2:]], dim=1)

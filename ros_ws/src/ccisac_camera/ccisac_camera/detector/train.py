@@ -343,11 +343,6 @@ def refine_samples(rng, rgb, truth, setup, box, peaks, positives: int = 1):
     H, W = rgb.shape[:2]
     patches, labels, targets = [], [], []
     centre = None
-    if box is None and truth.in_view:  # difficult: neither a UAV to find nor background
-        xc, yc = truth.box_xywh[0] * W, truth.box_xywh[1] * H
-        ignore = np.array([xc, yc])
-    else:
-        ignore = None
     if box is not None:
         centre = np.array([(box[0] + box[2]) / 2, (box[1] + box[3]) / 2])
         c = centre + rng.uniform(-POSITIVE_JITTER_PX, POSITIVE_JITTER_PX, 2)
@@ -365,7 +360,9 @@ def refine_samples(rng, rgb, truth, setup, box, peaks, positives: int = 1):
             labels.append(1.0)
             targets.append([(centre[0] - c[0]) / BOX_UNIT_PX, (centre[1] - c[1]) / BOX_UNIT_PX,
                             (box[2] - box[0]) / BOX_UNIT_PX, (box[3] - box[1]) / BOX_UNIT_PX])
-    keep_off = centre if centre is not None else ignore
+    keep_off = centre  # no negative near the UAV, nor near a difficult one (neither a UAV to find nor background)
+    if keep_off is None and truth.in_view:
+        keep_off = np.array([truth.box_xywh[0] * W, truth.box_xywh[1] * H])
     negs = [p for p in peaks
             if keep_off is None or np.hypot(p[0] - keep_off[0], p[1] - keep_off[1]) > NEGATIVE_MIN_DIST_PX]
     negs = negs[:2]
