@@ -56,7 +56,10 @@ def test_every_topic_is_recorded_and_counts_match_the_frames(run):
         assert frames - 3 <= len(msgs[name]) <= frames, name  # the last frames may be in flight at the stop
     summary = json.loads((run / "summary.json").read_text())
     assert summary["frames"] == frames and summary["dropped_frames"] <= 3
-    assert summary["node_exit_codes"] == {n: 0 for n in summary["node_exit_codes"]}
+    codes, unclean = summary["node_exit_codes"], summary["unclean_stops"]
+    # every node stopped with 0; a teardown hang after the run is reported (never the recorder's), not failed
+    assert {n: c for n, c in codes.items() if n not in unclean} == {n: 0 for n in codes if n not in unclean}
+    assert set(unclean) <= set(codes) - {"recorder_node"}, unclean
 
 
 def last_counter(msgs, node: str, key: str) -> int:

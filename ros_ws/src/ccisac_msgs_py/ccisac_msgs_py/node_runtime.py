@@ -11,12 +11,16 @@
   ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` once a second.
 * :class:`RateLimitedLog`: one log line per key per interval, with the count of what
   was suppressed, so hostile input cannot flood the log.
-* :func:`run_node`: init, construct, spin, clean shutdown on SIGINT/SIGTERM;
+* :func:`run_node`: init, construct, spin, clean shutdown on SIGINT/SIGTERM; SIGUSR1 writes
+  every thread's Python stack to stderr (the node's log), so a node that does not stop can be
+  asked where it is (ccisac-launch does so before it escalates), and a teardown that hangs ends
+  after ``TEARDOWN_TIMEOUT_S`` with the stacks and exit code 1;
   :func:`node_main`: the whole ``main()`` of a node without flags of its own.
 """
 
 from __future__ import annotations
 
+import faulthandler
 import math
 import signal
 import sys
@@ -30,6 +34,14 @@ import yaml
 
 from . import topics
 from .paths import config_file
+
+#: Signal on which a node writes all its threads' Python stacks to stderr (faulthandler, C-level: works
+#: while the main thread is blocked in C code, where a Python signal handler would never run).
+STACK_DUMP_SIGNAL = signal.SIGUSR1
+#: Longest time [s] a stopping node may spend in DDS teardown and interpreter exit (after its own
+#: ``close()``); past it, faulthandler writes every thread's stack to stderr and the process exits
+#: with code 1. Below ccisac-launch's SIGINT grace (5 s), so the launcher sees an exit, not a hang.
+TEARDOWN_TIMEOUT_S = 3.0
 
 
 class ParameterError(ValueError):
@@ -219,12 +231,18 @@ def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, 
     """Init rclpy, build the node with ``factory(args)``, spin until SIGINT/SIGTERM, shut down cleanly.
 
     ``factory`` receives the command line without ROS arguments. A :class:`ParameterError`
-    during construction prints ``<name>: <error>`` and returns 2.
+    during construction prints ``<name>: <error>`` and returns 2. Stopping (docs/reliability.md,
+    "Stopping"): final diagnostics, the node's ``close()``, then teardown bounded by
+    ``TEARDOWN_TIMEOUT_S``; ``STACK_DUMP_SIGNAL`` dumps the stacks at any time.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
+    from rclpy.impl.implementation_singleton import rclpy_implementation
+
+    RCLError = rclpy_implementation.RCLError
 
     argv = list(sys.argv if argv is None else argv)
+    faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True)
     rclpy.init(args=argv)
     node = None
     try:
@@ -238,6 +256,11 @@ def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, 
             rclpy.spin(node)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
+        except RCLError:
+            # A signal's shutdown can land between the executor's check of the context and its next
+            # rcl call ("failed to initialize wait set: the given context is not valid"): a clean stop.
+            if node.context.ok():
+                raise
         return 0
     finally:
         if node is not None:
@@ -249,7 +272,10 @@ def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, 
                     pass
             close = getattr(node, "close", None)
             if callable(close):
-                close()
+                close()  # the node's own last work (the recorder finishes its file): never cut short
+        # From here on only rcl/DDS teardown and interpreter exit remain; bounded, with the stacks in the log.
+        faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT_S, exit=True)
+        if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
 

@@ -11,9 +11,12 @@
    seconds or until ``scene_node`` ends the flight. A node that dies is restarted with
    ``--respawn`` (at most ``MAX_RESPAWNS`` times), otherwise the run fails.
 3. Stops the graph sources first and the recorder last (so it records everything): SIGINT,
-   then SIGTERM and SIGKILL after grace periods. Writes ``DIR/summary.json``
-   (``ccisac_msgs_py.summary`` of the recording, plus ``node_exit_codes`` and
-   ``respawns``) and ``DIR/launch.log``, and exits non-zero if any node failed.
+   then SIGTERM and SIGKILL after grace periods; a node still running when its SIGINT grace
+   ends is first asked for its threads' stacks (``STACK_DUMP_SIGNAL``, into its log). Writes
+   ``DIR/summary.json`` (``ccisac_msgs_py.summary`` of the recording, plus ``node_exit_codes``,
+   ``respawns`` and ``unclean_stops``) and ``DIR/launch.log``, and exits non-zero if the run failed:
+   a node died during it, or the recorder did not finish its file (:func:`run_verdict`). A node
+   that fails only to stop cleanly after a complete run is a warning, not a failure.
 
 ``--single-process`` runs all nodes in this process on one multi-threaded executor
 (each node module exposes ``NODE_CLASS``), which is convenient for profiling.
@@ -45,9 +48,13 @@ from pathlib import Path
 
 import yaml
 
+from ccisac_msgs_py.node_runtime import STACK_DUMP_SIGNAL
+
 #: Grace periods [s] before SIGTERM and then SIGKILL when stopping a node.
 SIGINT_GRACE_S = 5.0
 SIGTERM_GRACE_S = 2.0
+#: Time [s] given to a node that did not stop to write its stacks into its log before SIGTERM.
+STACK_DUMP_WAIT_S = 0.5
 #: Time [s] the recorder keeps running after the other nodes stopped (drains DDS queues).
 RECORDER_DRAIN_S = 0.5
 #: Discovery timeout [s]: every node must be on the graph by then.
@@ -89,6 +96,8 @@ EXTRA_NODES: tuple[NodeSpec, ...] = (NodeSpec("echo_node", "ccisac_msgs_py", "cc
 
 #: The node whose clean exit means "the flight is over".
 FLIGHT_NODE = "scene_node"
+#: The node whose clean exit completes the recording (stopped last).
+RECORDER_NODE = "recorder_node"
 
 #: Nodes that declare the fault parameters (``fault.t0_ns`` is passed to them on respawn).
 FAULT_NODES = ("camera_node", "bs_node")
@@ -370,6 +379,10 @@ class Launcher:
         self.respawn = respawn
         self.log = log
         self.running: dict[str, Running] = {}
+        #: Nodes that had exited on their own (code != 0) when the stop began: failures of the run.
+        self.dead_at_stop: dict[str, int] = {}
+        #: Nodes that needed more than SIGINT to stop: the last signal sent.
+        self.escalated: dict[str, str] = {}
         (out_dir / "logs").mkdir(parents=True, exist_ok=True)
 
     def _spawn(self, spec: NodeSpec, extra_params: dict | None = None) -> subprocess.Popen:
@@ -430,26 +443,35 @@ class Launcher:
         """Stop all nodes, recorder last; return each node's final exit code."""
         for r in self.running.values():
             r.sample()
-        order = [n for n in self.running if n != "recorder_node"]
+        order = [n for n in self.running if n != RECORDER_NODE]
         self._stop_group(order)
-        if "recorder_node" in self.running:
+        if RECORDER_NODE in self.running:
             time.sleep(RECORDER_DRAIN_S)
-            self._stop_group(["recorder_node"])
+            self._stop_group([RECORDER_NODE])
         return {n: r.proc.returncode for n, r in self.running.items()}
 
     def _stop_group(self, names: list[str]) -> None:
         procs = [self.running[n].proc for n in names]
-        for p in procs:
+        for n, p in zip(names, procs):
             if p.poll() is None:
                 p.send_signal(signal.SIGINT)
+            elif p.returncode != 0:
+                self.dead_at_stop[n] = p.returncode
         for sig, grace in ((signal.SIGTERM, SIGINT_GRACE_S), (signal.SIGKILL, SIGTERM_GRACE_S)):
             deadline = time.monotonic() + grace
             while time.monotonic() < deadline and any(p.poll() is None for p in procs):
                 time.sleep(0.05)
-            for n, p in zip(names, procs):
+            stuck = [(n, p) for n, p in zip(names, procs) if p.poll() is None]
+            if stuck and sig == signal.SIGTERM:  # where each one is, for its log, before escalating
+                for n, p in stuck:
+                    self.log(f"{n} did not stop; its stacks go to {self.running[n].log}")
+                    p.send_signal(STACK_DUMP_SIGNAL)
+                time.sleep(STACK_DUMP_WAIT_S)
+            for n, p in stuck:
                 if p.poll() is None:
                     self.log(f"{n} did not stop; sending {sig.name}")
                     p.send_signal(sig)
+                    self.escalated[n] = sig.name
         for p in procs:
             p.wait()
 
@@ -675,6 +697,8 @@ def main(argv: list[str] | None = None) -> int:
     write_params_file(params, params_file)
     faults_summary: dict | None = None
     t0 = time.monotonic()
+    dead_at_stop: dict[str, int] = {}
+    escalated: dict[str, str] = {}
     if args.single_process:
         codes = run_single_process(params, args.duration, graph, log=log)
         respawns: dict[str, int] = {}
@@ -725,6 +749,7 @@ def main(argv: list[str] | None = None) -> int:
             if supervisor is not None:
                 supervisor.stop()
             codes = launcher.stop()
+            dead_at_stop, escalated = launcher.dead_at_stop, launcher.escalated
         respawns = {n: r.respawns for n, r in launcher.running.items() if r.respawns}
         if supervisor is not None and args.fault:
             faults_summary = {"flags": list(args.fault), "kills": supervisor.events, "t0_ns": supervisor.t0_ns}
@@ -749,14 +774,39 @@ def main(argv: list[str] | None = None) -> int:
 
         bs = {**node_defaults("ccisac_bs", "bs_node"), **params["bs_node"]}
         summary.update({"level": bs["codebook.level"], "method": bs["method"], "snr_db": bs["echo.snr_db"]})
+    bad, unclean = run_verdict(codes, dead_at_stop, escalated)
+    summary["unclean_stops"] = unclean
     (out / "summary.json").write_text(json.dumps(_nan_to_none(summary), indent=2))
-    bad = {n: c for n, c in codes.items() if c not in (0, None)}
     log(f"stopped after {wall:.1f} s; exit codes {codes}")
+    for n, u in unclean.items():
+        how = f", after {u['escalated_to']}" if u["escalated_to"] else ""
+        log(f"WARNING: {n} did not stop cleanly (exit code {u['exit_code']}{how}) after the run; "
+            f"the recording is complete; see {out / 'logs' / f'{n}.log'}")
     log_fh.close()
     if failed or bad:
         print(f"ccisac-launch: the run failed (exit codes {codes}); logs in {out / 'logs'}", file=sys.stderr)
         return 1
     return 0
+
+
+def run_verdict(codes: dict[str, int | None], dead_at_stop: dict[str, int],
+                escalated: dict[str, str]) -> tuple[dict[str, int], dict[str, dict]]:
+    """Split non-zero exit codes into failures of the run and unclean stops after it.
+
+    A failure: a node that had died before the stop began (``dead_at_stop``), or the recorder not
+    exiting 0 (its exit writes the MCAP's index: the recording may be incomplete). An unclean stop:
+    any other node that exited non-zero, or had to be signalled past SIGINT, once asked to stop; the
+    run itself, and its recording, are complete, so it is reported (launch.log, ``unclean_stops`` in
+    summary.json, the node's log with its stacks) but does not fail the run. Returns (failures,
+    unclean stops as ``{node: {"exit_code", "escalated_to"}}``).
+    """
+    bad, unclean = {}, {}
+    for n, c in codes.items():
+        if n in dead_at_stop or (n == RECORDER_NODE and (c != 0 or n in escalated)):
+            bad[n] = c
+        elif c not in (0, None) or n in escalated:
+            unclean[n] = {"exit_code": c, "escalated_to": escalated.get(n)}
+    return bad, unclean
 
 
 if __name__ == "__main__":
