@@ -45,15 +45,14 @@ def test_every_topic_is_recorded_and_counts_match_the_frames(run):
     frames = len(msgs[topics.TRUTH.name])
     assert frames >= 0.9 * DURATION_S * FPS
     assert len(msgs[topics.TRUTH_CAMERA.name]) == frames
-    for name in (
-        topics.DETECTION.name,
-        topics.VSI.name,
-        topics.BEAM.name,
-        topics.ESI.name,
-        topics.MSI.name,
-        topics.RESOURCES.name,
-    ):
-        assert frames - 3 <= len(msgs[name]) <= frames, name  # the last frames may be in flight at the stop
+    # the camera drops a frame older than max_frame_age_s (to stay real time; load-dependent, counted):
+    # every frame is detected or counted as dropped, none lost silently; the VSI follows the detections
+    too_old = last_counter(msgs, "camera_node", "dropped_frames")
+    assert too_old <= 0.2 * frames, too_old
+    for name in (topics.DETECTION.name, topics.VSI.name):
+        assert frames - 3 <= len(msgs[name]) + too_old <= frames, (name, too_old)  # the last may be in flight
+    for name in (topics.BEAM.name, topics.ESI.name, topics.MSI.name, topics.RESOURCES.name):
+        assert frames - 3 <= len(msgs[name]) <= frames, name  # a slot per frame, with or without its VSI
     summary = json.loads((run / "summary.json").read_text())
     assert summary["frames"] == frames and summary["dropped_frames"] <= 3
     codes, unclean = summary["node_exit_codes"], summary["unclean_stops"]
