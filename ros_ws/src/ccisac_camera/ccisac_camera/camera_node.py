@@ -76,6 +76,13 @@ NODE_PARAMS = (
     Param("flips", "true: the re-centred stage-2 pass averages the patch and its 3 flips (box and score); "
           "false: one patch, first-pass score (cheaper)"),
     Param("weights", "detector weights file ('' = the shipped ones)"),
+    Param("backend", "detector backend: torch (the shipped model, detect-then-track) or onnx (any YOLO-format "
+          "ONNX model through OpenCV DNN, full detection on every frame)", choices=("torch", "onnx")),
+    Param("onnx.model", "ONNX file of the onnx backend (ccisac-train-detector export-onnx writes ours)"),
+    Param("onnx.layout", "output layout of the ONNX model", choices=("yolov5", "yolov8")),
+    Param("onnx.input_h", "ONNX model input height [px]", lo=1, hi=8192),
+    Param("onnx.input_w", "ONNX model input width [px]", lo=1, hi=8192),
+    Param("onnx.class_index", "class index of the UAV in the ONNX model's output", lo=0, hi=10_000),
     Param("track.full_every", "full two-stage detection at least every n frames; in between stage 2 alone at "
           "the predicted centre while the UAV is held (1 = full detection on every frame)", lo=1, hi=10_000),
     Param("track.passes", "stage-2 passes of a tracked frame", lo=1, hi=4),
@@ -114,12 +121,21 @@ class CameraNode(Node):
             raise ParameterError(f"parameter 'flips': expected true or false, got {p['flips']!r}")
         try:
             self.scene = Scene(SceneConfig.from_yaml(seed=int(p["seed"])))
-            self.detector = TrackedDetector(
-                Detector(p["weights"] or None, float(p["score_threshold"]), int(p["top_k"]), num_threads=1,
-                         flips=p["flips"]),
-                full_every=int(p["track.full_every"]), passes=int(p["track.passes"]),
-                max_gap_s=float(p["track.max_gap_s"]),
-            )
+            if p["backend"] == "onnx":  # no stage 2 of its own to track with: a full detection on every frame
+                from .detector.onnx_backend import OnnxDetector
+
+                if not p["onnx.model"]:
+                    raise ValueError("parameter 'onnx.model': backend 'onnx' needs an ONNX file")
+                base = OnnxDetector(p["onnx.model"], (int(p["onnx.input_h"]), int(p["onnx.input_w"])),
+                                    p["onnx.layout"], int(p["onnx.class_index"]), float(p["score_threshold"]))
+                self.detector = TrackedDetector(base, full_every=1)
+            else:
+                self.detector = TrackedDetector(
+                    Detector(p["weights"] or None, float(p["score_threshold"]), int(p["top_k"]), num_threads=1,
+                             flips=p["flips"]),
+                    full_every=int(p["track.full_every"]), passes=int(p["track.passes"]),
+                    max_gap_s=float(p["track.max_gap_s"]),
+                )
         except (ValueError, FileNotFoundError) as exc:
             raise ParameterError(str(exc)) from None
         self.renderer = Renderer(self.scene)

@@ -7,6 +7,12 @@ camera_node:
     top_k: 6                     # stage-1 cells refined per frame
     flips: true                  # re-centred pass on the patch + its 3 flips, averaged (docs/camera.md section 5)
     weights: ""                  # empty: the shipped weights (share/ccisac_camera/weights/detector.pt)
+    backend: torch               # torch | onnx (detector/onnx_backend.py: any YOLO-format ONNX model via OpenCV DNN)
+    onnx.model: ""               # ONNX file of the onnx backend (ccisac-train-detector export-onnx writes ours)
+    onnx.layout: yolov5          # yolov5: (1, N, 5 + C) with objectness | yolov8: (1, 4 + C, N)
+    onnx.input_h: 540            # model input size [px]; frames are letterboxed to it (ours: the 960x540 frame)
+    onnx.input_w: 960
+    onnx.class_index: 0          # the UAV's class in the model's output
     # detect-then-track (detector/infer.py TrackedDetector; docs/camera.md section 5, docs/perf.md)
     track.full_every: 10         # full detection at least every 10 frames (3 Hz at 30 fps); 1 = every frame
     track.passes: 1              # stage-2 passes of a tracked frame (the patch is already near the centre)

@@ -245,6 +245,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-flips", action="store_true",
                     help="ablation: the re-centred pass on the patch alone, scored by the first pass "
                          "(the detector before the flip-averaged pass)")
+    ap.add_argument("--onnx", default=None, metavar="FILE",
+                    help="evaluate a YOLO-format ONNX detector through OpenCV DNN instead (detector/onnx_backend.py; "
+                         "ours: ccisac-train-detector export-onnx); its input size, layout and class are camera_node's "
+                         "onnx.* parameters")
     ap.add_argument("--json", action="store_true", help="print the metrics as JSON")
     args = ap.parse_args(argv)
     first, last = _parse_seeds(args.seeds)
@@ -257,11 +261,24 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    det = Detector(args.weights, score_threshold=args.score_threshold, flips=not args.no_flips)
+    if args.onnx is not None:
+        if args.track not in (None, 1) or args.no_flips or args.weights:
+            raise SystemExit("--onnx: not with --track N > 1, --no-flips or --weights (they set up the torch model)")
+        from .onnx_backend import OnnxDetector
+
+        try:
+            det = OnnxDetector(args.onnx, (int(p.get("onnx.input_h", 540)), int(p.get("onnx.input_w", 960))),
+                               p.get("onnx.layout", "yolov5"), int(p.get("onnx.class_index", 0)),
+                               args.score_threshold)
+        except (ValueError, FileNotFoundError) as exc:
+            raise SystemExit(f"--onnx: {exc}") from None
+    else:
+        det = Detector(args.weights, score_threshold=args.score_threshold, flips=not args.no_flips)
     res = evaluate(det, range(first, last + 1), args.frames, progress=not args.json and sys.stderr.isatty(),
                    stride=args.stride, track_full_every=args.track)
     res["seeds"] = f"{first}:{last}"
-    res["flips"] = det.flips
+    res["backend"] = "onnx" if args.onnx is not None else "torch"
+    res["flips"] = getattr(det, "flips", None)
     if args.json:
         print(json.dumps(res, indent=2))
         return 0

@@ -88,16 +88,24 @@ class Detector:
         return self.to_detection(score, box, rgb, stamp_ns)
 
     def to_detection(self, score, box, rgb, stamp_ns: int) -> tuple[Detection, Crop | None]:
-        h, w = rgb.shape[:2]
-        if box is None or score < self.score_threshold:
-            return Detection.none(stamp_ns), None
-        x0, y0 = max(0.0, box[0]), max(0.0, box[1])
-        x1, y1 = min(float(w), box[2]), min(float(h), box[3])
-        if x1 - x0 < 1.0 or y1 - y0 < 1.0:
-            return Detection.none(stamp_ns), None
-        det = Detection(stamp_ns=stamp_ns, detected=True, x_c=(x0 + x1) / 2 / w, y_c=(y0 + y1) / 2 / h,
-                        w=(x1 - x0) / w, h=(y1 - y0) / h, score=min(1.0, max(0.0, score)))
-        return det, make_crop(rgb, det)
+        return box_to_detection(score, box, rgb, stamp_ns, self.score_threshold)
+
+
+def box_to_detection(score: float, box, rgb: np.ndarray, stamp_ns: int,
+                     score_threshold: float) -> tuple[Detection, Crop | None]:
+    """A best box (x0, y0, x1, y1) [px] or None and its score -> the eq. (9) detection (normalised, clamped to
+    the image; "no detection" below ``score_threshold`` or when less than a pixel is left) and the eq. (10)
+    crop. Every backend ends here."""
+    h, w = rgb.shape[:2]
+    if box is None or score < score_threshold:
+        return Detection.none(stamp_ns), None
+    x0, y0 = max(0.0, box[0]), max(0.0, box[1])
+    x1, y1 = min(float(w), box[2]), min(float(h), box[3])
+    if x1 - x0 < 1.0 or y1 - y0 < 1.0:
+        return Detection.none(stamp_ns), None
+    det = Detection(stamp_ns=stamp_ns, detected=True, x_c=(x0 + x1) / 2 / w, y_c=(y0 + y1) / 2 / h,
+                    w=(x1 - x0) / w, h=(y1 - y0) / h, score=min(1.0, max(0.0, score)))
+    return det, make_crop(rgb, det)
 
 
 class TrackedDetector:

@@ -29,6 +29,8 @@ Recipe (defaults in ``config/camera_node.yaml``, key ``train_*``; the shipped we
       negative on it.
     * Weight averaging (``ccisac-train-detector average W1 W2 ... --out F``, :func:`average_weights`): the
       shipped weights are the uniform average of runs fine-tuned from the same weights (a model soup).
+    * ONNX export (``ccisac-train-detector export-onnx --out F``): the detector as one YOLO-format ONNX graph
+      for the OpenCV DNN backend (:mod:`.onnx_backend`).
     * Seeded: the data of step ``i`` is drawn from ``numpy.random.default_rng((seed, i))``, so a run
       resumed from a checkpoint (``--resume``) continues with exactly the data it would have seen.
 """
@@ -515,6 +517,8 @@ def main(argv: list[str] | None = None) -> int:
     args_in = list(sys.argv[1:] if argv is None else argv)
     if args_in[:1] == ["average"]:
         return _average_main(args_in[1:])
+    if args_in[:1] == ["export-onnx"]:
+        return _export_main(args_in[1:])
     finetune, refine = "--finetune" in args_in, "--refine" in args_in
     if finetune and refine:
         raise SystemExit("--finetune and --refine: expected one of them")
@@ -595,6 +599,24 @@ def _parse_seeds(text: str) -> tuple[int, int]:
     return a, b
 
 
+def _export_main(argv: list[str]) -> int:
+    from .onnx_backend import export_onnx
+
+    ap = argparse.ArgumentParser(
+        prog="ccisac-train-detector export-onnx",
+        description="write the detector as one YOLO-format ONNX graph (detector/onnx_backend.py) for camera_node's "
+                    "onnx backend and ccisac-eval-detector --onnx")
+    ap.add_argument("--weights", type=Path, default=None, help="weights file (default: the shipped ones)")
+    ap.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    ap.add_argument("--no-flips", action="store_true", help="the re-centred pass on the patch alone")
+    args = ap.parse_args(argv)
+    try:
+        out = export_onnx(args.weights, args.out, flips=not args.no_flips)
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        raise SystemExit(f"export-onnx: {exc}") from None
+    print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): input frame (1, 3, 540, 960) RGB in [0, 1], "
+          "output (1, 1, 6) = cx, cy, w, h [px], score, class score (yolov5 layout)")
+    return 0
+
 if __name__ == "__main__":
     raise SystemExit(main())
-
