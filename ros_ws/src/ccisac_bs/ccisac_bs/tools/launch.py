@@ -780,8 +780,8 @@ def main(argv: list[str] | None = None) -> int:
     log(f"stopped after {wall:.1f} s; exit codes {codes}")
     for n, u in unclean.items():
         how = f", after {u['escalated_to']}" if u["escalated_to"] else ""
-        log(f"WARNING: {n} did not stop cleanly (exit code {u['exit_code']}{how}) after the run; "
-            f"the recording is complete; see {out / 'logs' / f'{n}.log'}")
+        log(f"WARNING: {n} did not stop cleanly after the run (exit code {u['exit_code']}{how}); "
+            f"see {out / 'logs' / f'{n}.log'}")
     log_fh.close()
     if failed or bad:
         print(f"ccisac-launch: the run failed (exit codes {codes}); logs in {out / 'logs'}", file=sys.stderr)
