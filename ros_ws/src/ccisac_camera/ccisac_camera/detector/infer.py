@@ -115,7 +115,7 @@ class TrackedDetector:
     camera's time per frame (docs/perf.md). Once the UAV is found, its next centre is predicted at constant
     pixel velocity from the last two detections, ``c_t = c_last + (c_last - c_prev) (t - t_last) /
     (t_last - t_prev)`` [px], and only stage 2 runs there (:meth:`TwoStageDetector.detect_at`: one patch,
-    no stage 1: 0.22x a full detection standalone, 0.3x inside the graph, docs/perf.md section 5). The full
+    no stage 1: ``detect_tracked`` vs ``detect`` in bench/results.json, docs/perf.md section 5). The full
     detection runs instead
 
     * when no UAV is held (the last frame had none, or the last detection is older than ``max_gap_s``),
