@@ -124,11 +124,8 @@ class CameraNode(Node):
             if p["backend"] == "onnx":  # no stage 2 of its own to track with: a full detection on every frame
                 from .detector.onnx_backend import OnnxDetector
 
-                if not p["onnx.model"]:
-                    raise ValueError("parameter 'onnx.model': backend 'onnx' needs an ONNX file")
-                base = OnnxDetector(p["onnx.model"], (int(p["onnx.input_h"]), int(p["onnx.input_w"])),
-                                    p["onnx.layout"], int(p["onnx.class_index"]), float(p["score_threshold"]))
-                self.detector = TrackedDetector(base, full_every=1)
+                self.detector = TrackedDetector(OnnxDetector.from_params(p, float(p["score_threshold"])),
+                                                full_every=1)
             else:
                 self.detector = TrackedDetector(
                     Detector(p["weights"] or None, float(p["score_threshold"]), int(p["top_k"]), num_threads=1,

@@ -267,9 +267,7 @@ def main(argv: list[str] | None = None) -> int:
         from .onnx_backend import OnnxDetector
 
         try:
-            det = OnnxDetector(args.onnx, (int(p.get("onnx.input_h", 540)), int(p.get("onnx.input_w", 960))),
-                               p.get("onnx.layout", "yolov5"), int(p.get("onnx.class_index", 0)),
-                               args.score_threshold)
+            det = OnnxDetector.from_params({**p, "onnx.model": args.onnx}, args.score_threshold)
         except (ValueError, FileNotFoundError) as exc:
             raise SystemExit(f"--onnx: {exc}") from None
     else:

@@ -168,6 +168,15 @@ class RefineNet(nn.Module):
         out = self.forward_dense(x)
         return out["score"], out["box"]
 
+    def flip_averaged(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """One patch (1, 3, 96, 96) and its horizontal, vertical and double flips as one batch of 4 (flip
+        test-time augmentation): each flipped box is mapped back (the flipped axis' offset changes sign), and
+        the four scores (probabilities) and boxes are averaged. Returns (score (), box (4,) [BOX_UNIT_PX])."""
+        score, box = self(torch.cat([x, x.flip(3), x.flip(2), x.flip(2).flip(3)]))
+        sign = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])  # (dx, dy) of each flip
+        box = torch.cat([box[:, :2] * sign, box[:, 2:]], dim=1)
+        return torch.sigmoid(score).mean(), box.mean(dim=0)
+
 
 def load_compatible(model: nn.Module, state: dict) -> list[str]:
     """Load the tensors of ``state`` whose name and shape match ``model`` (fine-tuning from earlier designs).
@@ -285,17 +294,13 @@ class TwoStageDetector(nn.Module):
         """Stage 2 on the patch centred on ``(cx, cy)`` [px]: (score, [dx, dy, w, h] [px]).
 
         Without ``flips``: the patch alone, its box only (score NaN: the caller keeps the first pass's).
-        With ``flips`` the patch and its horizontal, vertical and double flips go through stage 2 as one
-        batch of 4; each flipped box is mapped back (the flipped axis' offset changes sign) and the four
-        boxes and scores are averaged (flip test-time augmentation).
+        With ``flips``: :meth:`RefineNet.flip_averaged` (the patch and its three flips, averaged).
         """
         x = self._patch_tensor(rgb, cx, cy)
         if not flips:
             return float("nan"), (self.refine(x)[1][0] * BOX_UNIT_PX).tolist()
-        score, box = self.refine(torch.cat([x, x.flip(3), x.flip(2), x.flip(2).flip(3)]))
-        sign = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])  # (dx, dy) of each flip
-        box = torch.cat([box[:, :2] * sign, box[:, 2:]], dim=1)
-        return float(torch.sigmoid(score).mean()), (box.mean(dim=0) * BOX_UNIT_PX).tolist()
+        score, box = self.refine.flip_averaged(x)
+        return float(score), (box * BOX_UNIT_PX).tolist()
 
     def _regress(self, rgb: np.ndarray, ccx: float, ccy: float, score: float, box: torch.Tensor,
                  refine_passes: int, flips: bool):

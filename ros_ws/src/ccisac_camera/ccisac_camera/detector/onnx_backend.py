@@ -82,6 +82,14 @@ class OnnxDetector:
         self.class_index = int(class_index)
         self.score_threshold = float(score_threshold)
 
+    @classmethod
+    def from_params(cls, p: dict, score_threshold: float) -> OnnxDetector:
+        """The detector of camera_node's ``onnx.*`` parameters (camera_node and ``ccisac-eval-detector --onnx``)."""
+        if not p.get("onnx.model"):
+            raise ValueError("parameter 'onnx.model': backend 'onnx' needs an ONNX file")
+        return cls(p["onnx.model"], (int(p["onnx.input_h"]), int(p["onnx.input_w"])), p["onnx.layout"],
+                   int(p["onnx.class_index"]), score_threshold)
+
     def letterbox(self, rgb: np.ndarray) -> tuple[np.ndarray, float, tuple[float, float]]:
         """Frame (h, w, 3) -> input blob (1, 3, H, W) in [0, 1], its scale and (x, y) padding [input px]."""
         import cv2
@@ -187,12 +195,7 @@ class ExportGraph(nn.Module):
         cx, cy = torch.round(ccx[i] + box[i, 0] * m.BOX_UNIT_PX), torch.round(ccy[i] + box[i, 1] * m.BOX_UNIT_PX)
         x0, y0 = self._corner(cx[None], w), self._corner(cy[None], h)
         if self.flips:  # the patch and its x, y and double flips, as TwoStageDetector._recentred_pass
-            p = self._patches(frame_p, x0, y0)
-            batch = torch.cat([p, p.flip(3), p.flip(2), p.flip(2).flip(3)])
-            s2, b2 = self.det.refine(batch)
-            sign = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])
-            b2 = torch.cat([b2[:, :2] * sign, b2[:, 2:]], dim=1).mean(dim=0)
-            final_score = torch.sigmoid(s2).mean()
+            final_score, b2 = self.det.refine.flip_averaged(self._patches(frame_p, x0, y0))
         else:
             b2 = self.det.refine(self._patches(frame_p, x0, y0))[1][0]
             final_score = score[i]

@@ -618,5 +618,6 @@ def _export_main(argv: list[str]) -> int:
           "output (1, 1, 6) = cx, cy, w, h [px], score, class score (yolov5 layout)")
     return 0
 
+
 if __name__ == "__main__":
     raise SystemExit(main())
