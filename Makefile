@@ -3,7 +3,7 @@
 
 PYTHON   ?= python3.11
 VENV     ?= .venv
-PKGS     := ros_ws/src/ccisac_msgs_py ros_ws/src/ccisac_camera ros_ws/src/ccisac_bs
+PKGS     := ros_ws/src/ccisac_msgs_py ros_ws/src/ccisac_camera ros_ws/src/ccisac_bs ros_ws/src/ccisac_bringup
 STAMP    := $(VENV)/.ccisac-setup
 PYTEST_ARGS ?=
 
@@ -44,7 +44,7 @@ test-reliability: setup
 	$(VENV)/bin/python -m pytest -m reliability $(PYTEST_ARGS)
 
 demo: setup
-	@$(VENV)/bin/python tools/demo.py $(ARGS)
+	@$(VENV)/bin/ccisac-demo $(ARGS)
 
 bench: setup
 	OPENBLAS_NUM_THREADS=1 $(VENV)/bin/python bench/run_bench.py $(ARGS)

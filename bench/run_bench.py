@@ -168,7 +168,7 @@ def stage_timings(n: int) -> dict:
 def e2e(fps: float, seconds: float, out_dir: Path, extra_args: tuple[str, ...] = (), name: str | None = None) -> dict:
     """One run of the whole graph as processes (``ccisac-launch``; ``extra_args`` passed on)."""
     run = out_dir / (name or f"fps{int(fps)}")
-    cmd = [sys.executable, "-m", "ccisac_bs.tools.launch", "--duration", str(seconds), "--fps", str(fps),
+    cmd = [sys.executable, "-m", "ccisac_bringup.launcher", "--duration", str(seconds), "--fps", str(fps),
            "--out", str(run), *extra_args]
     subprocess.run(cmd, check=False, capture_output=True, timeout=seconds + 120)
     s = json.loads((run / "summary.json").read_text())
@@ -195,7 +195,7 @@ def offline(workers: int = 1, cases: tuple[str, ...] = ()) -> dict:
     core-second of its simulation + evaluation (``x_realtime``), and of the whole run (``x_realtime_total``:
     figures, Table 1 timing and Fig. 4 included)."""
     with tempfile.TemporaryDirectory() as tmp:
-        cmd = [sys.executable, "-m", "ccisac_bs.tools.paper", "--quick", "--quiet", "--workers", str(workers),
+        cmd = [sys.executable, "-m", "ccisac_bringup.study.paper", "--quick", "--quiet", "--workers", str(workers),
                "--out", tmp, *(["--cases", *cases] if cases else [])]
         subprocess.run(cmd, check=True, capture_output=True, timeout=7200)
         run = json.loads((Path(tmp) / "run.json").read_text())

@@ -2,7 +2,7 @@
 
 import re
 
-from ccisac_bs.tools import coherence, echo_plots
+from ccisac_bringup.figures import coherence, echo_plots
 
 
 def test_echo_plots_renders_beam_pattern_range_doppler_and_music(tmp_path, capsys):

@@ -12,9 +12,9 @@ import math
 
 import numpy as np
 import pytest
+from ccisac_bringup.study import recording as evaluate
 
 from ccisac_bs.codebook import Beam
-from ccisac_bs.tools import evaluate
 from ccisac_msgs_py import convert, frames, topics
 from ccisac_msgs_py.mcap_io import McapWriter
 from ccisac_msgs_py.types import ESI, VSI, BeamDecision, Crop, Detection, Phase, ScanStage, UAVTruth

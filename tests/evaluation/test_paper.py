@@ -16,9 +16,9 @@ from dataclasses import fields
 
 import numpy as np
 import pytest
+from ccisac_bringup.study import paper
 
 from ccisac_bs.models.robust import Window
-from ccisac_bs.tools import paper
 from ccisac_bs.training import datasets
 from ccisac_msgs_py import frames
 from ccisac_msgs_py.types import CROP_SIZE_PX
@@ -80,7 +80,7 @@ def _truth_table(flight: int, n: int, stride: int = 3):
 
 
 def test_offset_echo_comes_from_the_truth_propagated_by_the_offset():
-    from ccisac_bs.training.simulate import resimulate_echo
+    from ccisac_bringup.study.simulate import resimulate_echo
 
     table, tr = _truth_table(flight=3, n=40)  # a flight that moves ~0.12 deg per frame at the BS
     plain = resimulate_echo(table, 0.0, 3, 0)
@@ -163,7 +163,7 @@ REQUIRED_KEYS = ("rmse_deg", "steering_overhead", "v2eda_paper_eq", "v2eda_autho
 def quick_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.run([sys.executable, "-m", "ccisac_bs.tools.paper", "--quick", "--out", str(out), "--quiet"],
+    proc = subprocess.run([sys.executable, "-m", "ccisac_bringup.study.paper", "--quick", "--out", str(out), "--quiet"],
                           capture_output=True, text=True, timeout=600, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return out, proc

@@ -23,7 +23,7 @@ FPS = 10.0
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("graph") / "run"
     args = ["--duration", str(DURATION_S), "--fps", str(FPS), "--seed", "11", "--level", "4", "--out", str(out)]
-    r = subprocess.run([sys.executable, "-m", "ccisac_bs.tools.launch", *args], capture_output=True, text=True,
+    r = subprocess.run([sys.executable, "-m", "ccisac_bringup.launcher", *args], capture_output=True, text=True,
                        timeout=240)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
     return out

@@ -12,11 +12,11 @@ import time
 from pathlib import Path
 
 import pytest
+from ccisac_bringup.launcher import cli as launch
 
-from ccisac_bs.tools import launch
 from ros_harness import wait_for
 
-LAUNCH = [sys.executable, "-m", "ccisac_bs.tools.launch"]
+LAUNCH = [sys.executable, "-m", "ccisac_bringup.launcher"]
 
 
 def run_launch(*args: str, timeout: float = 90.0) -> subprocess.CompletedProcess:
@@ -25,10 +25,10 @@ def run_launch(*args: str, timeout: float = 90.0) -> subprocess.CompletedProcess
 
 def test_subset_run_writes_mcap_summary_and_log(tmp_path):
     out = tmp_path / "run"
-    r = run_launch("--nodes", "recorder_node,echo_node", "--duration", "2", "--out", str(out))
+    r = run_launch("--nodes", "recorder_node,topic_echo_node", "--duration", "2", "--out", str(out))
     assert r.returncode == 0, r.stdout + r.stderr
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["node_exit_codes"] == {"recorder_node": 0, "echo_node": 0}
+    assert summary["node_exit_codes"] == {"recorder_node": 0, "topic_echo_node": 0}
     assert summary["topics"].get("/diagnostics", 0) >= 2  # both nodes' diagnostics were recorded
     for key in (
         "frames",
@@ -45,27 +45,28 @@ def test_subset_run_writes_mcap_summary_and_log(tmp_path):
         assert key in summary
     log = (out / "launch.log").read_text()
     assert "graph up" in log and "started ccisac_msgs_py/recorder_node" in log
-    assert (out / "logs" / "echo_node.log").is_file()
+    assert (out / "logs" / "topic_echo_node.log").is_file()
 
 
 @pytest.mark.reliability
 def test_a_failing_node_fails_the_run_and_is_reported(tmp_path):
     cfg = tmp_path / "bad.yaml"
-    cfg.write_text("echo_node:\n  ros__parameters:\n    max_messages: -3\n")
+    cfg.write_text("topic_echo_node:\n  ros__parameters:\n    max_messages: -3\n")
     out = tmp_path / "run"
-    r = run_launch("--nodes", "recorder_node,echo_node", "--duration", "20", "--config", str(cfg), "--out", str(out))
+    r = run_launch("--nodes", "recorder_node,topic_echo_node", "--duration", "20", "--config", str(cfg),
+                   "--out", str(out))
     assert r.returncode == 1
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["node_exit_codes"]["echo_node"] == 2
+    assert summary["node_exit_codes"]["topic_echo_node"] == 2
     assert summary["node_exit_codes"]["recorder_node"] == 0  # the recorder still finished its file
-    assert "max_messages" in (out / "logs" / "echo_node.log").read_text()
+    assert "max_messages" in (out / "logs" / "topic_echo_node.log").read_text()
 
 
 @pytest.mark.reliability
 def test_sigkilled_node_is_respawned(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.Popen(
-        [*LAUNCH, "--nodes", "recorder_node,echo_node", "--duration", "8", "--respawn", "--out", str(out)],
+        [*LAUNCH, "--nodes", "recorder_node,topic_echo_node", "--duration", "8", "--respawn", "--out", str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
@@ -73,21 +74,21 @@ def test_sigkilled_node_is_respawned(tmp_path):
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True).start()
     assert wait_for(lambda: any("graph up" in ln for ln in lines), 40.0), lines
-    pid = int(next(ln for ln in lines if "started ccisac_msgs_py/echo_node" in ln).split("pid ")[1].rstrip(")\n"))
+    pid = int(next(ln for ln in lines if "started ccisac_msgs_py/topic_echo_node" in ln).split("pid ")[1].rstrip(")\n"))
     os.kill(pid, signal.SIGKILL)
     proc.wait(timeout=60)
     assert proc.returncode == 0, "".join(lines)
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["respawns"] == {"echo_node": 1}
-    assert "respawned echo_node" in (out / "launch.log").read_text()
+    assert summary["respawns"] == {"topic_echo_node": 1}
+    assert "respawned topic_echo_node" in (out / "launch.log").read_text()
 
 
 def test_config_errors_are_named(tmp_path):
     cfg = tmp_path / "c.yaml"
     cfg.write_text("no_such_node:\n  ros__parameters: {}\n")
-    r = run_launch("--nodes", "echo_node", "--config", str(cfg), "--out", str(tmp_path / "o"))
+    r = run_launch("--nodes", "topic_echo_node", "--config", str(cfg), "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "no_such_node" in r.stderr
-    r = run_launch("--nodes", "echo_node,nope", "--out", str(tmp_path / "o"))
+    r = run_launch("--nodes", "topic_echo_node,nope", "--out", str(tmp_path / "o"))
     assert r.returncode == 2 and "nope" in r.stderr
 
 

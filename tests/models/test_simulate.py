@@ -11,7 +11,7 @@ from ccisac_msgs_py import frames
 
 def test_simulated_table_and_vsi():
     pytest.importorskip("ccisac_camera.detector.infer")
-    from ccisac_bs.training.simulate import add_vsi, simulate_table
+    from ccisac_bringup.study.simulate import add_vsi, simulate_table
 
     try:
         table = simulate_table(flights=1, frame_stride=60, seed=0, snr_db=0.0, progress=False)

@@ -26,7 +26,7 @@ ALL_EXES = [(pkg, exe) for pkg in PACKAGES for exe in executables(pkg)]
 
 
 def test_layout_of_each_package():
-    assert PACKAGES == ["ccisac_bs", "ccisac_camera", "ccisac_msgs_py"]
+    assert PACKAGES == ["ccisac_bringup", "ccisac_bs", "ccisac_camera", "ccisac_msgs_py"]
     for pkg in PACKAGES:
         d = SRC / pkg
         assert (d / "resource" / pkg).is_file()
@@ -42,7 +42,7 @@ def test_node_executables_have_ccisac_twins_on_path():
         for exe in exes:
             if exe.endswith("_node") or exe == "replay":
                 twin = "ccisac-" + exe.replace("_node", "-node").replace("_", "-")
-                assert twin in exes or f"ccisac-{exe.removesuffix('_node')}" in exes, (
+                assert twin in exes or f"ccisac-{exe.removesuffix('_node').replace('_', '-')}" in exes, (
                     f"{pkg}/{exe} has no ccisac-* twin"
                 )
 

@@ -1,7 +1,7 @@
 """The real graph under injected faults (ccisac-launch --fault): the BS keeps its track or re-acquires it.
 
 One launcher run carries every fault at a separate time (10 fps, seed 0: one flight, the UAV in the
-camera's view throughout), then ``ccisac_bs.recovery`` measures the recording. The bounds
+camera's view throughout), then ``ccisac_bringup.study.recovery`` measures the recording. The bounds
 (docs/reliability.md) are slot counts with a wide margin over the measured values, so a slower
 machine or other echo physics do not break them; no wall-clock timing is asserted.
 """
@@ -13,13 +13,12 @@ import subprocess
 import sys
 
 import pytest
-
-from ccisac_bs import recovery
-from ccisac_bs.tools import launch
+from ccisac_bringup.launcher import cli as launch
+from ccisac_bringup.study import recovery
 
 pytestmark = pytest.mark.reliability
 
-LAUNCH = [sys.executable, "-m", "ccisac_bs.tools.launch"]
+LAUNCH = [sys.executable, "-m", "ccisac_bringup.launcher"]
 FPS = 10.0
 DURATION_S = 30.0
 #: Transmit SNR of the run [dB]: well above the echo detection threshold of any link-gain calibration
@@ -119,7 +118,7 @@ def test_fault_flags_are_validated_with_the_flag_named(tmp_path):
 
 def test_ccisac_eval_adds_the_recovery_section(faulted_run, tmp_path):
     out, _ = faulted_run
-    r = subprocess.run([sys.executable, "-m", "ccisac_bs.tools.evaluate", str(out / "graph.mcap"), "--out",
+    r = subprocess.run([sys.executable, "-m", "ccisac_bringup.study.recording", str(out / "graph.mcap"), "--out",
                         str(tmp_path), "--levels", "4"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     metrics = json.loads((tmp_path / "metrics.json").read_text())

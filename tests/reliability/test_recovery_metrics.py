@@ -1,4 +1,4 @@
-"""ccisac_bs.recovery and ccisac_msgs_py.faults on constructed inputs with known answers."""
+"""ccisac_bringup.study.recovery and ccisac_msgs_py.faults on constructed inputs with known answers."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 import pytest
+from ccisac_bringup.study import recovery
+from ccisac_bringup.study.recovery import FaultWindow, Slots
 
-from ccisac_bs import recovery
-from ccisac_bs.recovery import FaultWindow, Slots
 from ccisac_msgs_py import faults
 
 pytestmark = pytest.mark.reliability

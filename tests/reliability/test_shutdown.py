@@ -18,8 +18,8 @@ import time
 from pathlib import Path
 
 import pytest
+from ccisac_bringup.launcher import cli as launch
 
-from ccisac_bs.tools import launch
 from ccisac_msgs_py import node_runtime
 from ros_harness import wait_for
 

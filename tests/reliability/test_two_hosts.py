@@ -25,8 +25,8 @@ import sys
 import time
 
 import pytest
+from ccisac_bringup.study import recovery
 
-from ccisac_bs import recovery
 from ros_harness import wait_for
 
 pytestmark = pytest.mark.reliability
@@ -46,7 +46,7 @@ MAX_VSI_IN_OUTAGE = 3
 #: load of the machine, decide what is lost).
 SNR_DB = 20.0
 VSI_WAIT_S = 0.4
-LAUNCH = [sys.executable, "-m", "ccisac_bs.tools.launch"]
+LAUNCH = [sys.executable, "-m", "ccisac_bringup.launcher"]
 
 
 def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:

@@ -3,13 +3,11 @@
 <package format="3">
   <name>ccisac_bs</name>
   <version>0.1.0</version>
-  <description>CC-ISAC base station: V2EDA, echo synthesis and processing, beam management, MMFE tracking, and the BS nodes.</description>
+  <description>CC-ISAC base station: V2EDA, echo synthesis and processing, beam management, MMFE tracking, and the BS nodes (no camera code).</description>
   <maintainer email="dev@ccisac.invalid">ccisac developers</maintainer>
   <license>Apache-2.0</license>
 
   <exec_depend>ccisac_msgs_py</exec_depend>
-  <!-- the simulator's training data (training/simulate.py) and the launcher's graph use the camera package -->
-  <exec_depend>ccisac_camera</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>ament_index_python</exec_depend>
   <exec_depend>std_msgs</exec_depend>
@@ -19,9 +17,9 @@
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
-  <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <!-- pip-only (no rosdep key; pinned in requirements.lock): torch, mcap, rosbags, filterpy -->
+  <exec_depend>python3-torch</exec_depend>
+  <!-- pinned in requirements.lock; no rosdep key for mcap (python3-mcap-pip is not in rosdistro) -->
 
   <test_depend>python3-pytest</test_depend>
 

@@ -30,15 +30,9 @@ setup(
             "ccisac-v2eda-node = ccisac_bs.v2eda_node:main",
             "ccisac-bs-node = ccisac_bs.bs_node:main",
             # tools
-            "ccisac-launch = ccisac_bs.tools.launch:main",
-            "ccisac-echo-plots = ccisac_bs.tools.echo_plots:main",
-            "ccisac-coherence = ccisac_bs.tools.coherence:main",
-            "ccisac-echo-check = ccisac_bs.tools.echo_check:main",
+            "ccisac-echo-check = ccisac_bs.echo_check:main",
             "ccisac-train = ccisac_bs.training.train:main",
-            "ccisac-simulate-data = ccisac_bs.training.simulate:main",
-            "ccisac-complexity = ccisac_bs.tools.complexity:main",
-            "ccisac-eval = ccisac_bs.tools.evaluate:main",
-            "ccisac-paper = ccisac_bs.tools.paper:main",
+            "ccisac-complexity = ccisac_bs.models.complexity:main",
         ],
     },
 )

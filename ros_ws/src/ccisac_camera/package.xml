@@ -18,9 +18,9 @@
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
-  <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
-  <!-- pip-only (no rosdep key; pinned in requirements.lock): torch, mcap, rosbags -->
+  <exec_depend>python3-torch</exec_depend>
+  <!-- pinned in requirements.lock -->
 
   <test_depend>python3-pytest</test_depend>
 

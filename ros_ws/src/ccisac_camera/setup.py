@@ -35,7 +35,7 @@ setup(
             "ccisac-train-detector = ccisac_camera.detector.train:main",
             "ccisac-eval-detector = ccisac_camera.detector.evaluate:main",
             "ccisac-import-deepsense = ccisac_camera.deepsense:main",
-            "ccisac-contact-sheet = ccisac_camera.tools.contact_sheet:main",
+            "ccisac-contact-sheet = ccisac_camera.contact_sheet:main",
         ],
     },
 )

@@ -24,11 +24,13 @@ setup(
     entry_points={
         "console_scripts": [
             # ros2 run names
-            "echo_node = ccisac_msgs_py.echo_node:main",
+            "topic_echo_node = ccisac_msgs_py.topic_echo_node:main",
+            "echo_node = ccisac_msgs_py.topic_echo_node:main_old_name",  # old name, until 0.2.0
             "recorder_node = ccisac_msgs_py.recorder_node:main",
             "replay = ccisac_msgs_py.replay:main",
             # the same on PATH for users without a ROS install
-            "ccisac-echo = ccisac_msgs_py.echo_node:main",
+            "ccisac-topic-echo = ccisac_msgs_py.topic_echo_node:main",
+            "ccisac-echo = ccisac_msgs_py.topic_echo_node:main_old_name",  # old name, until 0.2.0
             "ccisac-recorder = ccisac_msgs_py.recorder_node:main",
             "ccisac-replay = ccisac_msgs_py.replay:main",
             "ccisac-topics = ccisac_msgs_py.topics:main",

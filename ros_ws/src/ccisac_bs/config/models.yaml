@@ -1,5 +1,5 @@
 # Defaults of the learning modules' offline tools (ccisac-train, ccisac-complexity) and of the
-# simulated training data (ccisac_bs.training.simulate). Read by ccisac_bs.training.train.load_training_config().
+# simulated training data (ccisac_bringup.study.simulate). Read by ccisac_bs.training.train.load_training_config().
 # Sources: paper Sec. VI (Adam, lr 1e-3, 100 epochs, MSE on normalised angles) and REFERENCE.md section 2;
 # the rest are documented choices (docs/models.md).
 ccisac_train:
@@ -22,7 +22,7 @@ ccisac_simulate:
     snr_db: 0.0                  # transmit SNR label of the paper (0, -1, -2 dB), echo.snr_db of bs_node
 ccisac_paper:
   ros__parameters:
-    # ccisac-paper (tools/paper.py): the study of Sec. VI on the held-out flights. The flights are the
+    # ccisac-paper (ccisac_bringup/study/paper.py): the study of Sec. VI on the held-out flights. The flights are the
     # TEST part of the by-flight split of ccisac_train (split_fractions, seed) over the
     # ccisac_simulate.flights flights the shipped weights were trained on; frame_stride, the scene seed and
     # the base SNR come from ccisac_simulate too.

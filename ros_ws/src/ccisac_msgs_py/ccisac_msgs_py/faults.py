@@ -15,7 +15,7 @@ Text forms (ROS string parameters and ``ccisac-launch --fault`` values):
 Every fault a node is configured with is written to its ``/diagnostics`` status (so the MCAP
 has it) under ``fault.<kind>.<i>.start_s`` / ``.end_s`` for windows, ``fault.<kind>.<i>.t_s`` /
 ``.value`` for steps, ``fault.<kind>.period_s`` / ``.duration_s`` for periodic windows and
-``fault.t0_ns``; :func:`faults_from_diagnostics` reads them back (``ccisac_bs.recovery``).
+``fault.t0_ns``; :func:`faults_from_diagnostics` reads them back (``ccisac_bringup.study.recovery``).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ frame. It is built
 * from an MCAP log of the live graph (or a DeepSense import) with the contract topics
   (:func:`table_from_mcap`): TRUTH (Odometry) and TRUTH_CAMERA (flight id, frame index), DETECTION,
   CROP, VSI and ESI, decoded by ``ccisac_msgs_py.convert.DECODERS`` and paired by header stamp;
-* or from the simulator through the same code path (``ccisac_bs.training.simulate``),
+* or from the simulator through the same code path (``ccisac_bringup.study.simulate``),
 
 and stored as ``.npz`` (:func:`save_table` / :func:`load_table`).
 

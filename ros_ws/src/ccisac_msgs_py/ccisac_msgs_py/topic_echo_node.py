@@ -1,9 +1,13 @@
-"""``echo_node`` / ``ccisac-echo``: watch the ccisac topics and check every message against the contract.
+"""``topic_echo_node`` / ``ccisac-topic-echo``: watch the ccisac topics and check every message against the contract.
 
 ros2cli is not on PyPI; this node is the venv user's ``ros2 topic echo`` for the graph,
 with the contract's validation: each message is decoded by its topic's converter
 (``convert.DECODERS``), valid ones are counted (and printed with ``verbose``), invalid
 ones are counted as rejected with a rate-limited log line naming the problem.
+
+The names ``echo_node`` / ``ccisac-echo`` still start it (:func:`main_old_name`, with a notice): in this
+project "echo" is the radar echo (``ccisac-echo-check``, ``ccisac-echo-plots``), so the watcher was
+renamed; the old names go away in the next release.
 """
 
 from __future__ import annotations
@@ -26,12 +30,12 @@ PARAMS = (
 )
 
 
-class EchoNode(Node):
+class TopicEchoNode(Node):
     """Subscribes to contract topics, validates every message, counts valid/rejected per topic."""
 
     def __init__(self, overrides: dict | None = None, **node_kwargs):
-        super().__init__("echo_node", **node_kwargs)
-        defaults = {**node_defaults("ccisac_msgs_py", "echo_node"), **(overrides or {})}
+        super().__init__("topic_echo_node", **node_kwargs)
+        defaults = {**node_defaults("ccisac_msgs_py", "topic_echo_node"), **(overrides or {})}
         p = declare_parameters(self, PARAMS, defaults)
         names = [t for t in p["topics"] if t] or [t.name for t in topics.ALL_TOPICS if t.name in DECODERS]
         unknown = [n for n in names if n not in DECODERS]
@@ -80,13 +84,13 @@ class EchoNode(Node):
 
 
 #: The node class, for running several nodes in one process (ccisac-launch --single-process).
-NODE_CLASS = EchoNode
+NODE_CLASS = TopicEchoNode
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv if argv is None else argv)
     parser = argparse.ArgumentParser(
-        prog="ccisac-echo",
+        prog="ccisac-topic-echo",
         description="Watch ccisac topics and validate every message against the contract "
         "(ROS parameters: topics, verbose, max_messages; pass them with --ros-args -p name:=value).",
     )
@@ -105,12 +109,27 @@ def main(argv: list[str] | None = None) -> int:
         overrides["max_messages"] = args.count
 
     def factory(_rest):
-        return EchoNode(overrides)
+        return TopicEchoNode(overrides)
 
     try:
-        return run_node(factory, argv, name="echo_node")
+        return run_node(factory, argv, name="topic_echo_node")
     except SystemExit as exc:
         return int(exc.code or 0)
+
+
+#: The executables that still start this node under its old name, and the release that drops them.
+OLD_NAMES = ("echo_node", "ccisac-echo")
+OLD_NAMES_REMOVED_IN = "0.2.0"
+
+
+def main_old_name(argv: list[str] | None = None) -> int:
+    """``echo_node`` / ``ccisac-echo``: the same as :func:`main`, after a notice naming the new command."""
+    print(
+        f"note: {'/'.join(OLD_NAMES)} is now topic_echo_node / ccisac-topic-echo; the old names are removed "
+        f"in {OLD_NAMES_REMOVED_IN}",
+        file=sys.stderr,
+    )
+    return main(argv)
 
 
 if __name__ == "__main__":

@@ -63,10 +63,9 @@ class EvalInputError(Exception):
 def read_recording(path: Path, allow_partial: bool, flight_offset: int = 0) -> dict:
     """One pass over ``path`` (``datasets.decode_recording``): the FrameTable plus beams, truth boxes
     and the read report."""
+    from ccisac_bs.training.datasets import decode_recording, pair_frames
     from ccisac_msgs_py import topics
     from ccisac_msgs_py.mcap_io import McapReadError, ReadReport
-
-    from ..training.datasets import decode_recording, pair_frames
 
     beams: list[tuple[int, int, int, int]] = []  # (stamp, log_time, beams_scanned, phase)
     snr_db: list[float] = []  # of the valid ESI
@@ -92,7 +91,7 @@ def read_recording(path: Path, allow_partial: bool, flight_offset: int = 0) -> d
 
 
 def read_all(paths: list[Path], allow_partial: bool) -> dict:
-    from ..training.datasets import FrameTable
+    from ccisac_bs.training.datasets import FrameTable
 
     parts = [read_recording(p, allow_partial, k * FLIGHT_ID_STRIDE) for k, p in enumerate(paths)]
     parts = [p for p in parts if p["frames"]] or parts[:1]
@@ -134,13 +133,13 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
     """
     import torch
 
+    from ccisac_bs.models.robust import Predictor
+    from ccisac_bs.models.weights import load_weights
+    from ccisac_bs.training.datasets import mmfe_windows, v2eda_samples
     from ccisac_msgs_py import frames
     from ccisac_msgs_py.types import Method
 
-    from .. import evaluation
-    from ..models.robust import Predictor
-    from ..models.weights import load_weights
-    from ..training.datasets import mmfe_windows, v2eda_samples
+    from . import metrics
 
     torch.set_num_threads(1)
     table = data["table"]
@@ -162,11 +161,11 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
         m["tracking_fallback_fraction"][name] = float(np.mean(p.fallback)) if len(p.fallback) else None
     for name, (th, ph, ok) in preds.items():
         r = now[ok]
-        m["rmse_deg"][name] = evaluation.rmse_deg(th[ok], ph[ok], tt[r], tp[r])
+        m["rmse_deg"][name] = metrics.rmse_deg(th[ok], ph[ok], tt[r], tp[r])
         m["tracking_samples"][name] = int(ok.sum())
         raw["track_err"][name] = (np.degrees(np.angle(np.exp(1j * (th[ok] - tt[r])))), np.degrees(ph[ok] - tp[r]))
         m["tracking_overhead"][name] = {}
-    m["rmse_deg"]["vsi-recorded"] = evaluation.rmse_deg(
+    m["rmse_deg"]["vsi-recorded"] = metrics.rmse_deg(
         table.vsi[table.vsi_valid, 0], table.vsi[table.vsi_valid, 1], tt[table.vsi_valid], tp[table.vsi_valid])
 
     # V2EDA and its ablations on the recorded (box, crop)
@@ -180,7 +179,7 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
         model, _ = load_weights(name)
         with torch.inference_mode():
             th, ph = model.predict_angles(smp["box"], None if name == "v2eda-nocrop" else smp["crop"])
-        m["rmse_deg"][name] = evaluation.rmse_deg(th, ph, tt[rows], tp[rows])
+        m["rmse_deg"][name] = metrics.rmse_deg(th, ph, tt[rows], tp[rows])
         raw["v2eda"][name] = (np.asarray(th), np.asarray(ph))
     raw["v2eda_truth"] = (tt[rows], tp[rows])
 
@@ -192,16 +191,16 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
         key = f"s{s}"
         comm = {}
         if len(sv):
-            res = evaluation.geometric_scans(table.vsi[sv, 0], table.vsi[sv, 1], tt[sv], tp[sv], s)
-            st = evaluation.scan_statistics(res)
+            res = metrics.geometric_scans(table.vsi[sv, 0], table.vsi[sv, 1], tt[sv], tp[sv], s)
+            st = metrics.scan_statistics(res)
             m["steering_overhead"][key] = {"hierarchical": st["hierarchical_baseline"],
                                            "v2eda": st["overhead"]["simulation"]}
             m["v2eda_paper_eq"][key] = st["overhead"]["paper_eq"]
             m["v2eda_authors_eq"][key] = st["overhead"]["authors_eq"]
             m["hit_rates"][key], m["top_k"][key] = st["hit_rates"], st["top_k"]
-            comm["steering"] = evaluation.comm_time_ms([r.beams_scanned for r in res])
+            comm["steering"] = metrics.comm_time_ms([r.beams_scanned for r in res])
         else:
-            m["steering_overhead"][key] = {"hierarchical": evaluation.HIERARCHICAL_SCANS_PER_LEVEL * s, "v2eda": None}
+            m["steering_overhead"][key] = {"hierarchical": metrics.HIERARCHICAL_SCANS_PER_LEVEL * s, "v2eda": None}
             m["v2eda_paper_eq"][key] = m["v2eda_authors_eq"][key] = None
             m["hit_rates"][key] = {k: None for k in ("I1", "I2", "I3", "I4", "miss")}
         for name, (th, ph, ok) in preds.items():
@@ -209,10 +208,10 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
             if not len(r):
                 m["tracking_overhead"][name][key] = None
                 continue
-            res = evaluation.geometric_scans(th[ok], ph[ok], tt[r], tp[r], s)
-            m["tracking_overhead"][name][key] = evaluation.scan_statistics(res)["overhead"]["simulation"]
+            res = metrics.geometric_scans(th[ok], ph[ok], tt[r], tp[r], s)
+            m["tracking_overhead"][name][key] = metrics.scan_statistics(res)["overhead"]["simulation"]
             if name == "mmfe":
-                comm["tracking_mmfe"] = evaluation.comm_time_ms([x.beams_scanned for x in res])
+                comm["tracking_mmfe"] = metrics.comm_time_ms([x.beams_scanned for x in res])
         m["comm_time_ms"][key] = comm
 
     # live beams, latency, detection quality
@@ -224,7 +223,7 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
                        "mean": float(lat.mean()) if len(lat) else None}
     snr = np.array(data["snr_db"])
     m["esi_snr_db"] = {"median": _pct(snr, 50), "p10": _pct(snr, 10), "p90": _pct(snr, 90)}
-    m["live_comm_time_ms"] = evaluation.comm_time_ms([b[2] for b in beams]) if beams else None
+    m["live_comm_time_ms"] = metrics.comm_time_ms([b[2] for b in beams]) if beams else None
     m["live_mean_beams_per_slot"] = float(np.mean([b[2] for b in beams])) if beams else None
     iv, det = data["in_view"], table.det_valid
     both = iv & det
@@ -289,7 +288,7 @@ def write_report(m: dict, out: Path, inputs: list[Path], partial: bool, errors: 
     (out / "report.md").write_text("\n".join(L) + "\n")
 
 
-# Sections of the report, shared with ccisac-paper (tools/paper.py): lists of markdown lines.
+# Sections of the report, shared with ccisac-paper (ccisac_bringup/study/paper.py): lists of markdown lines.
 
 def steering_section(m: dict, title: str = "## Beam steering (Table 2): mean beams scanned") -> list[str]:
     levels = list(m["steering_overhead"])
@@ -495,8 +494,8 @@ def main(argv: list[str] | None = None) -> int:
     metrics.update({"partial": data["partial"], "read_errors": data["errors"], "rejected_messages": data["rejected"],
                     "inputs": [str(p) for p in args.inputs]})
     args.out.mkdir(parents=True, exist_ok=True)
-    # recovery per fault window (issue 9, ccisac_bs.recovery): only when fault windows are recorded
-    from ..recovery import recovery_from_recordings, report_lines
+    # recovery per fault window (issue 9, ccisac_bringup.study.recovery): only when fault windows are recorded
+    from .recovery import recovery_from_recordings, report_lines
 
     recovery = recovery_from_recordings(args.inputs, allow_partial=args.allow_partial)
     if recovery is not None:

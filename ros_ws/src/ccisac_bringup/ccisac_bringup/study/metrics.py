@@ -18,12 +18,11 @@ import math
 
 import numpy as np
 
+from ccisac_bs.codebook import Beam
+from ccisac_bs.resources import fr2_times, paper_times_ms
+from ccisac_bs.scanning import HIERARCHICAL_SCANS_PER_LEVEL, ScanResult, geometric_illuminator, overheads, scan
 from ccisac_msgs_py import frames
 from ccisac_msgs_py.types import ScanStage
-
-from .codebook import Beam
-from .resources import fr2_times, paper_times_ms
-from .scanning import HIERARCHICAL_SCANS_PER_LEVEL, ScanResult, geometric_illuminator, overheads, scan
 
 STAGES = (ScanStage.I1, ScanStage.I2, ScanStage.I3, ScanStage.I4)
 

@@ -1,5 +1,4 @@
-#!/usr/bin/env python3
-"""`make demo`: run the default CC-ISAC graph and summarise it.
+"""``ccisac-demo`` (``make demo``): run the default CC-ISAC graph and summarise it.
 
 Until every piece of the graph is installed this prints which executables are still
 missing and exits 1, so `make demo` never pretends to have run a graph it does not have.
@@ -7,6 +6,7 @@ missing and exits 1, so `make demo` never pretends to have run a graph it does n
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -23,21 +23,30 @@ GRAPH = [
     ("ccisac_bs", "v2eda_node"),
     ("ccisac_bs", "bs_node"),
     ("ccisac_msgs_py", "recorder_node"),
-    ("ccisac_bs", "ccisac-launch"),
+    ("ccisac_bringup", "ccisac-launch"),
 ]
 
 
-def main() -> int:
+def main(argv: list[str] | None = None) -> int:
     missing = [f"{pkg}/{exe}" for pkg, exe in GRAPH if not os.access(PREFIX / "lib" / pkg / exe, os.X_OK)]
     if missing:
         print("make demo: the CC-ISAC graph is not complete yet; missing executables:")
         for m in missing:
             print(f"  - {m}")
-        print("What exists today: `make test`, `ccisac-topics` (the topic contract), `ccisac-echo` (watch topics).")
+        print("What exists today: `make test`, `ccisac-topics` (the contract), `ccisac-topic-echo` (watch topics).")
         return 1
-    out = Path("runs/latest")
-    args = sys.argv[1:] or ["--duration", "30"]
-    cmd = [str(PREFIX / "lib" / "ccisac_bs" / "ccisac-launch"), "--out", str(out), *args]
+    parser = argparse.ArgumentParser(
+        prog="ccisac-demo",
+        description="Run the default CC-ISAC graph with ccisac-launch, print its summary and the offline "
+        "re-run of every tracker (ccisac-eval).",
+        epilog="Every other flag passes through to ccisac-launch (see ccisac-launch --help); "
+        "default: --duration 30.",
+    )
+    parser.add_argument("--out", type=Path, default=Path("runs/latest"), help="output directory")
+    ns, args = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
+    out: Path = ns.out
+    args = args or ["--duration", "30"]
+    cmd = [str(PREFIX / "lib" / "ccisac_bringup" / "ccisac-launch"), "--out", str(out), *args]
     print(f"make demo: running the CC-ISAC graph ({' '.join(args)}); output in {out}/", flush=True)
     rc = subprocess.call(cmd)
     summary_path = out / "summary.json"
@@ -45,7 +54,7 @@ def main() -> int:
         print("make demo: no summary was written; see", out / "launch.log")
         return rc or 1
     print_summary(json.loads(summary_path.read_text()), out)
-    evaluate = PREFIX / "lib" / "ccisac_bs" / "ccisac-eval"
+    evaluate = PREFIX / "lib" / "ccisac_bringup" / "ccisac-eval"
     if rc == 0 and os.access(evaluate, os.X_OK):
         ev = subprocess.run([str(evaluate), str(out / "graph.mcap"), "--out", str(out / "eval")],
                             capture_output=True, text=True)

@@ -7,7 +7,7 @@ section ``ccisac_paper``):
    (``datasets.split_by_flight`` over the ``ccisac_simulate.flights`` flights with ``ccisac_train``'s
    fractions and seed; :func:`held_out_flights`), so no model has seen them. ``--quick``: the first
    ``quick_flights`` of them.
-2. **Camera + echo** per flight (``training.simulate.simulate_table``: scene -> renderer -> detector ->
+2. **Camera + echo** per flight (``simulate.simulate_table``: scene -> renderer -> detector ->
    eq. (9)-(10); processes over flights), cached as ``DIR/cache/camera_<key>_f<id>.npz`` where the key
    hashes the scene config, the detector weights, the camera package's source, the scene seed and the
    frame stride (:func:`camera_cache_key`: a scenario or detector change makes a new key). The VSI: V2EDA
@@ -23,14 +23,14 @@ section ``ccisac_paper``):
    these same rows; an ESI a case loses (lower SNR, CFAR miss) goes through the Predictor's
    imputation; the echo-loss cases drop one history echo per window with probability 0.2 / 0.9
    (``train.drop_echoes``, seeds ``seed`` / ``seed + 1`` as in ``ccisac-train eval``).
-4. **Metrics** per case: ``tools.evaluate.evaluate`` with those windows: every method (vision-only,
+4. **Metrics** per case: ``ccisac_bringup.study.recording.evaluate`` with those windows: every method (vision-only,
    echo-only, kf, mmfe, mmfe-nofuse) through ``Predictor``, V2EDA and its ablations, steering and
    tracking overhead and hit rates per level s, T_comm. ``DIR/paper.json``: case -> that structure
    plus ``case`` (the condition), ``windows``, ``imputed_echo_fraction`` (history echoes the windows
    lack, after the case's losses), and over the frames of the windows' histories ``esi_valid_fraction``
    and ``esi_rmse_deg`` (ESI vs truth at the frame instant: an offset case's error includes the offset).
 5. ``DIR/complexity.json`` (``tools.complexity.measure``), the Fig. 4 heatmaps (``tools.coherence``),
-   figures per case under ``DIR/figures/<case>/`` (``tools.evaluate.write_figures``) and
+   figures per case under ``DIR/figures/<case>/`` (``recording.write_figures``) and
    ``fig9_rmse_by_case.png``, ``DIR/report.md`` (the paper's numbers beside ours, the text generated
    from the numbers), ``DIR/run.json`` (flights, wall time, cache use).
 
@@ -119,8 +119,8 @@ class Case:
 def parse_case(name: str, base_snr_db: float = 0.0) -> Case:
     """``snr<X>`` (X dB), ``few_lost`` / ``many_lost`` (``train.ECHO_LOSS_FEW`` / ``_MANY`` at the base
     SNR), ``offset_<delay|random|advance>`` (``tracker.SYNC_OFFSET_MODES`` at the base SNR)."""
-    from ..tracker import SYNC_OFFSET_MODES
-    from ..training.train import ECHO_LOSS_FEW, ECHO_LOSS_MANY
+    from ccisac_bs.tracker import SYNC_OFFSET_MODES
+    from ccisac_bs.training.train import ECHO_LOSS_FEW, ECHO_LOSS_MANY
 
     if name.startswith("snr"):
         try:
@@ -139,7 +139,7 @@ def parse_case(name: str, base_snr_db: float = 0.0) -> Case:
 def row_offsets_s(mode: str, n: int, max_offset_s: float, seed: int, flight: int) -> np.ndarray:
     """(n,) VSI/ESI offsets [s] of one flight's rows, one ``tracker.sync_offset_s`` draw per row, seeded by
     (seed, flight, mode)."""
-    from ..tracker import SYNC_OFFSET_MODES, sync_offset_s
+    from ccisac_bs.tracker import SYNC_OFFSET_MODES, sync_offset_s
 
     if mode not in SYNC_OFFSET_MODES:
         raise ValueError(f"offset mode: expected one of {SYNC_OFFSET_MODES}, got {mode!r}")
@@ -150,7 +150,7 @@ def row_offsets_s(mode: str, n: int, max_offset_s: float, seed: int, flight: int
 def held_out_flights(n_flights: int, fractions, seed: int) -> np.ndarray:
     """Sorted ids of the test flights of ``datasets.split_by_flight`` over flights ``0..n_flights-1``
     (what ``ccisac-train`` holds out when it trains on those flights)."""
-    from ..training.datasets import split_by_flight
+    from ccisac_bs.training.datasets import split_by_flight
 
     ids = np.arange(int(n_flights))
     return np.sort(ids[split_by_flight(ids, fractions, seed, ids)[2]])
@@ -159,7 +159,7 @@ def held_out_flights(n_flights: int, fractions, seed: int) -> np.ndarray:
 def select_windows(win: dict, now_rows: np.ndarray) -> dict:
     """The windows of ``win`` (a ``datasets.mmfe_windows`` dict) whose current row is in ``now_rows``, in
     ``now_rows``' order (ValueError naming a row that ``win`` lacks)."""
-    from ..models.robust import Window
+    from ccisac_bs.models.robust import Window
 
     now_rows = np.asarray(now_rows, dtype=np.int64)
     pos = {int(r): i for i, r in enumerate(win["rows"][:, -1])}
@@ -178,7 +178,7 @@ def select_windows(win: dict, now_rows: np.ndarray) -> dict:
 
 def load_config() -> dict:
     """The ``ccisac_paper`` section plus what it derives from ``ccisac_train`` / ``ccisac_simulate``."""
-    from ..training.train import load_training_config
+    from ccisac_bs.training.train import load_training_config
 
     cfg = load_training_config(node=CONFIG_NODE)
     train, sim = load_training_config(), load_training_config(node="ccisac_simulate")
@@ -218,7 +218,7 @@ def _init_worker() -> None:
 
 def _camera_part(flight: int, frame_stride: int, scene_seed: int, base_snr_db: float, path: Path) -> tuple:
     """The flight's camera table (cached at ``path``) and the camera-side truth (truth_box, in_view)."""
-    from ..training.datasets import FrameTable
+    from ccisac_bs.training.datasets import FrameTable
 
     names = [f.name for f in fields(FrameTable)]
     if path.is_file():
@@ -226,7 +226,7 @@ def _camera_part(flight: int, frame_stride: int, scene_seed: int, base_snr_db: f
             return FrameTable(**{k: z[k] for k in names}), z["truth_box"], z["in_view"], True
     from ccisac_camera.scene import Scene, SceneConfig
 
-    from ..training.simulate import simulate_table
+    from .simulate import simulate_table
 
     table = simulate_table(1, frame_stride, scene_seed, base_snr_db, first_flight=flight, progress=False)
     scene = Scene(SceneConfig.from_yaml(seed=scene_seed))
@@ -243,7 +243,7 @@ def _camera_part(flight: int, frame_stride: int, scene_seed: int, base_snr_db: f
 def simulate_flight(job: dict) -> dict:
     """One flight: the camera part (cache) and the ESI of every echo key. ``job``: flight, frame_stride,
     scene_seed, base_snr_db, cache_path, echo_keys [(snr_db, offset_mode)], max_offset_s, seed."""
-    from ..training.simulate import resimulate_echo
+    from .simulate import resimulate_echo
 
     table, truth_box, in_view, cached = _camera_part(job["flight"], job["frame_stride"], job["scene_seed"],
                                                      job["base_snr_db"], Path(job["cache_path"]))
@@ -258,9 +258,9 @@ def simulate_flight(job: dict) -> dict:
 
 
 def evaluate_case(job: dict) -> tuple[str, dict, dict]:
-    """One case through ``tools.evaluate.evaluate`` (runs in a worker). ``job``: case, data, windows, levels."""
-    from .. import evaluation
-    from .evaluate import evaluate
+    """One case through ``recording.evaluate`` (runs in a worker). ``job``: case, data, windows, levels."""
+    from . import metrics
+    from .recording import evaluate
 
     case: Case = job["case"]
     data, win = job["data"], job["windows"]
@@ -273,7 +273,7 @@ def evaluate_case(job: dict) -> tuple[str, dict, dict]:
                  "offset_mode": case.offset_mode, "offset_max_s": job["max_offset_s"]}
     m["windows"] = int(w.batch)
     m["esi_valid_fraction"] = float(len(ok) / len(hist)) if len(hist) else None
-    m["esi_rmse_deg"] = evaluation.rmse_deg(t.esi[ok, 0], t.esi[ok, 1], t.truth[ok, 0], t.truth[ok, 1])
+    m["esi_rmse_deg"] = metrics.rmse_deg(t.esi[ok, 0], t.esi[ok, 1], t.truth[ok, 0], t.truth[ok, 1])
     m["imputed_echo_fraction"] = float(np.mean(~w.esi_valid)) if w.batch else None
     return case.name, m, raw
 
@@ -297,13 +297,13 @@ def run_study(out: Path, *, quick: bool = False, flights: list[int] | None = Non
     import torch
     from tqdm import tqdm
 
+    from ccisac_bs.models.weights import load_weights
+    from ccisac_bs.training import datasets
+    from ccisac_bs.training.train import drop_echoes
     from ccisac_camera.scene import SceneConfig
 
-    from ..models.weights import load_weights
-    from ..training import datasets
-    from ..training.simulate import add_vsi
-    from ..training.train import drop_echoes
-    from . import evaluate as ev
+    from . import recording as ev
+    from .simulate import add_vsi
 
     t_start = time.perf_counter()
     torch.set_num_threads(1)
@@ -378,7 +378,8 @@ def run_study(out: Path, *, quick: bool = False, flights: list[int] | None = Non
         d.mkdir(parents=True, exist_ok=True)
         ev.write_figures(paper[name], raws[name], d, live=False)
     write_rmse_figure(paper, out / "fig9_rmse_by_case.png")
-    from . import coherence, complexity
+    from ccisac_bringup.figures import coherence
+    from ccisac_bs.models import complexity
 
     runs = int(complexity_runs or (cfg["quick_complexity_runs"] if quick else cfg["complexity_runs"]))
     comp = {name: complexity.measure(name, runs) for name in complexity.REPORTED}
@@ -409,7 +410,7 @@ def write_rmse_figure(paper: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .evaluate import METHODS
+    from .recording import METHODS
 
     cases = list(paper)
     fig, ax = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
@@ -591,8 +592,9 @@ def why_text(paper: dict, sample_interval_s: float | None = None) -> str:
 
 def write_report(paper: dict, comp: dict, run: dict, out: Path) -> None:
     """``out/report.md``: the results section, ours beside the paper's, the text generated from the numbers."""
-    from . import evaluate as ev
-    from .complexity import PAPER_TABLE1
+    from ccisac_bs.models.complexity import PAPER_TABLE1
+
+    from . import recording as ev
 
     cases = list(paper)
     base_name = "snr0" if "snr0" in paper else cases[0]

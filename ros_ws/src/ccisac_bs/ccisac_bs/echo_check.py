@@ -10,8 +10,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from ..physics_config import load_physics_config
-from ..radar import echo_check
+from .physics_config import load_physics_config
+from .radar import echo_check
 
 
 def main(argv: list[str] | None = None) -> int:

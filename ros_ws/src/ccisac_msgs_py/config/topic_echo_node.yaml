@@ -1,4 +1,4 @@
-echo_node:
+topic_echo_node:
   ros__parameters:
     # Contract topics to watch; empty = every ccisac topic (not /diagnostics).
     topics: [""]

@@ -15,8 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..render import Renderer
-from ..scene import Scene, SceneConfig
+from .render import Renderer
+from .scene import Scene, SceneConfig
 
 GREEN = (40, 220, 40)
 ORANGE = (255, 140, 0)
@@ -80,7 +80,7 @@ def draw_tile(rgb: np.ndarray, truth, det) -> np.ndarray:
 
 
 def make_sheet(seed: int, n: int, cols: int, weights: str | None = None, score_threshold: float = 0.5) -> np.ndarray:
-    from ..detector.infer import Detector
+    from .detector.infer import Detector
 
     scene = Scene(replace(SceneConfig.from_yaml(), seed=seed))
     renderer = Renderer(scene, noise_seed=seed)

@@ -1,4 +1,4 @@
-"""echo_node over DDS in an isolated domain: in-process, as a process, and with a bad parameter."""
+"""topic_echo_node over DDS in an isolated domain: in-process, as a process, and with a bad parameter."""
 
 from __future__ import annotations
 
@@ -7,11 +7,11 @@ import sys
 from pathlib import Path
 
 from ccisac_msgs_py import convert, topics
-from ccisac_msgs_py.echo_node import EchoNode
+from ccisac_msgs_py.topic_echo_node import TopicEchoNode
 from ccisac_msgs_py.types import VSI
 from ros_harness import wait_for, wait_for_subscribers
 
-EXE = Path(sys.prefix) / "lib" / "ccisac_msgs_py" / "echo_node"
+EXE = Path(sys.prefix) / "lib" / "ccisac_msgs_py" / "topic_echo_node"
 
 
 def vsi_msgs():
@@ -24,7 +24,7 @@ def vsi_msgs():
 def test_in_process_counts_valid_and_rejected(ros_context, spin):
     from rclpy.node import Node
 
-    echo = EchoNode({"topics": [topics.VSI.name]}, context=ros_context)
+    echo = TopicEchoNode({"topics": [topics.VSI.name]}, context=ros_context)
     src = Node("test_source", context=ros_context)
     pub = src.create_publisher(topics.VSI.msg_class, topics.VSI.name, topics.VSI.qos.to_rclpy())
     spin(echo, src)

@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..resources import angular_variation_rad, coherence_time_s, misalignment_bound_rad
+    from ccisac_bs.resources import angular_variation_rad, coherence_time_s, misalignment_bound_rad
 
     args.out.mkdir(parents=True, exist_ok=True)
     dt = np.linspace(0.0, args.max_dt_ms, 301) * 1e-3

@@ -92,7 +92,7 @@ GRAPH: tuple[NodeSpec, ...] = (
     NodeSpec("scene_node", "ccisac_camera", "ccisac_camera.scene_node"),
 )
 #: Nodes that --nodes may name besides the graph's (a validating watcher of the topics).
-EXTRA_NODES: tuple[NodeSpec, ...] = (NodeSpec("echo_node", "ccisac_msgs_py", "ccisac_msgs_py.echo_node"),)
+EXTRA_NODES: tuple[NodeSpec, ...] = (NodeSpec("topic_echo_node", "ccisac_msgs_py", "ccisac_msgs_py.topic_echo_node"),)
 
 #: The node whose clean exit means "the flight is over".
 FLIGHT_NODE = "scene_node"

@@ -18,9 +18,9 @@ Every ``frame_stride``-th camera frame is a sample, so the history windows of MM
 ``P x stride`` frames (10 Hz at the default stride 3 and 30 fps; DeepSense scenario 23 has an
 effective ~6.5-8 Hz, REFERENCE.md section 4). ``frame_index`` in the table counts samples.
 
-CLI: ``python -m ccisac_bs.training.simulate --out sim.npz`` (camera + echo), then
-``python -m ccisac_bs.training.simulate --add-vsi sim.npz [--weights DIR]``; the SNR sweep:
-``python -m ccisac_bs.training.simulate --resim-echo sim.npz --snr-db -2 --out sim_m2.npz``.
+CLI: ``python -m ccisac_bringup.study.simulate --out sim.npz`` (camera + echo), then
+``python -m ccisac_bringup.study.simulate --add-vsi sim.npz [--weights DIR]``; the SNR sweep:
+``python -m ccisac_bringup.study.simulate --resim-echo sim.npz --snr-db -2 --out sim_m2.npz``.
 """
 
 from __future__ import annotations
@@ -32,11 +32,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ccisac_bs.models.v2eda import V2EDA
+from ccisac_bs.training.datasets import FrameTable, load_table, save_table
+from ccisac_bs.training.train import load_training_config
 from ccisac_msgs_py.types import CROP_SIZE_PX
-
-from ..models.v2eda import V2EDA
-from .datasets import FrameTable, load_table, save_table
-from .train import load_training_config
 
 CONFIG_NODE = "ccisac_simulate"
 
@@ -46,13 +45,12 @@ def simulate_table(flights: int, frame_stride: int, seed: int, snr_db: float, *,
     """Camera + echo part of the table for ``flights`` flights (VSI left invalid; see :func:`add_vsi`)."""
     from tqdm import tqdm
 
+    from ccisac_bs.codebook import Beam
+    from ccisac_bs.physics_config import load_physics_config
+    from ccisac_bs.radar import EchoSimulator
     from ccisac_camera.detector.infer import Detector
     from ccisac_camera.render import Renderer
     from ccisac_camera.scene import Scene, SceneConfig
-
-    from ..codebook import Beam
-    from ..physics_config import load_physics_config
-    from ..radar import EchoSimulator
 
     if flights < 1 or frame_stride < 1:
         raise ValueError(f"flights and frame_stride must be >= 1, got {flights}, {frame_stride}")
@@ -104,12 +102,11 @@ def resimulate_echo(table: FrameTable, snr_db: float, frame_stride: int, seed: i
     Sec. VI-B, ``tracker.sync_offset_s``): the echo comes from the truth propagated by that much at
     constant velocity (bs_node's model), through the beam that contains the frame's true direction.
     The echo noise does not depend on the offset (same stream as without it)."""
+    from ccisac_bs.codebook import Beam
+    from ccisac_bs.echo import EchoTarget
+    from ccisac_bs.physics_config import load_physics_config
+    from ccisac_bs.radar import EchoSimulator
     from ccisac_camera.scene import Scene, SceneConfig
-
-    from ..codebook import Beam
-    from ..echo import EchoTarget
-    from ..physics_config import load_physics_config
-    from ..radar import EchoSimulator
 
     if offset_s is not None:
         offset_s = np.asarray(offset_s, dtype=float)
@@ -162,7 +159,7 @@ def add_vsi_cross_fitted(table: FrameTable, model: V2EDA, fold_models: list[V2ED
     ``len(fold_models)``, :func:`~.datasets.training_flight_folds`) comes from ``fold_models[k]``,
     trained without that fold; validation and test flights get ``model`` (trained on all training
     flights), as a new flight would. MMFE then trains on a VSI as good as the one it meets."""
-    from .datasets import training_flight_folds
+    from ccisac_bs.training.datasets import training_flight_folds
 
     folds = training_flight_folds(table.flight_id, len(fold_models), fractions, seed, np.unique(table.flight_id))
     fold_of_row = np.array([folds.get(int(f), -1) for f in table.flight_id])
@@ -209,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.out}: {len(table)} frames, {args.flights} flights, detections {table.det_valid.mean():.1%}, "
               f"echoes {table.esi_valid.mean():.1%}")
         return 0
-    from ..models.weights import load_weights
+    from ccisac_bs.models.weights import load_weights
 
     model = load_weights("v2eda", args.weights)[0]
     if args.cross_fit:

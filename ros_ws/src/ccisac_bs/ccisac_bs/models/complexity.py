@@ -23,8 +23,8 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from ..models import build_model, example_inputs
-from ..models.inference import freeze_for_inference
+from . import build_model, example_inputs
+from .inference import freeze_for_inference
 
 #: The models reported, in the order of the table.
 REPORTED = ("v2eda", "v2eda-nocrop", "v2eda-concat", "v2eda-single-token", "mmfe", "mmfe-nofuse", "echo-only")
@@ -42,7 +42,7 @@ PAPER_TABLE1 = {
 
 
 def _load(name: str) -> torch.nn.Module:
-    from ..models.weights import load_weights
+    from .weights import load_weights
 
     try:
         return load_weights(name)[0]

@@ -41,10 +41,10 @@ def main(argv: list[str] | None = None) -> int:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..codebook import Beam, beamwidth
-    from ..echo import EchoTarget, FmcwParams
-    from ..physics_config import load_physics_config, replace
-    from ..radar import EchoSimulator, cfar_detect
+    from ccisac_bs.codebook import Beam, beamwidth
+    from ccisac_bs.echo import EchoTarget, FmcwParams
+    from ccisac_bs.physics_config import load_physics_config, replace
+    from ccisac_bs.radar import EchoSimulator, cfar_detect
 
     cfg = load_physics_config(args.config)
     if args.snr_db is not None:
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # 3. MUSIC spectrum
     if peak is not None:
-        from ..music import dominant_eigenvector
+        from ccisac_bs.music import dominant_eigenvector
 
         y = rd.snapshots(peak.k).reshape(n_c, -1)
         u, _ = dominant_eigenvector(y, cfg.music.power_iterations)

@@ -1,0 +1,1 @@
+"""ccisac-launch: the graph spec, the --fault flags, process supervision and the progress view."""

@@ -1,1 +1,0 @@
-"""Command-line tools of the BS package (console scripts ``ccisac-*``)."""

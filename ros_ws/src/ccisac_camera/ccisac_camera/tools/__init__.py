@@ -1,1 +1,0 @@
-"""Command-line tools of ccisac_camera (contact sheet)."""
