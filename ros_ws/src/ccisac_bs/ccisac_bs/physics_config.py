@@ -3,8 +3,11 @@
 The YAML is in the ROS parameter format ``bs_node: ros__parameters: {stage.key: value}``;
 :func:`load_physics_config` groups the dotted names by stage (``echo``, ``radar``,
 ``music``, ``codebook``, ``scan``) into the frozen dataclasses below. The bs_node and the
-offline tools read the same file, so a number lives in exactly one place. Unknown keys of
-a known stage are an error (a typo must not silently fall back to a default).
+offline tools read the same file (located by ``ccisac_msgs_py.paths.share_file``: the installed
+share dir, else the source tree; read by ``ccisac_msgs_py.config.read_parameters``). The field
+defaults below are the YAML's, pinned equal to it by ``tests/contract/test_config_defaults.py``
+(partial constructions such as ``RadarConfig(cfar="os")`` and ``MusicConfig()`` rely on them).
+Unknown keys of a known stage are an error (a typo must not silently fall back to a default).
 """
 
 from __future__ import annotations
@@ -14,12 +17,11 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
+from ccisac_msgs_py.config import read_parameters
+from ccisac_msgs_py.paths import config_file
 
 PACKAGE = "ccisac_bs"
 NODE_NAME = "bs_node"
-#: The source copy (editable installs and tests); the installed copy is found through the ament index.
-SOURCE_CONFIG = Path(__file__).resolve().parent.parent / "config" / f"{NODE_NAME}.yaml"
 
 
 @dataclass(frozen=True)
@@ -151,16 +153,8 @@ _STAGES = {"echo": EchoConfig, "radar": RadarConfig, "music": MusicConfig, "code
 
 
 def default_config_path() -> Path:
-    """The installed ``share/ccisac_bs/config/bs_node.yaml`` if the ament index has it, else the source copy."""
-    try:
-        from ament_index_python.packages import get_package_share_directory
-
-        path = Path(get_package_share_directory(PACKAGE)) / "config" / f"{NODE_NAME}.yaml"
-        if path.is_file():
-            return path
-    except Exception:  # noqa: BLE001 - no ament index (plain checkout): the source copy is the file
-        pass
-    return SOURCE_CONFIG
+    """The installed ``share/ccisac_bs/config/bs_node.yaml``, else the source tree's (``paths.share_file``)."""
+    return config_file(PACKAGE, NODE_NAME)
 
 
 def _coerce(cls, name: str, value):
@@ -195,12 +189,7 @@ def load_physics_config(path: str | Path | None = None, **overrides) -> PhysicsC
     ``overrides``: ROS-style names with ``__`` for the dot, e.g. ``echo__snr_db=-2.0``.
     """
     path = Path(path) if path is not None else default_config_path()
-    with open(path, encoding="utf-8") as fh:
-        doc = yaml.safe_load(fh)
-    try:
-        params = dict(doc[NODE_NAME]["ros__parameters"])
-    except (TypeError, KeyError):
-        raise ValueError(f"{path}: expected '{NODE_NAME}: ros__parameters: {{...}}'") from None
+    params = read_parameters(path, NODE_NAME)  # ParameterFileError (a ValueError) without that mapping
     params.update({k.replace("__", "."): v for k, v in overrides.items()})
     return physics_config_from_parameters(params)
 

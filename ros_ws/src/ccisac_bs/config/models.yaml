@@ -1,6 +1,7 @@
-# Defaults of the learning modules' offline tools (ccisac-train, ccisac-complexity) and of the
-# simulated training data (ccisac_bringup.study.simulate). Read by ccisac_bs.training.train.load_training_config().
-# Sources: paper Sec. VI (Adam, lr 1e-3, 100 epochs, MSE on normalised angles) and REFERENCE.md section 2;
+# Defaults of the learning modules' offline tools (ccisac-train, ccisac-complexity). Read by
+# ccisac_bs.training.train.load_training_config(). The simulated training data (ccisac_simulate) and the
+# study (ccisac_paper) are in ccisac_bringup's config/study.yaml.
+# Sources: paper Sec. VI (Adam, lr 1e-3, 100 epochs, MSE on normalised angles) and docs/reference.md section 2;
 # the rest are documented choices (docs/models.md).
 ccisac_train:
   ros__parameters:
@@ -14,23 +15,3 @@ ccisac_train:
     augment: true                # V2EDA: illumination, blur and occlusion impairments (Sec. V-B)
     threads: 1                   # torch threads (the machine is shared)
     echo_loss_augment: 0.5       # MMFE, MMFE w/o Fuse, Echo-only: P(one history echo dropped + imputed) per training window (Sec. V-B; docs/models.md)
-ccisac_simulate:
-  ros__parameters:
-    seed: 0                      # scene seed: 0 = the default scenario of scene_node.yaml
-    flights: 288                 # flights 0..287 of that scenario (split by flight for training: 201 / 29 / 58)
-    frame_stride: 3              # every 3rd camera frame is a sample: 10 Hz at 30 fps (DeepSense: ~6.5-8 Hz)
-    snr_db: 0.0                  # transmit SNR label of the paper (0, -1, -2 dB), echo.snr_db of bs_node
-ccisac_paper:
-  ros__parameters:
-    # ccisac-paper (ccisac_bringup/study/paper.py): the study of Sec. VI on the held-out flights. The flights are the
-    # TEST part of the by-flight split of ccisac_train (split_fractions, seed) over the
-    # ccisac_simulate.flights flights the shipped weights were trained on; frame_stride, the scene seed and
-    # the base SNR come from ccisac_simulate too.
-    seed: 0                      # study seed: echo losses and VSI/ESI offsets
-    cases: [snr0, snr-1, snr-2, few_lost, many_lost, offset_delay, offset_random, offset_advance]
-    levels: [2, 3, 4, 5, 6]      # codebook levels s (paper Tables 2-3)
-    offset_max_frames: 0.5       # t of the offset cases in frame periods: half a frame (paper Sec. VI-B)
-    quick_flights: 3             # --quick: the first test flights only
-    workers: 2                   # processes for the simulation and the evaluation (the machine has 2 cores)
-    complexity_runs: 300         # timed calls per model of the Table 1 analogue (ccisac-complexity's default)
-    quick_complexity_runs: 30    # --quick (REFERENCE.md section 2: >= 30)

@@ -53,7 +53,8 @@ BODY_COLOURS = ((0.9, 0.9, 0.9), (0.45, 0.46, 0.48), (0.12, 0.12, 0.13), (0.75, 
 
 @dataclass(frozen=True)
 class SceneConfig:
-    """Scenario parameters (defaults = ``config/scene_node.yaml``)."""
+    """Scenario parameters (defaults = ``config/scene_node.yaml``, pinned equal to it by
+    ``tests/contract/test_config_defaults.py``; :meth:`from_yaml` reads the file itself)."""
 
     seed: int = 0
     fps: float = 30.0
@@ -109,31 +110,20 @@ class SceneConfig:
 
 
 def default_config_path(name: str) -> Path:
-    """``config/<name>`` of ccisac_camera: the installed share dir if present, else the source tree."""
-    from ccisac_msgs_py.paths import share_dir
+    """``config/<name>`` of ccisac_camera: the installed share dir if present, else the source tree
+    (``ccisac_msgs_py.paths.share_file``)."""
+    from ccisac_msgs_py.paths import share_file
 
-    try:
-        p = share_dir("ccisac_camera") / "config" / name
-        if p.is_file():
-            return p
-    except FileNotFoundError:  # not installed as an ament package: use the source tree
-        pass
-    return Path(__file__).resolve().parent.parent / "config" / name
+    return share_file("ccisac_camera", "config", name)
 
 
 def read_node_params(path: str | Path, node: str) -> dict:
-    """The ``ros__parameters`` mapping of ``node`` in a ROS 2 parameter YAML file."""
-    import yaml
+    """The ``ros__parameters`` mapping of ``node`` in a ROS 2 parameter YAML file
+    (``ccisac_msgs_py.config.read_parameters``: dotted keys; ``FileNotFoundError``, or a ``ValueError``
+    naming the file when the mapping is missing)."""
+    from ccisac_msgs_py.config import read_parameters
 
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"parameter file {path} does not exist")
-    doc = yaml.safe_load(path.read_text()) or {}
-    try:
-        params = doc[node]["ros__parameters"]
-    except (KeyError, TypeError):
-        raise ValueError(f"{path}: expected '{node}: ros__parameters: ...'") from None
-    return dict(params)
+    return read_parameters(path, node)
 
 
 @dataclass(frozen=True, eq=False)

@@ -11,6 +11,8 @@
   ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` once a second.
 * :class:`RateLimitedLog`: one log line per key per interval, with the count of what
   was suppressed, so hostile input cannot flood the log.
+* :class:`DeadlineTimer`: the one deadline timer of a node (re-armed, never cancelled) and
+  :class:`RosClock`, the ROS clock as a ``ccisac_msgs_py.timing.Clock`` for the node cores.
 * :func:`run_node`: init, construct, spin, clean shutdown on SIGINT/SIGTERM; SIGUSR1 writes
   every thread's Python stack to stderr (the node's log), so a node that does not stop can be
   asked where it is (ccisac-launch does so before it escalates), and a teardown that hangs ends
@@ -30,10 +32,10 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import yaml
-
 from . import topics
+from .config import ParameterFileError, read_parameters
 from .paths import config_file
+from .timing import seconds_to_ns
 
 #: Signal on which a node writes all its threads' Python stacks to stderr (faulthandler, C-level: works
 #: while the main thread is blocked in C code, where a Python signal handler would never run).
@@ -42,6 +44,14 @@ STACK_DUMP_SIGNAL = signal.SIGUSR1
 #: ``close()``); past it, faulthandler writes every thread's stack to stderr and the process exits
 #: with code 1. Below ccisac-launch's SIGINT grace (5 s), so the launcher sees an exit, not a hang.
 TEARDOWN_TIMEOUT_S = 3.0
+#: Shortest period [s] a :class:`DeadlineTimer` is armed with (a deadline already due fires this soon). The
+#: timer fires at the next deadline, not periodically: a periodic 2 ms timer cost ~40 % of a core (idle
+#: bs_node) in executor wake-ups on the 2-core host, the deadline timer ~2 % (docs/perf.md).
+MIN_TIMER_S = 0.0005
+#: Period [s] of a :class:`DeadlineTimer` while nothing waits. It is never cancelled: a cancel from one
+#: callback can meet the executor taking the same timer as ready ("timer is canceled", RCLError), which a
+#: multi-threaded executor (ccisac-launch --single-process) hit; an idle wake-up per second costs nothing.
+IDLE_TIMER_S = 1.0
 
 
 class ParameterError(ValueError):
@@ -49,29 +59,16 @@ class ParameterError(ValueError):
 
 
 def load_defaults(path: str | Path, node_name: str) -> dict:
-    """The ``ros__parameters`` of ``node_name`` in a ROS parameter YAML file, flattened to dotted keys."""
-    with open(path) as fh:
-        doc = yaml.safe_load(fh) or {}
+    """The ``ros__parameters`` of ``node_name`` in a ROS parameter YAML file, flattened to dotted keys
+    (:func:`ccisac_msgs_py.config.read_parameters`; a file without that mapping: :class:`ParameterError`)."""
     try:
-        params = doc[node_name]["ros__parameters"]
-    except (KeyError, TypeError):
-        raise ParameterError(f"{path}: expected '{node_name}: ros__parameters:' at the top level") from None
-    out: dict = {}
-
-    def flatten(prefix: str, d: dict) -> None:
-        for k, v in d.items():
-            key = f"{prefix}{k}"
-            if isinstance(v, dict):
-                flatten(key + ".", v)
-            else:
-                out[key] = v
-
-    flatten("", params)
-    return out
+        return read_parameters(path, node_name)
+    except ParameterFileError as exc:
+        raise ParameterError(str(exc)) from None
 
 
 def node_defaults(package: str, node_name: str) -> dict:
-    """The installed defaults of a node (``share/<package>/config/<node_name>.yaml``)."""
+    """The defaults of a node, ``config/<node_name>.yaml`` of ``package`` (installed, else the source tree)."""
     return load_defaults(config_file(package, node_name), node_name)
 
 
@@ -127,6 +124,42 @@ def declare_parameters(node, specs: Sequence[Param], defaults: dict) -> dict:
             raise ParameterError(f"parameter '{spec.name}': {exc}") from None
         values[spec.name] = spec.check(node.get_parameter(spec.name).value)
     return values
+
+
+def deadline_period_ns(deadline_ns: int | None, now_ns: int) -> int:
+    """Period [ns] that makes a timer armed at ``now_ns`` [ns] fire at ``deadline_ns`` [ns]: at least
+    ``MIN_TIMER_S`` (a deadline already due), ``IDLE_TIMER_S`` without a deadline (None)."""
+    if deadline_ns is None:
+        return seconds_to_ns(IDLE_TIMER_S)
+    return max(int(deadline_ns) - int(now_ns), seconds_to_ns(MIN_TIMER_S))
+
+
+class DeadlineTimer:
+    """One rclpy timer of ``node`` that calls ``callback`` at the next deadline of the node's cores.
+
+    :meth:`arm` sets the period from the deadline (:func:`deadline_period_ns`) and restarts the timer; the
+    timer is never cancelled (``IDLE_TIMER_S``: why). ``deadline_ns`` and ``now_ns`` come from the cores'
+    clock; only their difference is used, so any ``ccisac_msgs_py.timing.Clock`` does.
+    """
+
+    def __init__(self, node, callback: Callable[[], None]):
+        self._timer = node.create_timer(IDLE_TIMER_S, callback)
+
+    def arm(self, deadline_ns: int | None, now_ns: int) -> None:
+        """Fire at ``deadline_ns`` [ns] (None: idle period), counted from ``now_ns`` [ns]."""
+        self._timer.timer_period_ns = deadline_period_ns(deadline_ns, now_ns)
+        self._timer.reset()
+
+
+class RosClock:
+    """The clock of an rclpy node (``node.get_clock()``: ROS time, simulated time with ``use_sim_time``) as
+    a ``ccisac_msgs_py.timing.Clock`` [ns]."""
+
+    def __init__(self, node):
+        self._clock = node.get_clock()
+
+    def now_ns(self) -> int:
+        return int(self._clock.now().nanoseconds)
 
 
 class RateLimitedLog:

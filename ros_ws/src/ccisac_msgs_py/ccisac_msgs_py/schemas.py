@@ -2,7 +2,7 @@
 
 rosbag2's MCAP storage stores, per message type, the type's ``.msg`` text followed by
 the text of every type it depends on, each after a separator line of 80 ``=`` and a
-line ``MSG: pkg/Type`` (REFERENCE.md section 6). The ``.msg`` files come from the ament
+line ``MSG: pkg/Type`` (docs/reference.md section 6). The ``.msg`` files come from the ament
 prefix (``<prefix>/share/<pkg>/msg/<Type>.msg``), so the schema always matches the
 installed interfaces. The RIHS01 type hash (``topic_type_hash`` channel metadata) is
 read from the ``.json`` type description that rosidl installs beside each ``.msg``.
@@ -18,7 +18,7 @@ import json
 import re
 from pathlib import Path
 
-from .paths import share_dir
+from .paths import share_file
 
 SEPARATOR = "=" * 80
 _BUILTINS = frozenset(
@@ -39,10 +39,10 @@ def _split_type(type_name: str) -> tuple[str, str]:
 
 
 def _share_file(pkg: str, name: str, suffix: str) -> Path:
-    path = share_dir(pkg) / "msg" / f"{name}{suffix}"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no {suffix} for {pkg}/msg/{name} in the ament prefix")
-    return path
+    try:
+        return share_file(pkg, "msg", f"{name}{suffix}")
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"no {suffix} for {pkg}/msg/{name}: {exc}") from None
 
 
 @functools.cache

@@ -6,36 +6,46 @@ exactly), the parameter count, the SHA-256 of the ``.pt`` file and whatever the 
 no torch hub, no network, no pickled code.
 
 Where the weights live: ``share/ccisac_bs/weights`` of an installed package (setup.py installs
-``weights/*`` there), else ``ros_ws/src/ccisac_bs/weights`` of the source tree.
+``weights/*`` there), else ``ros_ws/src/ccisac_bs/weights`` of the source tree
+(``ccisac_msgs_py.paths.share_file``). ``--ship`` of ``ccisac-train`` writes into the source tree's.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import torch
+
+from ccisac_msgs_py.paths import share_file
 
 from . import MODELS, build_model
 
 PACKAGE = "ccisac_bs"
 #: Format version of the metadata JSON.
 METADATA_VERSION = 1
-#: Source-tree location of the shipped weights (this file is ccisac_bs/models/weights.py).
+#: Source-tree location of the shipped weights (this file is ccisac_bs/models/weights.py): where
+#: ``ccisac-train --ship`` writes them. Reading goes through :func:`default_weights_dir`.
 SOURCE_WEIGHTS_DIR = Path(__file__).resolve().parents[2] / "weights"
 
 
 def default_weights_dir(name: str | None = None) -> Path:
-    """The installed ``share/ccisac_bs/weights`` when it holds the weights ``name`` (any, if None),
-    else the source tree's."""
-    pattern = f"{name}.json" if name else "*.json"
-    for prefix in filter(None, os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)):
-        d = Path(prefix) / "share" / PACKAGE / "weights"
-        if any(d.glob(pattern)):
-            return d
-    return SOURCE_WEIGHTS_DIR
+    """The folder of the shipped weights ``name`` (its ``<name>.json``; the ``weights`` folder if None): the
+    installed ``share/ccisac_bs/weights`` when it holds them, else the source tree's. ``FileNotFoundError``
+    naming every place looked at when neither does."""
+    if name is None:
+        return share_file(PACKAGE, "weights")
+    return share_file(PACKAGE, "weights", f"{name}.json").parent
+
+
+def _weights_dir(name: str, directory: str | Path | None) -> Path:
+    if directory:
+        return Path(directory)
+    try:
+        return default_weights_dir(name)
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"weights for {name!r}: {exc} (train with `ccisac-train {name}`)") from None
 
 
 def _sha256(path: Path) -> str:
@@ -64,7 +74,7 @@ def save_weights(model: torch.nn.Module, name: str, directory: str | Path, extra
 
 def read_metadata(name: str, directory: str | Path | None = None) -> dict:
     """The metadata JSON of the weights ``name``; ``FileNotFoundError`` naming the path if absent."""
-    path = Path(directory or default_weights_dir(name)) / f"{name}.json"
+    path = _weights_dir(name, directory) / f"{name}.json"
     if not path.is_file():
         raise FileNotFoundError(f"weights metadata for {name!r}: no file {path} (train with `ccisac-train {name}`)")
     return json.loads(path.read_text())
@@ -76,7 +86,7 @@ def load_weights(name: str, directory: str | Path | None = None) -> tuple[torch.
     Raises ``FileNotFoundError`` for missing files and ``ValueError`` when the ``.pt`` does not
     match its recorded SHA-256 or the metadata names another model.
     """
-    directory = Path(directory or default_weights_dir(name))
+    directory = _weights_dir(name, directory)
     meta = read_metadata(name, directory)
     if meta.get("name") != name:
         raise ValueError(f"weights {directory / (name + '.json')}: metadata names {meta.get('name')!r}, not {name!r}")

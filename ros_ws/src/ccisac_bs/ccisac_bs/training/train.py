@@ -3,7 +3,7 @@
 Recipe (paper Sec. VI-A/B, defaults in ``config/models.yaml``): Adam, learning rate 1e-3, 100 epochs,
 MSE on the normalised angles (``0.5 MSE(a) + 0.5 MSE(b)``, the authors' loss), seeded. The best
 checkpoint is chosen on a validation split, never on the test split (the authors chose it on the
-test set, REFERENCE.md section 2). The split is by flight by default (``--split frame`` gives the
+test set, docs/reference.md section 2). The split is by flight by default (``--split frame`` gives the
 authors' by-frame protocol for comparison). Writes ``<out>/<name>.pt`` + ``<name>.json`` (see
 :mod:`ccisac_bs.models.weights`) and ``<out>/<name>.metrics.json``: RMSE [deg] of azimuth and
 elevation per split, the loss curves, the best epoch.
@@ -22,7 +22,7 @@ opposite of the paper's Fig. 9).
 
 ``ccisac-train eval --data T.npz`` prints the tracking comparison of Sec. VI-B on the test flights:
 MMFE, Echo-only, KF, MMFE w/o Fuse and Vision-only through :class:`~ccisac_bs.models.robust.Predictor`,
-clean and with few / many echo losses (REFERENCE.md section 2: per window, with probability 0.2 or
+clean and with few / many echo losses (docs/reference.md section 2: per window, with probability 0.2 or
 0.9, one history echo is dropped).
 """
 
@@ -48,7 +48,8 @@ from ..models.weights import SOURCE_WEIGHTS_DIR, load_weights, save_weights
 from . import datasets
 
 CONFIG_NODE = "ccisac_train"
-SOURCE_CONFIG = Path(__file__).resolve().parents[2] / "config" / "models.yaml"
+#: The training recipe's file in ``config/`` of ccisac_bs (section ``ccisac_train``).
+CONFIG_FILE = "models.yaml"
 #: Impairments of the V2EDA training crops (documented choices): illumination gain/offset ranges,
 #: probability of a 3x3 blur, probability and largest side fraction of an occluding rectangle.
 AUG_GAIN = (0.6, 1.4)
@@ -65,28 +66,18 @@ AUG_CHANNEL_GAIN = (0.75, 1.25)
 AUG_GREY_P = 0.2
 AUG_MIRROR_P = 0.5
 AUG_NOISE_SIGMA = (0.0, 0.04)
-#: Echo-loss probabilities per window of the robustness evaluation (REFERENCE.md section 2).
+#: Echo-loss probabilities per window of the robustness evaluation (docs/reference.md section 2).
 ECHO_LOSS_FEW, ECHO_LOSS_MANY = 0.2, 0.9
 
 
 def load_training_config(path: str | Path | None = None, node: str = CONFIG_NODE) -> dict:
-    """``<node>: ros__parameters`` of ``config/models.yaml`` (installed share dir first, else the source)."""
-    import os
+    """``<node>: ros__parameters`` of ``path`` (default: ``config/models.yaml`` of ccisac_bs, installed share dir
+    first, else the source tree; ``ccisac_msgs_py.paths.share_file``), read by ``ccisac_msgs_py.config``."""
+    from ccisac_msgs_py.config import package_parameters, read_parameters
 
-    import yaml
-
-    candidates = [Path(path)] if path else [
-        Path(p) / "share" / "ccisac_bs" / "config" / "models.yaml"
-        for p in filter(None, os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep))
-    ] + [SOURCE_CONFIG]
-    for c in candidates:
-        if c.is_file():
-            doc = yaml.safe_load(c.read_text()) or {}
-            try:
-                return dict(doc[node]["ros__parameters"])
-            except (KeyError, TypeError):
-                raise ValueError(f"{c}: expected '{node}: ros__parameters: ...'") from None
-    raise FileNotFoundError(f"models.yaml not found (looked at {[str(c) for c in candidates]})")
+    if path:
+        return read_parameters(path, node)
+    return package_parameters("ccisac_bs", node, CONFIG_FILE)
 
 
 # --- data ------------------------------------------------------------------------------------
@@ -245,7 +236,7 @@ def make_masks(data: dict, split: str, fractions, seed: int) -> tuple:
 # --- tracking evaluation (Sec. VI-B) ------------------------------------------------------------
 
 def drop_echoes(w: Window, probability: float, seed: int) -> Window:
-    """With ``probability`` per window, mark one random history echo as missing (REFERENCE.md section 2)."""
+    """With ``probability`` per window, mark one random history echo as missing (docs/reference.md section 2)."""
     rng = np.random.default_rng(seed)
     valid = w.esi_valid.copy()
     hit = np.flatnonzero(rng.random(w.batch) < probability)

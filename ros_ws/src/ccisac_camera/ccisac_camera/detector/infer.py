@@ -20,7 +20,8 @@ from .model import RECENTRED_FLIPS, TOP_K, TwoStageDetector
 
 #: File name of the shipped weights.
 WEIGHTS_NAME = "detector.pt"
-#: Default score threshold (``camera_node.yaml: score_threshold``).
+#: Default score threshold (``camera_node.yaml: score_threshold``; tests/contract/test_config_defaults.py pins
+#: it and the other detector arguments to that file).
 DEFAULT_SCORE_THRESHOLD = 0.5
 
 
@@ -33,22 +34,15 @@ def as_frame(rgb) -> np.ndarray:
 
 
 def default_weights_path() -> Path:
-    """The shipped weights: installed share dir first, then the source tree."""
-    from ccisac_msgs_py.paths import share_dir
+    """The shipped weights: installed share dir first, then the source tree (``ccisac_msgs_py.paths.share_file``)."""
+    from ccisac_msgs_py.paths import share_file
 
     try:
-        p = share_dir("ccisac_camera") / "weights" / WEIGHTS_NAME
-        if p.is_file():
-            return p
-    except FileNotFoundError:
-        pass
-    p = Path(__file__).resolve().parents[2] / "weights" / WEIGHTS_NAME
-    if p.is_file():
-        return p
-    raise FileNotFoundError(
-        f"no detector weights: neither share/ccisac_camera/weights/{WEIGHTS_NAME} nor {p} exists; "
-        "train them with ccisac-train-detector --out <file>"
-    )
+        return share_file("ccisac_camera", "weights", WEIGHTS_NAME)
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(
+            f"no detector weights ({exc}); train them with ccisac-train-detector --out <file>"
+        ) from None
 
 
 class Detector:

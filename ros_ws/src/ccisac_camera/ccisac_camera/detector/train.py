@@ -101,8 +101,12 @@ OCCLUDER_NEAR_PX = 16
 
 @dataclass
 class TrainConfig:
+    """One training run of the detector. The fields ``seed`` .. ``seed_last`` default to the ``train_*`` keys
+    of ``camera_node.yaml`` (pinned equal by tests/contract/test_config_defaults.py); the recipe's stages
+    come from the file itself (:meth:`from_yaml`, :meth:`finetune_from_yaml`, :meth:`refine_from_yaml`)."""
+
     seed: int = 0
-    steps: int = 2000
+    steps: int = 2400
     frames_per_step: int = 8
     lr: float = 2e-3
     seed_first: int = 1000
@@ -126,36 +130,56 @@ class TrainConfig:
 
     @classmethod
     def from_yaml(cls, path=None) -> TrainConfig:
-        p = read_node_params(path or default_config_path("camera_node.yaml"), "camera_node")
-        return cls(seed=int(p.get("train_seed", 0)), steps=int(p.get("train_steps", 2000)),
-                   frames_per_step=int(p.get("train_frames_per_step", 8)), lr=float(p.get("train_lr", 2e-3)),
-                   seed_first=int(p.get("train_seed_first", 1000)), seed_last=int(p.get("train_seed_last", 1999)))
+        """The first stage of the shipped weights (keys ``train_*`` of camera_node.yaml)."""
+        p = _recipe(path)
+        return cls(seed=int(p("train_seed")), steps=int(p("train_steps")),
+                   frames_per_step=int(p("train_frames_per_step")), lr=float(p("train_lr")),
+                   seed_first=int(p("train_seed_first")), seed_last=int(p("train_seed_last")))
 
     @classmethod
     def finetune_from_yaml(cls, path=None) -> TrainConfig:
         """The fine-tuning stage of the shipped weights (keys ``finetune_*``; the rest as :meth:`from_yaml`)."""
         base = cls.from_yaml(path)
-        p = read_node_params(path or default_config_path("camera_node.yaml"), "camera_node")
-        return cls(seed=int(p.get("finetune_seed", 1)), steps=int(p.get("finetune_steps", 2000)),
-                   frames_per_step=int(p.get("finetune_frames_per_step", base.frames_per_step)),
-                   lr=float(p.get("finetune_lr", 1e-3)), seed_first=base.seed_first, seed_last=base.seed_last,
-                   positives_per_frame=int(p.get("finetune_positives_per_frame", 3)),
-                   hard_share=float(p.get("finetune_hard_share", 0.5)),
-                   iou_loss_start=int(p.get("finetune_iou_loss_start", 0)),
-                   warmup_steps=int(p.get("finetune_warmup_steps", 50)))
+        p = _recipe(path)
+        return cls(seed=int(p("finetune_seed")), steps=int(p("finetune_steps")),
+                   frames_per_step=int(p("finetune_frames_per_step", base.frames_per_step)),
+                   lr=float(p("finetune_lr")), seed_first=base.seed_first, seed_last=base.seed_last,
+                   positives_per_frame=int(p("finetune_positives_per_frame")),
+                   hard_share=float(p("finetune_hard_share")),
+                   iou_loss_start=int(p("finetune_iou_loss_start")),
+                   warmup_steps=int(p("finetune_warmup_steps")))
 
     @classmethod
     def refine_from_yaml(cls, path=None) -> TrainConfig:
         """The stage-2-only run of the shipped weights (keys ``refine_*``; stage 1 frozen; needs ``init``)."""
         base = cls.from_yaml(path)
-        p = read_node_params(path or default_config_path("camera_node.yaml"), "camera_node")
-        return cls(seed=int(p.get("refine_seed", 3)), steps=int(p.get("refine_steps", 3000)),
-                   frames_per_step=int(p.get("refine_frames_per_step", base.frames_per_step)),
-                   lr=float(p.get("refine_lr", 1e-3)), seed_first=base.seed_first, seed_last=base.seed_last,
-                   positives_per_frame=int(p.get("refine_positives_per_frame", 4)),
-                   hard_share=float(p.get("refine_hard_share", 0.5)),
-                   iou_loss_start=int(p.get("refine_iou_loss_start", 0)),
-                   warmup_steps=int(p.get("refine_warmup_steps", 100)), stage2_only=True)
+        p = _recipe(path)
+        return cls(seed=int(p("refine_seed")), steps=int(p("refine_steps")),
+                   frames_per_step=int(p("refine_frames_per_step", base.frames_per_step)),
+                   lr=float(p("refine_lr")), seed_first=base.seed_first, seed_last=base.seed_last,
+                   positives_per_frame=int(p("refine_positives_per_frame")),
+                   hard_share=float(p("refine_hard_share")),
+                   iou_loss_start=int(p("refine_iou_loss_start")),
+                   warmup_steps=int(p("refine_warmup_steps")), stage2_only=True)
+
+
+_MISSING = object()
+
+
+def _recipe(path=None):
+    """``get(key[, default])`` over ``camera_node: ros__parameters`` of ``path`` (default: the package's
+    camera_node.yaml); a missing key without a default is a ``ValueError`` naming the key and the file."""
+    src = path or default_config_path("camera_node.yaml")
+    params = read_node_params(src, "camera_node")
+
+    def get(key: str, default=_MISSING):
+        if key in params:
+            return params[key]
+        if default is _MISSING:
+            raise ValueError(f"{src}: no key {key!r} under 'camera_node: ros__parameters:' (the detector recipe)")
+        return default
+
+    return get
 
 
 def gt_box_px(truth, width_px: int, height_px: int):
