@@ -11,7 +11,7 @@ import numpy as np
 
 from ccisac_msgs_py import convert, frames, topics
 from ccisac_msgs_py.types import VSI, Crop, Detection, UAVTruth
-from ros_harness import Collector, wait_for_subscribers
+from ros_harness import Collector, wait_for, wait_for_subscribers
 
 LIB = Path(sys.prefix) / "lib"
 
@@ -139,29 +139,33 @@ def test_bs_node_tracks_a_uav_given_truth_and_vsi(ros_context, spin, processes):
 
 
 def test_bs_node_searches_around_a_late_vsi_when_no_target_is_known(ros_context, spin, processes):
-    # A camera host that lags: every VSI arrives after its slot ran (vsi_wait_s expired). The next
-    # slot, with no VSI of its own and no target known, searches around the late one instead of idling.
+    # The wiring of bs_node's slot scheduler over DDS: a VSI that comes after its slot ran steers the next
+    # slot's search while no target is known. Each input waits for bs_node's output to the one before, so
+    # the host's load cannot decide what is late. Every timing rule is tested on a fake clock, with the
+    # real tracker too, in tests/bs/test_slot_scheduler.py.
     from rclpy.node import Node
 
     src = Node("src", context=ros_context)
     pub_t = src.create_publisher(topics.TRUTH.msg_class, topics.TRUTH.name, topics.TRUTH.qos.to_rclpy())
     pub_v = src.create_publisher(topics.VSI.msg_class, topics.VSI.name, topics.VSI.qos.to_rclpy())
-    beams = Collector(src, topics.BEAM)
+    beams, diags = Collector(src, topics.BEAM), Collector(src, topics.DIAGNOSTICS_TOPIC)
     spin(src)
-    proc = processes.start(exe("ccisac_bs", "bs_node"), "--ros-args", "-p", "codebook.level:=4",
-                           "-p", "vsi_wait_s:=0.05")
+    proc = processes.start(exe("ccisac_bs", "bs_node"), "--ros-args", "-p", "codebook.level:=4")
     assert wait_for_subscribers(pub_v, timeout_s=30.0), processes.output(proc)
     theta, phi, d = math.radians(128.0), math.radians(42.0), 100.0
-    n = 6
-    for k in range(n):
+
+    def late_vsis() -> int:
+        values = [kv for arr in list(diags.messages) for st in arr.status if st.name.endswith("bs_node")
+                  for kv in st.values if kv.key == "late_vsi"]
+        return int(values[-1].value) if values else 0
+
+    for k in range(2):
         stamp = 1_000_000_000 + k * 33_333_333
         pub_t.publish(convert.truth_to_msgs(UAVTruth(stamp, tuple(frames.bs_polar_to_enu(theta, phi, d)),
                                                      (0.0, 0.0, 0.0)))[0])
-        time.sleep(0.3)  # the slot runs without its VSI ...
-        pub_v.publish(convert.vsi_to_msg(VSI(stamp, True, theta + 0.01, phi - 0.01, 0.9)))  # ... which comes late
-        time.sleep(0.05)
-    got = [convert.beam_from_msg(m) for m in beams.wait(n, timeout_s=30.0)]
-    assert len(got) == n, processes.output(proc)
+        assert len(beams.wait(k + 1, timeout_s=30.0)) == k + 1, processes.output(proc)  # the slot ran (no VSI)
+        pub_v.publish(convert.vsi_to_msg(VSI(stamp, True, theta + 0.01, phi - 0.01, 0.9)))  # ... then it comes
+        assert wait_for(lambda k=k: late_vsis() >= k + 1, timeout_s=30.0), processes.output(proc)
+    got = [convert.beam_from_msg(m) for m in beams.messages]
     assert got[0].phase.name == "IDLE"  # nothing known yet, no VSI: no scan
     assert got[1].phase.name == "SEARCH" and got[1].hit, got  # around the late VSI of frame 0
-    assert all(b.phase.name == "TRACK" for b in got[2:]), got

@@ -50,7 +50,7 @@ bs_node:
     seed: 0                              # echo noise and fault injection
     weights_dir: ""                      # "" = the shipped weights (share/ccisac_bs/weights)
     truth_buffer: 64                     # frames of truth kept while waiting for their VSI
-    # --- fault injection (issue 9, docs/reliability.md; all off). Windows "START:END,..." and steps
+    # --- fault injection (docs/reliability.md; all off). Windows "START:END,..." and steps
     # "T:VALUE,..." are seconds of flight time since frame 0; recorded in /diagnostics (fault.* keys).
     fault.t0_ns: 0                       # stamp of frame 0 [ns]; 0 = the first truth seen (ccisac-launch sets it on respawn)
     fault.echo_loss_bursts: ""           # every slot's echo lost inside these windows (as echo_loss_rate = 1)

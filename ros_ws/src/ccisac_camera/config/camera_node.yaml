@@ -56,7 +56,7 @@ camera_node:
     eval_seed_last: 9009
     eval_frames: 200
     max_frame_age_s: 0.1         # drop a frame whose turn comes later than this after capture [s] (0 = never)
-    # --- fault injection (issue 9, docs/reliability.md; all off). Windows "START:END,..." are seconds of
+    # --- fault injection (docs/reliability.md; all off). Windows "START:END,..." are seconds of
     # flight time since frame 0; every fault configured is recorded in /diagnostics (fault.* keys).
     fault.t0_ns: 0                        # stamp of frame 0 [ns]; 0 = the first truth seen (ccisac-launch sets it on respawn)
     fault.camera_blackout: ""             # camera blind: no render, explicit "no detection", no frame

@@ -1,4 +1,4 @@
-"""Fault-injection schedules shared by the nodes and the launcher (issue 9; pure Python, no rclpy).
+"""Fault-injection schedules shared by the nodes and the launcher (docs/reliability.md; pure Python, no rclpy).
 
 A fault is active over *windows* of flight time ``t`` [s], the time since the flight's first
 truth instant: ``t = (stamp_ns - t0_ns) / 1e9`` with ``t0_ns`` the stamp of frame 0. A node
@@ -16,12 +16,16 @@ Every fault a node is configured with is written to its ``/diagnostics`` status 
 has it) under ``fault.<kind>.<i>.start_s`` / ``.end_s`` for windows, ``fault.<kind>.<i>.t_s`` /
 ``.value`` for steps, ``fault.<kind>.period_s`` / ``.duration_s`` for periodic windows and
 ``fault.t0_ns``; :func:`faults_from_diagnostics` reads them back (``ccisac_bringup.study.recovery``).
+
+:class:`FaultPlan` is a node's whole schedule (its windows, periodic windows, steps and scalar
+faults over one :class:`FaultClock`) and writes that record, once frame 0 is known.
 """
 
 from __future__ import annotations
 
 import math
 import re
+from collections.abc import MutableMapping
 from dataclasses import dataclass
 
 #: Latest fault time [s] accepted (a day: longer than any flight this graph runs).
@@ -32,6 +36,7 @@ T0_KEY = "fault.t0_ns"
 
 #: Window kinds (``fault.<kind>.<i>.start_s``) and step kinds the nodes record.
 CAMERA_BLACKOUT = "camera_blackout"
+CAMERA_BLACKOUT_PERIODIC = f"{CAMERA_BLACKOUT}_periodic"  # fault.camera_blackout_periodic.period_s / .duration_s
 OCCLUSION = "occlusion"
 ECHO_LOSS_BURST = "echo_loss_burst"
 SNR_STEP = "snr_step"
@@ -155,6 +160,86 @@ class FaultClock:
         if self.t0_ns is None:
             self.t0_ns = int(stamp_ns)
         return (int(stamp_ns) - self.t0_ns) / 1e9
+
+
+class FaultPlan:
+    """The fault schedule of one node over flight time [s] (all faults off when nothing is added).
+
+    Built from the node's ``fault.*`` parameters (the ``add_*`` methods parse and validate them and raise
+    ``ValueError`` naming the parameter); asked per frame with the frame's stamp [ns]:
+    :meth:`flight_time_s`, then :meth:`active` (windows, periodic windows) and :meth:`value` (steps).
+    :attr:`config` is the diagnostics record of the plan (module docstring); :meth:`flight_time_s` writes
+    it, with ``fault.t0_ns``, into the node's counters once frame 0 is known.
+    """
+
+    def __init__(self, t0_ns: int = 0):
+        self.clock = FaultClock(t0_ns)
+        self.windows: dict[str, tuple[tuple[float, float], ...]] = {}
+        self.periodic: dict[str, tuple[float, float]] = {}
+        self.steps: dict[str, tuple[tuple[tuple[float, float], ...], float]] = {}
+        self.config: dict[str, float] = {}
+
+    @property
+    def on(self) -> bool:
+        """True when any fault is configured."""
+        return bool(self.config)
+
+    def add_windows(self, kind: str, name: str, text) -> tuple[tuple[float, float], ...]:
+        """Windows [s] of ``kind`` from the text of parameter ``name`` (:func:`parse_windows`)."""
+        spans = parse_windows(name, text)
+        self.windows[kind] = spans
+        self.config.update(window_keys(kind, spans))
+        return spans
+
+    def add_periodic(self, kind: str, period_s: float, duration_s: float, period_name: str,
+                     duration_name: str) -> None:
+        """Periodic windows ``[k P, k P + D)`` [s] of ``kind`` (:func:`in_periodic`); P = 0 is off, else
+        0 < D < P is required (``duration_name`` heads the error, ``period_name`` is cited in it)."""
+        period_s, duration_s = float(period_s), float(duration_s)
+        if period_s > 0 and not 0 < duration_s < period_s:
+            raise ValueError(
+                f"{duration_name}: expected 0 < duration < {period_name} = {period_s:g} s, got {duration_s:g}"
+            )
+        self.periodic[kind] = (period_s, duration_s)
+        self.config.update(periodic_keys(kind, period_s, duration_s))
+
+    def add_steps(self, kind: str, name: str, text, base: float, lo: float = -math.inf,
+                  hi: float = math.inf) -> tuple[tuple[float, float], ...]:
+        """Steps (T [s], value) of ``kind`` from the text of parameter ``name`` (:func:`parse_steps`); ``base``
+        holds before the first step (recorded only when there are steps)."""
+        steps = parse_steps(name, text, lo, hi)
+        self.steps[kind] = (steps, float(base))
+        if steps:
+            self.config.update(step_keys(kind, steps, base))
+        return steps
+
+    def add_value(self, key: str, value: float) -> float:
+        """A scalar fault (a rate, a jitter [s]) under diagnostics ``key``; recorded when > 0."""
+        value = float(value)
+        if value > 0:
+            self.config[key] = value
+        return value
+
+    def flight_time_s(self, stamp_ns: int, counters: MutableMapping | None = None) -> float:
+        """Flight time [s] of ``stamp_ns`` [ns] (the first stamp asked is frame 0 unless ``t0_ns`` was given);
+        with faults on, writes :attr:`config` and ``fault.t0_ns`` into ``counters`` the first time."""
+        t = self.clock.t_s(stamp_ns)
+        if counters is not None and self.on and T0_KEY not in counters:
+            counters.update(self.config)
+            counters[T0_KEY] = self.clock.t0_ns
+        return t
+
+    def active(self, kind: str, t_s: float) -> bool:
+        """True when a window or a periodic window of ``kind`` covers flight time ``t_s`` [s]."""
+        if in_windows(self.windows.get(kind, ()), t_s):
+            return True
+        period = self.periodic.get(kind)
+        return period is not None and in_periodic(period[0], period[1], t_s)
+
+    def value(self, kind: str, t_s: float) -> float:
+        """The value of the steps of ``kind`` at flight time ``t_s`` [s] (their base before the first)."""
+        steps, base = self.steps[kind]
+        return step_value(steps, t_s, base)
 
 
 # --- diagnostics records --------------------------------------------------------------------------

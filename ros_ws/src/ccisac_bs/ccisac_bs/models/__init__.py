@@ -17,22 +17,18 @@ import torch
 
 from ccisac_msgs_py.types import CROP_SIZE_PX
 
+from ..model_names import ECHO_ONLY, MMFE_FUSIONS, MODEL_NAMES, V2EDA_VARIANTS
+from ..model_names import V2EDA_NAMES as V2EDA_NAMES  # re-exported: the registry's names in one place
 from .baselines import EchoOnly, EchoOnlyConfig
 from .mmfe import ESI_FEATURES, MMFE, MMFEConfig
 from .v2eda import V2EDA, V2EDAConfig
 
-#: CLI name -> (model class, config class, fixed config fields).
+#: CLI name -> (model class, config class, fixed config fields); the names: ``ccisac_bs.model_names``.
 MODELS = {
-    "v2eda": (V2EDA, V2EDAConfig, {"variant": "full"}),
-    "v2eda-nocrop": (V2EDA, V2EDAConfig, {"variant": "nocrop"}),
-    "v2eda-concat": (V2EDA, V2EDAConfig, {"variant": "concat"}),
-    "v2eda-single-token": (V2EDA, V2EDAConfig, {"variant": "single-token"}),
-    "mmfe": (MMFE, MMFEConfig, {"fusion": "grif"}),
-    "mmfe-nofuse": (MMFE, MMFEConfig, {"fusion": "mean"}),
-    "echo-only": (EchoOnly, EchoOnlyConfig, {}),
+    **{name: (V2EDA, V2EDAConfig, {"variant": v}) for name, v in V2EDA_VARIANTS.items()},
+    **{name: (MMFE, MMFEConfig, {"fusion": f}) for name, f in MMFE_FUSIONS.items()},
+    ECHO_ONLY: (EchoOnly, EchoOnlyConfig, {}),
 }
-MODEL_NAMES = tuple(MODELS)
-V2EDA_NAMES = tuple(n for n in MODEL_NAMES if n.startswith("v2eda"))
 
 
 def _entry(name: str):
