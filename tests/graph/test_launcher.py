@@ -1,4 +1,7 @@
-"""ccisac-launch process supervision on a part of the graph (recorder + echo watcher)."""
+"""ccisac-launch process supervision on a part of the graph (recorder + echo watcher).
+
+The launcher's pure functions (flags, fault flags, executables, the verdict): test_launcher_units.py.
+"""
 
 from __future__ import annotations
 
@@ -12,8 +15,8 @@ import time
 from pathlib import Path
 
 import pytest
-from ccisac_bringup.launcher import cli as launch
 
+from ccisac_bringup.launcher import graph, supervisor
 from ros_harness import wait_for
 
 LAUNCH = [sys.executable, "-m", "ccisac_bringup.launcher"]
@@ -92,23 +95,13 @@ def test_config_errors_are_named(tmp_path):
     assert r.returncode == 2 and "nope" in r.stderr
 
 
-def test_flags_map_to_node_parameters(tmp_path):
-    params = launch.build_params(None, {"seed": 7, "snr_db": -2.0, "level": 5, "method": "kf", "fps": None}, tmp_path)
-    assert params["scene_node"]["seed"] == 7 and params["camera_node"]["seed"] == 7
-    assert params["bs_node"]["echo.snr_db"] == -2.0 and params["bs_node"]["codebook.level"] == 5
-    assert params["bs_node"]["method"] == "kf" and "fps" not in params["scene_node"]
-    assert params["recorder_node"]["output"] == str(tmp_path / "graph.mcap")
-    with pytest.raises(ValueError, match="unknown"):
-        launch.select_graph("bs_node,ghost_node")
-
-
 def test_stop_escalates_to_sigkill_for_a_node_that_ignores_sigint(tmp_path, monkeypatch):
-    monkeypatch.setattr(launch, "SIGINT_GRACE_S", 0.3)
-    monkeypatch.setattr(launch, "SIGTERM_GRACE_S", 0.3)
+    monkeypatch.setattr(supervisor, "SIGINT_GRACE_S", 0.3)
+    monkeypatch.setattr(supervisor, "SIGTERM_GRACE_S", 0.3)
     stubborn = subprocess.Popen(["bash", "-c", "trap '' INT TERM USR1; sleep 60"], start_new_session=True)
     time.sleep(0.2)
-    lau = launch.Launcher(tmp_path, tmp_path / "p.yaml", graph=(), log=lambda s: None)
-    lau.running["stubborn"] = launch.Running(launch.NodeSpec("stubborn", "x", "x"), stubborn, Path("/dev/null"))
+    lau = supervisor.Launcher(tmp_path, tmp_path / "p.yaml", graph=(), log=lambda s: None)
+    lau.running["stubborn"] = supervisor.Running(graph.NodeSpec("stubborn", "x", "x"), stubborn, Path("/dev/null"))
     codes = lau.stop()
     assert codes["stubborn"] == -signal.SIGKILL
 
@@ -122,18 +115,3 @@ def test_single_process_runs_the_whole_graph_on_one_executor(tmp_path):
     assert summary["frames"] == 20  # the flight ended the run, not the clock
     assert summary["topics"]["/ccisac/bs/beam"] == 20
     assert "flight over" in (out / "launch.log").read_text()
-
-
-def test_the_verdict_fails_a_run_only_for_deaths_during_it_or_an_unfinished_recording():
-    ok = {"recorder_node": 0, "bs_node": 0, "v2eda_node": 0}
-    assert launch.run_verdict(ok, {}, {}) == ({}, {})
-    # v2eda_node hung in its teardown after a complete run: reported, the run stands
-    bad, unclean = launch.run_verdict({**ok, "v2eda_node": -9}, {}, {"v2eda_node": "SIGKILL"})
-    assert bad == {} and unclean == {"v2eda_node": {"exit_code": -9, "escalated_to": "SIGKILL"}}
-    bad, unclean = launch.run_verdict({**ok, "bs_node": 1}, {}, {})
-    assert bad == {} and unclean == {"bs_node": {"exit_code": 1, "escalated_to": None}}
-    # a node that had died before the stop: the run failed
-    assert launch.run_verdict({**ok, "bs_node": 1}, {"bs_node": 1}, {}) == ({"bs_node": 1}, {})
-    # the recorder must finish its file: any other exit, or a SIGTERM it obeyed, fails the run
-    assert launch.run_verdict({**ok, "recorder_node": -9}, {}, {"recorder_node": "SIGKILL"})[0] == {"recorder_node": -9}
-    assert launch.run_verdict(ok, {}, {"recorder_node": "SIGTERM"})[0] == {"recorder_node": 0}

@@ -13,7 +13,8 @@ import subprocess
 import sys
 
 import pytest
-from ccisac_bringup.launcher import cli as launch
+
+from ccisac_bringup.launcher import fault_flags
 from ccisac_bringup.study import recovery
 
 pytestmark = pytest.mark.reliability
@@ -101,16 +102,16 @@ def test_faults_really_hurt_and_the_track_holds_where_it_should(faulted_run):
 
 def test_fault_flags_are_validated_with_the_flag_named(tmp_path):
     with pytest.raises(ValueError, match="--fault camera-blackout=4:2"):
-        launch.parse_faults(["camera-blackout=4:2"])
+        fault_flags.parse_faults(["camera-blackout=4:2"])
     with pytest.raises(ValueError, match="overlap"):
-        launch.parse_faults(["echo-loss-burst=1:3", "echo-loss-burst=2:4"])
+        fault_flags.parse_faults(["echo-loss-burst=1:3", "echo-loss-burst=2:4"])
     with pytest.raises(ValueError, match="cannot be killed"):
-        launch.parse_faults(["kill=recorder_node@3"])
-    params, kills = launch.parse_faults(["camera-blackout=2:4", "camera-blackout=6:7", "snr-step=4:-60",
+        fault_flags.parse_faults(["kill=recorder_node@3"])
+    params, kills = fault_flags.parse_faults(["camera-blackout=2:4", "camera-blackout=6:7", "snr-step=4:-60",
                                          "detector-miss=0.3", "camera-blackout-every=5:1", "kill=bs_node@5"])
     assert params["camera_node"] == {"fault.camera_blackout": "2:4,6:7", "fault.detector_miss_rate": 0.3,
                                      "fault.camera_blackout_period_s": 5.0, "fault.camera_blackout_duration_s": 1.0}
-    assert params["bs_node"] == {"fault.snr_steps": "4:-60"} and kills == [launch.KillFault("bs_node", 5.0)]
+    assert params["bs_node"] == {"fault.snr_steps": "4:-60"} and kills == [fault_flags.KillFault("bs_node", 5.0)]
     r = subprocess.run([*LAUNCH, "--fault", "kill=bs_node@2", "--out", str(tmp_path)], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and "needs --respawn" in r.stderr

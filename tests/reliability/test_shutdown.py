@@ -18,8 +18,8 @@ import time
 from pathlib import Path
 
 import pytest
-from ccisac_bringup.launcher import cli as launch
 
+from ccisac_bringup.launcher import graph, supervisor
 from ccisac_msgs_py import node_runtime
 from ros_harness import wait_for
 
@@ -95,16 +95,16 @@ stuck_in_shutdown()
 
 def test_stop_asks_a_node_that_does_not_stop_for_its_stacks(tmp_path, monkeypatch):
     assert node_runtime.STACK_DUMP_SIGNAL == signal.SIGUSR1  # what STUCK_NODE registers
-    monkeypatch.setattr(launch, "SIGINT_GRACE_S", 0.3)
-    monkeypatch.setattr(launch, "SIGTERM_GRACE_S", 2.0)
+    monkeypatch.setattr(supervisor, "SIGINT_GRACE_S", 0.3)
+    monkeypatch.setattr(supervisor, "SIGTERM_GRACE_S", 2.0)
     log = tmp_path / "stuck.log"
     with open(log, "wb") as fh:
         stuck = subprocess.Popen([sys.executable, "-c", STUCK_NODE], stdout=fh, stderr=subprocess.STDOUT,
                                  start_new_session=True)
     assert wait_for(lambda: "up" in log.read_text(), 10.0)
     said: list[str] = []
-    lau = launch.Launcher(tmp_path, tmp_path / "p.yaml", graph=(), log=said.append)
-    lau.running["stuck"] = launch.Running(launch.NodeSpec("stuck", "x", "x"), stuck, log)
+    lau = supervisor.Launcher(tmp_path, tmp_path / "p.yaml", graph=(), log=said.append)
+    lau.running["stuck"] = supervisor.Running(graph.NodeSpec("stuck", "x", "x"), stuck, log)
     t0 = time.monotonic()
     codes = lau.stop()
     assert codes["stuck"] == -signal.SIGTERM  # SIGTERM (default action) ended it; no SIGKILL needed
@@ -138,4 +138,4 @@ def test_a_teardown_that_hangs_ends_with_the_stacks_and_exit_code_1():
     assert r.returncode == 1, r.stderr
     assert "Timeout" in r.stderr and "in destroy_node" in r.stderr, r.stderr
     assert elapsed < node_runtime.TEARDOWN_TIMEOUT_S + 20.0  # bounded (start-up is most of it), not 60 s
-    assert node_runtime.TEARDOWN_TIMEOUT_S < launch.SIGINT_GRACE_S  # the launcher sees an exit, not a hang
+    assert node_runtime.TEARDOWN_TIMEOUT_S < supervisor.SIGINT_GRACE_S  # the launcher sees an exit, not a hang

@@ -25,8 +25,8 @@ import sys
 import time
 
 import pytest
-from ccisac_bringup.study import recovery
 
+from ccisac_bringup.study import recovery
 from ros_harness import wait_for
 
 pytestmark = pytest.mark.reliability

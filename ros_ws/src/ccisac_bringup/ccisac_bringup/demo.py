@@ -13,22 +13,23 @@ import subprocess
 import sys
 from pathlib import Path
 
-PREFIX = Path(sys.prefix)
-#: Expected scans per level of the hierarchical search (paper Table 2: 2.5 s beams at level s).
-HIERARCHICAL_SCANS_PER_LEVEL = 2.5
-#: What the graph needs (package, executable), in pipeline order.
-GRAPH = [
-    ("ccisac_camera", "scene_node"),
-    ("ccisac_camera", "camera_node"),
-    ("ccisac_bs", "v2eda_node"),
-    ("ccisac_bs", "bs_node"),
-    ("ccisac_msgs_py", "recorder_node"),
-    ("ccisac_bringup", "ccisac-launch"),
-]
+from ccisac_bs.scanning import HIERARCHICAL_SCANS_PER_LEVEL
+
+from .launcher.graph import GRAPH, executable
+
+#: The launcher and the offline evaluation (package, executable).
+LAUNCHER = ("ccisac_bringup", "ccisac-launch")
+EVALUATE = ("ccisac_bringup", "ccisac-eval")
+
+
+def needed() -> list[tuple[str, str]]:
+    """What the graph needs (package, executable), in pipeline order (sources first: the reverse of the
+    launcher's start order), then the launcher."""
+    return [*((spec.package, spec.name) for spec in reversed(GRAPH)), LAUNCHER]
 
 
 def main(argv: list[str] | None = None) -> int:
-    missing = [f"{pkg}/{exe}" for pkg, exe in GRAPH if not os.access(PREFIX / "lib" / pkg / exe, os.X_OK)]
+    missing = [f"{pkg}/{exe}" for pkg, exe in needed() if not os.access(executable(pkg, exe), os.X_OK)]
     if missing:
         print("make demo: the CC-ISAC graph is not complete yet; missing executables:")
         for m in missing:
@@ -46,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     ns, args = parser.parse_known_args(sys.argv[1:] if argv is None else argv)
     out: Path = ns.out
     args = args or ["--duration", "30"]
-    cmd = [str(PREFIX / "lib" / "ccisac_bringup" / "ccisac-launch"), "--out", str(out), *args]
+    cmd = [str(executable(*LAUNCHER)), "--out", str(out), *args]
     print(f"make demo: running the CC-ISAC graph ({' '.join(args)}); output in {out}/", flush=True)
     rc = subprocess.call(cmd)
     summary_path = out / "summary.json"
@@ -54,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
         print("make demo: no summary was written; see", out / "launch.log")
         return rc or 1
     print_summary(json.loads(summary_path.read_text()), out)
-    evaluate = PREFIX / "lib" / "ccisac_bringup" / "ccisac-eval"
+    evaluate = executable(*EVALUATE)
     if rc == 0 and os.access(evaluate, os.X_OK):
         ev = subprocess.run([str(evaluate), str(out / "graph.mcap"), "--out", str(out / "eval")],
                             capture_output=True, text=True)

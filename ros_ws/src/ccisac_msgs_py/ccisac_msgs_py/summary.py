@@ -27,6 +27,19 @@ from .mcap_io import ReadReport, read_messages
 from .types import ContractError, Phase
 
 
+def json_safe(obj):
+    """``obj`` with every non-finite float (NaN, +-inf) replaced by None, recursively through dicts, lists
+    and tuples (tuples become lists): JSON has no NaN, so figures without data (e.g. the latency of a
+    run with no beam decisions) are written as null."""
+    if isinstance(obj, (float, np.floating)) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def _percentile(values, q: float) -> float:
     return float(np.percentile(values, q)) if len(values) else math.nan
 
