@@ -7,8 +7,8 @@
 Prints median / p99 [ms] per call of: one dwell (fast path: synthesis + range-Doppler +
 CFAR + MUSIC), one missed dwell (no detection: no MUSIC), MUSIC alone, the full time-domain
 dwell (reference), and one slot's scan at s = 6 whose VSI is far off (25 diffusive beams +
-the hierarchical fallback, physical criterion). Targets (issue 4): dwell <= 1 ms, MUSIC <= 1
-ms, the s = 6 worst-case scan inside one frame period (33.3 ms at 30 fps). BLAS is pinned to
+the hierarchical fallback, physical criterion). Targets (docs/perf.md section 3): dwell <= 1 ms, MUSIC
+<= 1 ms, the s = 6 worst-case scan inside one frame period (33.3 ms at 30 fps). BLAS is pinned to
 one thread: these are small matrices, and threads only add jitter on a shared machine.
 """
 

@@ -8,8 +8,8 @@ Writes ``bench/results.json``:
   two-stage detection), detect_tracked (camera_node's tracked frame: stage 2 alone at the held centre), crop,
   jpeg_publish (camera_node's compressed full frame), v2eda, dwell (echo synthesis +
   range-Doppler + CFAR + angle gate + MUSIC of an on-target beam), dwell_synth_cfar (synthesis +
-  range-Doppler + CFAR alone: the issue's "one dwell"), dwell_miss (an off-target beam), music,
-  mmfe, echo_only, kf, slot_track (tracking slot, predicted beam right), slot_search_s6 (a full
+  range-Doppler + CFAR alone: the "one dwell" target of docs/perf.md section 3), dwell_miss (an off-target
+  beam), music, mmfe, echo_only, kf, slot_track (tracking slot, predicted beam right), slot_search_s6 (a full
   diffusive search of 25 beams + hierarchical fallback at s = 6, UAV not found), mcap_write.
   OpenCV runs on one thread, as in camera_node and scene_node (docs/perf.md);
 * ``e2e`` -> fps30 / fps60 -> {p50_ms, p99_ms, max_ms, dropped_frames, camera_dropped,
@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-#: Budgets [ms] (issue 8: the paper's Table 1 halved for the models; a dwell and MUSIC <= 1 ms;
+#: Budgets [ms] (docs/perf.md section 3: the paper's Table 1 halved for the models; a dwell and MUSIC <= 1 ms;
 #: a slot inside one frame period at 30 fps).
 BUDGET_MS = {
     "scene_truth": None, "render": None, "detect": None, "detect_tracked": None, "crop": None, "jpeg_publish": None,

@@ -17,7 +17,8 @@ fractional range bin ``nu_r = (S tau - mu) N_s / f_s = d / dr - mu N_s / f_s`` a
 random target phase ``phi0`` (the complex RCS). Sign: ``v_closing = -v_radial`` (the
 contract's radial velocity is positive receding; a receding target lowers the frequency).
 
-Two synthesis paths produce the same processed data (tests/bs/test_bs_fastpath.py):
+Two synthesis paths produce the same processed data (tests/bs/test_bs_echo.py,
+``test_fast_path_is_statistically_indistinguishable_from_the_full_time_domain_path``):
 
 * :func:`synthesize_if` - the full time-domain IF cube ``(N_c, N_s, N_h, N_v)``; the
   radar module processes it (range FFT, receive combining, Doppler FFT). Reference.

@@ -4,7 +4,7 @@ Two numerologies for one 5 ms half-frame carrying ``beams`` sensing (SSB) beams:
 
 * ``paper``: the paper's / authors' plots, 15 kHz, 70 OFDM symbols per half-frame, 4
   symbols per SSB beam, each symbol counted as 1/15 ms (the authors' formula
-  ``T_comm = (70 - 4 beams) / 15`` ms, REFERENCE.md section 2; it ignores the cyclic
+  ``T_comm = (70 - 4 beams) / 15`` ms, docs/reference.md section 2; it ignores the cyclic
   prefix, so the half-frame sums to 4.67 ms, not 5). More than 17 beams do not fit; the
   communication time is then 0 and the sensing time is reported in full.
 * ``fr2``: 3GPP FR2 SSB case D (120 kHz, mu = 3): 560 symbols per half-frame with the

@@ -21,7 +21,7 @@ Overhead accountings of one slot, side by side (:func:`overheads`):
 (b) ``paper``: eq. (over), ``q_1 = 1``, ``q_i = sum_{j<i} |I_j| + |I_i| / 2`` with the
     truncated sizes, ``q_end = sum_j |I_j| + H`` (H = hierarchical cost: 2.5 s expected
     scans, Table 2, or log2 K = 2 s);
-(c) ``authors``: 1, 3.5, 7.5, 17.5 for I1..I4 and 2.5 s on a miss (REFERENCE.md sec. 2;
+(c) ``authors``: 1, 3.5, 7.5, 17.5 for I1..I4 and 2.5 s on a miss (docs/reference.md section 2;
     untruncated sets, (n + 1)/2 for the expected position, no charge for the 25 beams).
 
 The mean of (b) over slots is eq. (over)'s ``sum p_i q_i``. A perfect VSI costs exactly one
@@ -50,7 +50,7 @@ DIFFUSIVE_OFFSETS: tuple[tuple[tuple[int, int], ...], ...] = (
 FULL_SET_SIZES = tuple(len(o) for o in DIFFUSIVE_OFFSETS)  # (1, 4, 4, 16)
 #: Expected scans per hierarchical level: 4 children, uniform position -> (1+2+3+4)/4 (Table 2).
 HIERARCHICAL_SCANS_PER_LEVEL = 2.5
-#: The authors' per-stage costs (REFERENCE.md section 2).
+#: The authors' per-stage costs (docs/reference.md section 2).
 AUTHORS_STAGE_COST = {types.ScanStage.I1: 1.0, types.ScanStage.I2: 3.5, types.ScanStage.I3: 7.5,
                       types.ScanStage.I4: 17.5}
 
@@ -209,7 +209,7 @@ def paper_q(stage: types.ScanStage, set_sizes, level: int, kind: str = "expected
 
 
 def authors_q(stage: types.ScanStage, level: int) -> float:
-    """The authors' per-slot cost (REFERENCE.md section 2)."""
+    """The authors' per-slot cost (docs/reference.md section 2)."""
     stage = types.ScanStage(stage)
     return AUTHORS_STAGE_COST.get(stage, HIERARCHICAL_SCANS_PER_LEVEL * level)
 

@@ -37,7 +37,7 @@ from .scanning import ScanResult, scan_around_angles
 DEFAULT_LOST_SLOTS_BEFORE_IDLE = 3
 
 
-#: VSI/ESI synchronisation offsets of the robustness study (paper Sec. VI-B, REFERENCE.md section 2).
+#: VSI/ESI synchronisation offsets of the robustness study (paper Sec. VI-B, docs/reference.md section 2).
 SYNC_OFFSET_MODES = ("none", "delay", "random", "advance")
 
 

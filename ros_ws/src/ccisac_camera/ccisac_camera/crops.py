@@ -5,7 +5,7 @@
 
 with the normalised box ``[x_c, y_c, w, h]`` of eq. (9). The pixel bounds are clamped to the image
 (a box that reaches over the border is cut at the border) and the crop is resized to
-``types.CROP_SIZE_PX`` squared (64x64, REFERENCE.md section 2) with OpenCV's area interpolation when
+``types.CROP_SIZE_PX`` squared (64x64, docs/reference.md section 2) with OpenCV's area interpolation when
 shrinking and bilinear when enlarging. A box that leaves no pixel inside the image has no crop.
 """
 

@@ -1,6 +1,6 @@
 """``ccisac-import-deepsense SCENARIO_DIR --out FILE.mcap``: DeepSense 6G scenario 23 -> a ccisac MCAP.
 
-What it implements (REFERENCE.md section 4; the authors' virtual-BS geometry)
+What it implements (docs/reference.md section 4; the authors' virtual-BS geometry)
     * Reads ``scenario23.csv``; per row the RGB image (``unit1_rgb``, 960x540 JPEG), the camera GPS
       (``unit1_loc``) and UAV GPS (``unit2_loc``) txt files (line 1 latitude, line 2 longitude, decimal
       degrees), and the one-number txt files ``unit2_height`` [ft], ``unit2_x-speed``, ``unit2_y-speed``,
@@ -48,7 +48,7 @@ MPH_MPS = 0.44704
 #: WGS-84 ellipsoid: semi-major axis [m] and first eccentricity squared.
 WGS84_A_M = 6378137.0
 WGS84_E2 = 6.69437999014e-3
-#: Virtual BS placement (REFERENCE.md section 4): distance [m] and bearing [rad] from the camera.
+#: Virtual BS placement (docs/reference.md section 4): distance [m] and bearing [rad] from the camera.
 BS_DISTANCE_FROM_CAMERA_M = frames.CAMERA_DISTANCE_M
 BS_BEARING_FROM_CAMERA_RAD = math.radians(315.0)
 #: Speed [m/s] above which the velocity heading defines the yaw.

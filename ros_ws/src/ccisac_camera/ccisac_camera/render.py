@@ -1,7 +1,7 @@
 """Rendering of the camera frame: procedural sky, a projected 3-D quadrotor, impairments, sensor effects.
 
 What this module implements (the camera's image formation; no paper equation, the paper uses real
-DeepSense 6G frames, REFERENCE.md section 4)
+DeepSense 6G frames, docs/reference.md section 4)
     * :class:`Quadrotor` and :func:`render_uav_sprite`: a small 3-D quadrotor (body box, four arms,
       four rotor disks) in the body frame (x forward, y left, z up), projected with the pinhole camera
       of ``world``, painted back-to-front with Lambert shading, rasterised 4x supersampled and

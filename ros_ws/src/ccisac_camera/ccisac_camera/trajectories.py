@@ -2,7 +2,7 @@
 
 What this module implements
     * :class:`FlightLimits` and :class:`Envelope`: the kinematic limits (speed 0..27 m/s, paper
-      Sec. VI robustness text / REFERENCE.md section 1) and the altitude envelope.
+      Sec. VI robustness text / docs/reference.md section 1) and the altitude envelope.
     * Reference generators for the families ``hover`` (hover with drift), ``straight`` (straight
       passes), ``orbit`` (circles and figure-eights), ``waypoints`` (random waypoints), ``evasive``
       (evasive turns), ``climb`` (climbs and descents).

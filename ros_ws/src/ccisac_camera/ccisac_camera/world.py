@@ -43,7 +43,7 @@ from scipy.optimize import least_squares
 
 from ccisac_msgs_py import frames
 
-#: Image size [px] of the camera (DeepSense 6G scenario 23: 960x540 RGB; REFERENCE.md sections 1, 4).
+#: Image size [px] of the camera (DeepSense 6G scenario 23: 960x540 RGB; docs/reference.md sections 1, 4).
 IMAGE_WIDTH_PX = 960
 IMAGE_HEIGHT_PX = 540
 

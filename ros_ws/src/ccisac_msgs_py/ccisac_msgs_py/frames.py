@@ -4,7 +4,7 @@ World frame ``bs_enu``
     East-North-Up, origin at the ISAC base station (BS) on the ground (paper Sec. II,
     Fig. 1). Metres.
 
-BS polar coordinates (paper eqs. (4)-(6), REFERENCE.md section 4)
+BS polar coordinates (paper eqs. (4)-(6), docs/reference.md section 4)
     * azimuth ``theta`` [rad]: compass bearing, clockwise from north,
       ``theta = atan2(E, N)`` wrapped to ``[0, 2*pi)`` (as the authors compute it);
     * elevation ``phi`` [rad]: angle above the horizon, ``phi = asin(U / d)``;
@@ -26,7 +26,7 @@ BS polar coordinates (paper eqs. (4)-(6), REFERENCE.md section 4)
 Camera frame ``camera_optical``
     REP 103 optical convention: x right, y down, z along the optical axis; the camera
     sits at :data:`CAMERA_POSITION_ENU_M` (100 m from the BS; the bearing from the camera
-    to the BS is 315 deg, REFERENCE.md section 4) and looks skyward. Its intrinsics and
+    to the BS is 315 deg, docs/reference.md section 4) and looks skyward. Its intrinsics and
     orientation belong to the camera package (``ccisac_camera.world``).
 
 Image coordinates
@@ -57,7 +57,7 @@ UAV_FRAME = "uav"
 
 #: Camera position in ``bs_enu`` [m]: 100 m from the BS at bearing 135 deg seen from
 #: the BS (the BS is at bearing 315 deg seen from the camera), on the ground
-#: (REFERENCE.md section 4, after the authors' virtual BS).
+#: (docs/reference.md section 4, after the authors' virtual BS).
 CAMERA_DISTANCE_M = 100.0
 CAMERA_BEARING_FROM_BS_RAD = math.radians(135.0)
 CAMERA_POSITION_ENU_M = (

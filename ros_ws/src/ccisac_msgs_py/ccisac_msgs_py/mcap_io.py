@@ -9,7 +9,7 @@ file that readers can recover up to its last complete chunk, so keep chunks smal
 (``DEFAULT_CHUNK_BYTES``).
 
 The low-level ``mcap.writer.Writer`` is used because ``mcap_ros2.writer.Writer`` does
-not write ``offered_qos_profiles`` (REFERENCE.md section 6).
+not write ``offered_qos_profiles`` (docs/reference.md section 6).
 """
 
 from __future__ import annotations

@@ -224,7 +224,7 @@ class Detection:
         return (self.x_c, self.y_c, self.w, self.h)
 
 
-#: Side [px] of the square crop fed to V2EDA (REFERENCE.md section 2).
+#: Side [px] of the square crop fed to V2EDA (docs/reference.md section 2).
 CROP_SIZE_PX = 64
 
 

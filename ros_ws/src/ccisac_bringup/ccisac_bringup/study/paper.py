@@ -29,10 +29,11 @@ section ``ccisac_paper``):
    plus ``case`` (the condition), ``windows``, ``imputed_echo_fraction`` (history echoes the windows
    lack, after the case's losses), and over the frames of the windows' histories ``esi_valid_fraction``
    and ``esi_rmse_deg`` (ESI vs truth at the frame instant: an offset case's error includes the offset).
-5. ``DIR/complexity.json`` (``tools.complexity.measure``), the Fig. 4 heatmaps (``tools.coherence``),
+5. ``DIR/complexity.json`` (``ccisac_bs.models.complexity.measure``), the Fig. 4 heatmaps
+   (``ccisac_bringup.figures.coherence``),
    figures per case under ``DIR/figures/<case>/`` (``recording.write_figures``) and
-   ``fig9_rmse_by_case.png``, ``DIR/report.md`` (the paper's numbers beside ours, the text generated
-   from the numbers), ``DIR/run.json`` (flights, wall time, cache use).
+   ``fig9_rmse_by_case.png``, ``DIR/report.md`` (the paper's numbers of ``paper_reference`` beside ours,
+   the text generated from the numbers), ``DIR/run.json`` (flights, wall time, cache use).
 
 Seeded and deterministic: the same config, weights and flights give the same ``paper.json`` (results
 are ordered by flight and case, never by completion).
@@ -53,50 +54,27 @@ from pathlib import Path
 
 import numpy as np
 
+from ccisac_msgs_py.types import Method
+
+from .paper_reference import (
+    PAPER_ECHO_LOSS_INCREASE,
+    PAPER_FIG10,
+    PAPER_OFFSET_MAX_DEGRADATION,
+    PAPER_REDUCTION_VS_ECHO,
+    PAPER_REDUCTION_VS_KF,
+    PAPER_RMSE,
+    PAPER_STEERING_REDUCTION,
+    PAPER_TABLE3,
+)
+from .report import MISSING, comm_section, fmt, hit_rate_section, steering_section, tracking_section
+
 CONFIG_NODE = "ccisac_paper"
 #: Every case the study knows (names of paper.json's keys).
 ALL_CASES = ("snr0", "snr-1", "snr-2", "few_lost", "many_lost", "offset_delay", "offset_random", "offset_advance")
-#: The methods of the orderings the paper claims (best first).
-ORDER_RMSE = ("mmfe", "echo-only", "kf")
-
-# --- the paper's numbers (seeds/cc-isac-paper.tex; REFERENCE.md section 1) ----------------------------
-#: Table 3 by case: method -> level -> mean beams scanned (KF's echo-loss rows are commented out in the paper).
-PAPER_TABLE3 = {
-    "snr0": {"echo-only": {2: 1.1308, 3: 1.1668, 4: 1.4478, 5: 1.9738, 6: 3.2682},
-             "kf": {2: 1.2418, 3: 1.3325, 4: 1.6288, 5: 2.3809, 6: 4.7797},
-             "mmfe": {2: 1.1003, 3: 1.1297, 4: 1.3680, 5: 1.8767, 6: 2.9875}},
-    "snr-1": {"echo-only": {2: 1.1611, 3: 1.2032, 4: 1.4557, 5: 1.9814, 6: 3.4110},
-              "kf": {2: 1.3266, 3: 1.4267, 4: 1.7496, 5: 2.6232, 6: 5.6807},
-              "mmfe": {2: 1.1218, 3: 1.1556, 4: 1.3709, 5: 1.8909, 6: 3.1129}},
-    "snr-2": {"echo-only": {2: 1.1890, 3: 1.2339, 4: 1.4821, 5: 2.0501, 6: 3.7365},
-              "kf": {2: 1.3682, 3: 1.4904, 4: 1.8447, 5: 2.8739, 6: 6.1463},
-              "mmfe": {2: 1.1312, 3: 1.1628, 4: 1.3739, 5: 1.9077, 6: 3.3198}},
-    "few_lost": {"echo-only": {2: 1.1319, 3: 1.1722, 4: 1.4679, 5: 1.9882, 6: 3.3192},
-                 "mmfe": {2: 1.1013, 3: 1.1330, 4: 1.3868, 5: 1.8901, 6: 3.0246}},
-    "many_lost": {"echo-only": {2: 1.1336, 3: 1.1761, 4: 1.4590, 5: 2.0383, 6: 3.3848},
-                  "mmfe": {2: 1.1144, 3: 1.1460, 4: 1.3914, 5: 1.9520, 6: 3.1761}},
-}
-#: Angle RMSE [deg] (az, el) by case (authors' logged results, REFERENCE.md section 1). The echo-loss rows
-#: are the SNR 0 values plus the increments the text of Sec. VI-B quotes (Echo-only +0.01/+0.02 az,
-#: +0.03/+0.04 el; MMFE +0.00 az, +0.01 el); the offset cases are only bounded (PAPER_OFFSET_MAX_DEGRADATION).
-_VISION = (0.5051, 1.6321)
-PAPER_RMSE = {
-    "snr0": {"mmfe": (0.3806, 0.7396), "echo-only": (0.5236, 0.7648), "kf": (0.8405, 0.9369),
-             "mmfe-nofuse": (0.4459, None), "vision-only": _VISION},
-    "snr-1": {"mmfe": (0.4210, 0.7360), "echo-only": (0.5823, 0.7711), "kf": (0.9943, 1.0568),
-              "mmfe-nofuse": (0.5061, None), "vision-only": _VISION},
-    "snr-2": {"mmfe": (0.4580, 0.7772), "echo-only": (0.6467, 0.8377), "kf": (1.0806, 1.1561),
-              "mmfe-nofuse": (0.5683, None), "vision-only": _VISION},
-    "few_lost": {"mmfe": (0.3806, 0.7496), "echo-only": (0.5336, 0.7948), "vision-only": _VISION},
-    "many_lost": {"mmfe": (0.3806, 0.7496), "echo-only": (0.5436, 0.8048), "vision-only": _VISION},
-}
-#: Sec. VI-B: largest RMSE increase [deg] (az, el) of the offset cases over SNR 0.
-PAPER_OFFSET_MAX_DEGRADATION = {"echo-only": (0.05, 0.03), "mmfe": (0.04, 0.03)}
-#: Sec. VI-B / Table 3: MMFE's overhead reduction [%] over Echo-only and over KF, all cases.
-PAPER_REDUCTION_VS_ECHO = (1.69, 11.15)
-PAPER_REDUCTION_VS_KF = (11.39, 45.99)
-#: Table 2: mean reduction of the steering overhead over hierarchical scanning [%] (abstract: 71 %).
-PAPER_STEERING_REDUCTION = 71.0
+#: The trackers of the paper's RMSE ordering, best first (Sec. VI-B: MMFE < Echo-only < KF): a claim's order.
+ORDER_RMSE = tuple(m.cli_name for m in (Method.MMFE, Method.ECHO_ONLY, Method.KF))
+#: The trackers of the paper's robustness claims (echo losses, offsets; Sec. VI-B), in the order the text names.
+ROBUST_METHODS = tuple(m.cli_name for m in (Method.MMFE, Method.ECHO_ONLY))
 
 
 # --- cases ------------------------------------------------------------------------------------------
@@ -179,9 +157,10 @@ def select_windows(win: dict, now_rows: np.ndarray) -> dict:
 def load_config() -> dict:
     """The ``ccisac_paper`` section plus what it derives from ``ccisac_train`` / ``ccisac_simulate``."""
     from ccisac_bs.training.train import load_training_config
+    from ccisac_msgs_py.config import package_parameters
 
-    cfg = load_training_config(node=CONFIG_NODE)
-    train, sim = load_training_config(), load_training_config(node="ccisac_simulate")
+    cfg = package_parameters("ccisac_bringup", CONFIG_NODE, "study.yaml")
+    train, sim = load_training_config(), package_parameters("ccisac_bringup", "ccisac_simulate", "study.yaml")
     cfg.update({"split_fractions": tuple(train["split_fractions"]),
                 "split_seed": int(train["split_seed"]),
                 "n_flights": int(sim["flights"]), "frame_stride": int(sim["frame_stride"]),
@@ -445,10 +424,6 @@ def reduction_pct(ours, baseline):
     return 100.0 * (ours - baseline) / baseline
 
 
-def _fmt(v, nd=4):
-    return "–" if v is None else f"{v:.{nd}f}"
-
-
 def _count(flags) -> tuple[int, int]:
     known = [f for f in flags if f is not None]
     return sum(known), len(known)
@@ -467,12 +442,13 @@ def steering_text(m: dict) -> str:
     miss6 = m["hit_rates"].get("s6", {}).get("miss")
     return (f"V2EDA-guided steering scans on average {fewer} beams than hierarchical scanning over "
             f"s = {', '.join(k[1:] for k in so)} (paper: {PAPER_STEERING_REDUCTION:.0f} % fewer; reduction per level "
-            + ", ".join(f"{k} {_fmt(-r if r is not None else None, 1)} %" for k, r in red.items())
+            + ", ".join(f"{k} {fmt(-r if r is not None else None, 1)} %" for k, r in red.items())
             + f"). The cost {'grows strictly' if grows else 'does not grow strictly'} with s "
-            f"(paper: it grows, as the beams narrow). The VSI's own beam (I1) is hit in {_fmt(i1, 3)} of the frames "
-            f"at s = 2 (paper 0.89), and {_fmt(miss6, 3)} are missed by I1..I4 at s = 6 (paper 0.076). "
-            f"The VSI's RMSE (az {_fmt(m['rmse_deg'].get('vsi-recorded', {}).get('az'), 3)}, el "
-            f"{_fmt(m['rmse_deg'].get('vsi-recorded', {}).get('el'), 3)} deg) sets these rates: the beams' cells "
+            f"(paper: it grows, as the beams narrow). The VSI's own beam (I1) is hit in {fmt(i1, 3)} of the frames "
+            f"at s = 2 (paper {PAPER_FIG10[2][0]:g}), and {fmt(miss6, 3)} are missed by I1..I4 at s = 6 "
+            f"(paper {PAPER_FIG10[6][3]:g}). "
+            f"The VSI's RMSE (az {fmt(m['rmse_deg'].get('vsi-recorded', {}).get('az'), 3)}, el "
+            f"{fmt(m['rmse_deg'].get('vsi-recorded', {}).get('el'), 3)} deg) sets these rates: the beams' cells "
             f"(width pi / 2^s in psi) halve per level, so the same VSI error costs more scans at larger s.")
 
 
@@ -487,12 +463,12 @@ def rmse_case_text(name: str, m: dict, base: dict | None) -> str:
         pok = ordering_holds(pv, ORDER_RMSE)
         verdict = "is unknown" if ok is None else "holds" if ok else "does not hold"
         parts.append(f"{label}: MMFE < Echo-only < KF {verdict}"
-                     f" ({', '.join(f'{k} {_fmt(v)}' for k, v in vals.items())} deg"
+                     f" ({', '.join(f'{k} {fmt(v)}' for k, v in vals.items())} deg"
                      + ("" if pok is None else f"; paper {'holds' if pok else 'does not hold'}") + ")")
     txt = "; ".join(parts) + "."
     if base is not None and name != "snr0":
         deltas = []
-        for k in ("mmfe", "echo-only", "kf"):
+        for k in ORDER_RMSE:
             a, b = r.get(k, {}), base["rmse_deg"].get(k, {})
             if None not in (a.get("az"), b.get("az"), a.get("el"), b.get("el")):
                 deltas.append(f"{k} {a['az'] - b['az']:+.4f} / {a['el'] - b['el']:+.4f}")
@@ -517,7 +493,7 @@ def overhead_text(paper: dict) -> str:
                 vs_kf.append(-r)
             order.append(None if None in (mm, eo, kf) else (mm <= eo <= kf))
     held, n = _count(order)
-    rng = lambda v: f"{min(v):.2f} .. {max(v):.2f} %" if v else "–"  # noqa: E731
+    rng = lambda v: f"{min(v):.2f} .. {max(v):.2f} %" if v else MISSING  # noqa: E731
     return (f"Over all {len(paper)} cases and the levels, MMFE's tracking overhead is lower than Echo-only's by "
             f"{rng(vs_echo)} (paper {PAPER_REDUCTION_VS_ECHO[0]} .. {PAPER_REDUCTION_VS_ECHO[1]} %; negative = MMFE "
             f"scans more) and lower than KF's by {rng(vs_kf)} (paper {PAPER_REDUCTION_VS_KF[0]} .. "
@@ -534,9 +510,9 @@ def why_text(paper: dict, sample_interval_s: float | None = None) -> str:
     if None not in (esi.get("az"), vsi.get("az")):
         ratio = vsi["az"] / max(esi["az"], 1e-9)
         better = f"{ratio:.1f}x more" if ratio >= 1 else f"{1 / max(ratio, 1e-9):.1f}x less"
-        L.append(f"The ESI of our echo chain (2-D MUSIC after CFAR) has RMSE az {_fmt(esi['az'])} / el "
-                 f"{_fmt(esi.get('el'))} deg against the truth (history frames of the windows), the VSI az "
-                 f"{_fmt(vsi['az'])} / el {_fmt(vsi.get('el'))} deg (every frame with a VSI): the echo is {better} "
+        L.append(f"The ESI of our echo chain (2-D MUSIC after CFAR) has RMSE az {fmt(esi['az'])} / el "
+                 f"{fmt(esi.get('el'))} deg against the truth (history frames of the windows), the VSI az "
+                 f"{fmt(vsi['az'])} / el {fmt(vsi.get('el'))} deg (every frame with a VSI): the echo is {better} "
                  "accurate in azimuth. "
                  + ("With an echo that much better than vision, fusing the VSI can add little, so MMFE cannot gain "
                     "much over Echo-only. "
@@ -554,19 +530,19 @@ def why_text(paper: dict, sample_interval_s: float | None = None) -> str:
     snr = [c for c in ("snr0", "snr-1", "snr-2") if c in paper]
     if len(snr) > 1:
         grows = {k: ordering_holds({c: paper[c]["rmse_deg"].get(k, {}).get("az") for c in snr}, snr)
-                 for k in ("echo-only", "mmfe", "kf")}
+                 for k in (m.cli_name for m in (Method.ECHO_ONLY, Method.MMFE, Method.KF))}  # the sentence's order
         ev = [paper[c].get("esi_rmse_deg", {}).get("az") for c in snr]
         fr = [paper[c].get("esi_valid_fraction") for c in snr]
         L.append("Lowering the transmit SNR (" + ", ".join(snr) + ") changes the ESI azimuth RMSE "
-                 + " -> ".join(_fmt(v) for v in ev) + " deg and the fraction of valid echoes "
-                 + " -> ".join(_fmt(v, 3) for v in fr) + "; the tracking azimuth RMSE grows strictly with falling "
+                 + " -> ".join(fmt(v) for v in ev) + " deg and the fraction of valid echoes "
+                 + " -> ".join(fmt(v, 3) for v in fr) + "; the tracking azimuth RMSE grows strictly with falling "
                  "SNR for " + (", ".join(k for k, g in grows.items() if g) or "no method")
                  + " (paper: for every method).")
     offs = [c for c in ("offset_delay", "offset_random", "offset_advance") if c in paper]
     if len(offs) > 1:
         best = {}
         for comp in ("az", "el"):
-            for k in ("mmfe", "echo-only"):
+            for k in ROBUST_METHODS:
                 vals = {c: paper[c]["rmse_deg"].get(k, {}).get(comp) for c in offs}
                 if None not in vals.values():
                     best[(comp, k)] = min(vals, key=vals.get)[7:]
@@ -576,25 +552,28 @@ def why_text(paper: dict, sample_interval_s: float | None = None) -> str:
                 + " (paper: azimuth benefits from echo delay, elevation from echo advance).")
     lost = [c for c in ("few_lost", "many_lost") if c in paper]
     if lost:
-        frac = ", ".join(f"{c} {_fmt(paper[c].get('imputed_echo_fraction'), 3)}" for c in lost)
+        frac = ", ".join(f"{c} {fmt(paper[c].get('imputed_echo_fraction'), 3)}" for c in lost)
         worst = {k: max((paper[c]["rmse_deg"].get(k, {}).get("az") or 0.0) - (b["rmse_deg"].get(k, {}).get("az")
                                                                               or 0.0) for c in lost)
-                 for k in ("mmfe", "echo-only")}
+                 for k in ROBUST_METHODS}
         robust = worst["mmfe"] <= worst["echo-only"]
+        inc = PAPER_ECHO_LOSS_INCREASE
+        pap = f"+{max(inc['mmfe'][0]):.2f} vs +{max(inc['echo-only'][0]):.2f}"  # largest azimuth increases
         L.append(f"The echo-loss cases impute a fraction {frac} of the history echoes (one echo in 0.2 / 0.9 of "
                  f"the windows, the authors' protocol). The largest azimuth increase is {worst['mmfe']:+.4f} deg for "
                  f"MMFE and {worst['echo-only']:+.4f} deg for Echo-only: MMFE is "
-                 + ("the more robust, as in the paper (+0.00 vs +0.02)." if robust else
-                    "the less robust, unlike the paper (+0.00 vs +0.02): its modality-aware imputation puts the VSI "
+                 + (f"the more robust, as in the paper ({pap})." if robust else
+                    f"the less robust, unlike the paper ({pap}): its modality-aware imputation puts the VSI "
                     "of the lost step in the azimuth, so a VSI less accurate than the ESI (above) hurts it."))
     return " ".join(x.strip() for x in L)
 
 
 def write_report(paper: dict, comp: dict, run: dict, out: Path) -> None:
     """``out/report.md``: the results section, ours beside the paper's, the text generated from the numbers."""
-    from ccisac_bs.models.complexity import PAPER_TABLE1
+    from ccisac_bs.models import V2EDA_NAMES
 
     from . import recording as ev
+    from .paper_reference import PAPER_TABLE1
 
     cases = list(paper)
     base_name = "snr0" if "snr0" in paper else cases[0]
@@ -620,13 +599,13 @@ def write_report(paper: dict, comp: dict, run: dict, out: Path) -> None:
 
     L += ["## A. Vision-assisted beam steering (Task B)", "",
           f"The VSI does not depend on the echo, so steering is the same in every case (from `{base_name}`).", ""]
-    L += ev.steering_section(base, "### Table 2: mean beams scanned") + [""]
-    L += ev.hit_rate_section(base, "### Fig. 10: hit rates of the VSI") + ["", steering_text(base), ""]
-    v = {k: base["rmse_deg"].get(k, {}) for k in ev.V2EDA_MODELS}
+    L += steering_section(base, "### Table 2: mean beams scanned") + [""]
+    L += hit_rate_section(base, "### Fig. 10: hit rates of the VSI") + ["", steering_text(base), ""]
+    v = {k: base["rmse_deg"].get(k, {}) for k in V2EDA_NAMES}
     best = min((k for k in v if v[k].get("az") is not None), key=lambda k: v[k]["az"] + v[k]["el"], default=None)
     L += ["### V2EDA and its ablations (Fig. 7)", "", "| model | n | az RMSE [deg] | el RMSE [deg] |",
           "|---|---|---|---|"]
-    L += [f"| {k} | {x.get('n', 0)} | {_fmt(x.get('az'))} | {_fmt(x.get('el'))} |" for k, x in v.items()]
+    L += [f"| {k} | {x.get('n', 0)} | {fmt(x.get('az'))} | {fmt(x.get('el'))} |" for k, x in v.items()]
     L += ["", f"Lowest az + el RMSE: {best} (paper: the full V2EDA, with real cross-attention, beats its ablations)"
           + (", as in the paper." if best == "v2eda" else ", unlike the paper.") if best else "No V2EDA sample.", ""]
 
@@ -637,8 +616,8 @@ def write_report(paper: dict, comp: dict, run: dict, out: Path) -> None:
         for c in cases:
             r = paper[c]["rmse_deg"].get(name, {})
             p = PAPER_RMSE.get(c, {}).get(name)
-            cells.append(f"{_fmt(r.get('az'), 3)} / {_fmt(r.get('el'), 3)}"
-                         + ("" if p is None else f" ({_fmt(p[0], 3)} / {_fmt(p[1], 3)})"))
+            cells.append(f"{fmt(r.get('az'), 3)} / {fmt(r.get('el'), 3)}"
+                         + ("" if p is None else f" ({fmt(p[0], 3)} / {fmt(p[1], 3)})"))
         L.append(f"| {name} | " + " | ".join(cells) + " |")
     L += ["", "RMSE [deg], ours (paper's in brackets where it gives them). "]
     for c in cases:
@@ -646,16 +625,16 @@ def write_report(paper: dict, comp: dict, run: dict, out: Path) -> None:
     L += ["", "## C. Tracking overhead (Table 3)", "", overhead_text(paper), ""]
     for c in cases:
         pap = {k: v for k, v in PAPER_TABLE3.get(c, {}).items()}
-        L += ev.tracking_section(paper[c], f"### `{c}`: mean beams scanned", paper=pap) + [""]
+        L += tracking_section(paper[c], f"### `{c}`: mean beams scanned", paper=pap) + [""]
     L += ["## D. Communication time recovered (Fig. 11)", "", f"From `{base_name}`.", ""]
-    L += ev.comm_section(base) + [""]
+    L += comm_section(base) + [""]
     L += ["## E. Complexity (Table 1)", "", f"Batch 1, one thread, frozen TorchScript, {run['complexity_runs']} timed "
           "calls (`ccisac-complexity`).", "",
           "| model | params (paper) | FLOPs (paper) | latency ms (paper) |", "|---|---|---|---|"]
     for name, r in comp.items():
         p = PAPER_TABLE1.get(name, {})
-        L.append(f"| {name} | {r['params']} ({p.get('params', '–')}) | {r['flops']} ({p.get('flops') or '–'}) | "
-                 f"{r['latency_ms_mean']:.3f} ({p.get('latency_ms', '–')}) |")
+        L.append(f"| {name} | {r['params']} ({p.get('params', MISSING)}) | {r['flops']} "
+                 f"({p.get('flops') or MISSING}) | {r['latency_ms_mean']:.3f} ({p.get('latency_ms', MISSING)}) |")
     L += ["", "## F. Coherence time (Fig. 4)", "", "`coherence_d100.png`, `coherence_d200.png`:", ""]
     L += [f"- {line.replace(str(out) + '/', '')}" for line in run["coherence"]]
     L += ["", "## G. What matches, what does not, and why", "",
@@ -687,7 +666,7 @@ def main(argv: list[str] | None = None) -> int:
     mm = {c: paper[c]["rmse_deg"].get("mmfe", {}) for c in paper}
     print(f"ccisac-paper: {len(run['flights'])} flights, {run['frames']} frames, {run['windows']} windows, "
           f"{len(paper)} cases in {run['seconds']['total']:.0f} s -> {args.out}: paper.json, report.md, run.json, "
-          "complexity.json, figures/; MMFE az RMSE " + ", ".join(f"{c} {_fmt(v.get('az'), 3)}" for c, v in mm.items()))
+          "complexity.json, figures/; MMFE az RMSE " + ", ".join(f"{c} {fmt(v.get('az'), 3)}" for c, v in mm.items()))
     return 0
 
 

@@ -11,7 +11,8 @@ What it does
       V2EDA and its ablations on the recorded (detection box, crop); the geometric scan of every
       method's prediction and of the recorded VSI at each codebook level (``evaluation``).
     * Writes ``DIR/metrics.json`` (no NaN: null), ``DIR/report.md`` (the paper's numbers of
-      REFERENCE.md section 1 beside ours) and the PNG figures fig7, fig8, fig10, fig11, latency.
+      docs/reference.md section 1, from ``paper_reference``, beside ours) and the PNG figures fig7, fig8, fig10,
+      fig11, latency.
 
 ``source``: ``"deepsense"`` when every truth stamp of every file is below one day in nanoseconds
 (the DeepSense importer stamps rows with the time of day since 00:00 UTC; the live graph stamps
@@ -26,32 +27,29 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from ccisac_msgs_py.types import Method
+
+# The sections of the report, shared with ccisac-paper, print the paper's numbers (paper_reference) beside ours.
+from .report import comm_section, fmt, hit_rate_section, rmse_section, steering_section, tracking_section
+
 #: Offset between the flight ids of successive input files.
 FLIGHT_ID_STRIDE = 1_000_000
 #: One day [ns]: truth stamps below it are the DeepSense importer's time of day (module docstring).
 DAY_NS = 86_400 * 1_000_000_000
-METHODS = ("vision-only", "echo-only", "kf", "mmfe", "mmfe-nofuse")
-V2EDA_MODELS = ("v2eda", "v2eda-nocrop", "v2eda-concat", "v2eda-single-token")
+#: Every tracking method (``Method``), in the order of the tables and figures: Vision-only, the baselines on the
+#: echo history (Echo-only, KF), then MMFE and its ablation. The order is the row order of report.md and the key
+#: order of metrics.json / paper.json, so it is written out (the enum's order differs); the check below keeps it
+#: equal to the registry.
+METHODS = tuple(m.cli_name for m in (Method.VISION_ONLY, Method.ECHO_ONLY, Method.KF, Method.MMFE,
+                                     Method.MMFE_NOFUSE))
+if set(METHODS) != {m.cli_name for m in Method}:  # pragma: no cover - a Method added without a table row
+    raise ImportError(f"recording.METHODS {METHODS} must list every ccisac_msgs_py.types.Method")
 DEFAULT_LEVELS = (2, 3, 4, 5, 6)
-
-# REFERENCE.md section 1 (the paper's numbers).
-PAPER_STEERING = {2: 1.2908, 3: 1.4634, 4: 2.0048, 5: 3.4936, 6: 7.2173}
-PAPER_TRACKING = {
-    "echo-only": {2: 1.1308, 3: 1.1668, 4: 1.4478, 5: 1.9738, 6: 3.2682},
-    "kf": {2: 1.2418, 3: 1.3325, 4: 1.6288, 5: 2.3809, 6: 4.7797},
-    "mmfe": {2: 1.1003, 3: 1.1297, 4: 1.3680, 5: 1.8767, 6: 2.9875},
-}
-PAPER_RMSE_SNR0 = {"mmfe": (0.3806, 0.7396), "echo-only": (0.5236, 0.7648), "kf": (0.8405, 0.9369),
-                   "mmfe-nofuse": (0.4459, None), "vision-only": (0.5051, 1.6321)}
-#: Fig. 10 as quoted in REFERENCE.md: (I1, top3 = I1..I3, top4 = I1..I4, miss), None where not quoted.
-PAPER_FIG10 = {2: (0.89, 1.0, 1.0, 0.0), 3: (0.84, None, 1.0, 0.0), 4: (None, None, 0.995, 0.005),
-               5: (None, None, 0.995, 0.005), 6: (None, None, 0.924, 0.076)}
 
 
 class EvalInputError(Exception):
@@ -133,6 +131,7 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
     """
     import torch
 
+    from ccisac_bs.models import V2EDA_NAMES
     from ccisac_bs.models.robust import Predictor
     from ccisac_bs.models.weights import load_weights
     from ccisac_bs.training.datasets import mmfe_windows, v2eda_samples
@@ -172,7 +171,7 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
     smp = v2eda_samples(table)
     rows = smp["row"]
     m["v2eda_samples"] = int(len(rows))
-    for name in V2EDA_MODELS:
+    for name in V2EDA_NAMES:
         if not len(rows):
             m["rmse_deg"][name] = {"az": None, "el": None, "n": 0}
             continue
@@ -240,120 +239,59 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
 
 
 def clean(x):
-    """NaN / inf -> None, numpy scalars -> Python, recursively."""
+    """JSON-ready: NaN / inf -> None (``ccisac_msgs_py.summary.json_safe``) after numpy scalars -> Python and
+    dict keys -> str, recursively (json_safe leaves those two, which ``json.dumps`` rejects or renames)."""
+    from ccisac_msgs_py.summary import json_safe
+
+    return json_safe(_plain(x))
+
+
+def _plain(x):
     if isinstance(x, dict):
-        return {str(k): clean(v) for k, v in x.items()}
+        return {str(k): _plain(v) for k, v in x.items()}
     if isinstance(x, (list, tuple)):
-        return [clean(v) for v in x]
+        return [_plain(v) for v in x]
     if isinstance(x, (np.integer, np.bool_)):
         return x.item()
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
+    if isinstance(x, np.floating):
+        return float(x)
     return x
 
 
-# --- report ------------------------------------------------------------------------------------
+def __getattr__(name: str):
+    """``V2EDA_MODELS``: the V2EDA variants of the ``ccisac_bs.models`` registry (``V2EDA_NAMES``), imported on
+    first use (it loads torch; ``ccisac-eval --help`` and input errors do not need it)."""
+    if name == "V2EDA_MODELS":
+        from ccisac_bs.models import V2EDA_NAMES
 
-def _f(v, nd=4):
-    return "–" if v is None else f"{v:.{nd}f}"
+        return V2EDA_NAMES
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-def _d(ours, paper):
-    if ours is None or paper is None:
-        return "–"
-    return f"{ours - paper:+.4f}" + (f" ({100 * (ours - paper) / paper:+.1f} %)" if paper else "")
-
+# --- report ---------------------------------------------------------------------------------------
 
 def write_report(m: dict, out: Path, inputs: list[Path], partial: bool, errors: list[str]) -> None:
     L = ["# ccisac-eval report", "", f"Inputs: {', '.join(str(p) for p in inputs)}", "",
          f"Frames: {m['frames']}; source: {m['source']}; frames with truth in the FoV window: "
-         f"{_f(m['fov_fraction'], 3)}; V2EDA samples: {m['v2eda_samples']}.", ""]
+         f"{fmt(m['fov_fraction'], 3)}; V2EDA samples: {m['v2eda_samples']}.", ""]
     if partial:
         L += ["**PARTIAL: at least one recording is truncated or corrupt; only its readable part was "
               "evaluated.**", ""] + [f"- {e}" for e in errors] + [""]
     snr = m["esi_snr_db"]
     L += [f"Recorded ESI detection SNR (CFAR peak, after the processing gain) [dB]: median "
-          f"{_f(snr['median'], 1)} (p10 {_f(snr['p10'], 1)}, p90 {_f(snr['p90'], 1)})."
+          f"{fmt(snr['median'], 1)} (p10 {fmt(snr['p10'], 1)}, p90 {fmt(snr['p90'], 1)})."
           " The paper's 0 dB is the transmit SNR p/sigma^2, another quantity.", ""]
     L += steering_section(m) + [""] + hit_rate_section(m) + [""] + tracking_section(m) + [""] + rmse_section(m)
     d, lat = m["detection"], m["latency_ms"]
     L += ["", "## Detection, latency, T_comm", "",
-          f"Detection vs the truth box: recall@IoU0.5 {_f(d['recall_iou50'], 3)}, precision@IoU0.5 "
-          f"{_f(d['precision_iou50'], 3)}, median IoU {_f(d['median_iou'], 3)} ({d['in_view_frames']} frames in view, "
-          f"{d['detections']} detections).", "",
+          f"Detection vs the truth box: recall@IoU0.5 {fmt(d['recall_iou50'], 3)}, precision@IoU0.5 "
+          f"{fmt(d['precision_iou50'], 3)}, median IoU {fmt(d['median_iou'], 3)} ({d['in_view_frames']} frames in "
+          f"view, {d['detections']} detections).", "",
           f"Live latency capture -> beam decision (recorder receive time, {lat['n']} decisions): p50 "
-          f"{_f(lat['p50'], 1)} ms, p90 {_f(lat['p90'], 1)} ms, p99 {_f(lat['p99'], 1)} ms, "
-          f"max {_f(lat['max'], 1)} ms.", ""] + comm_section(m)
+          f"{fmt(lat['p50'], 1)} ms, p90 {fmt(lat['p90'], 1)} ms, p99 {fmt(lat['p99'], 1)} ms, "
+          f"max {fmt(lat['max'], 1)} ms.", ""] + comm_section(m)
     L += ["", "## What matches and what does not", "", _verdict(m), ""]
     (out / "report.md").write_text("\n".join(L) + "\n")
-
-
-# Sections of the report, shared with ccisac-paper (ccisac_bringup/study/paper.py): lists of markdown lines.
-
-def steering_section(m: dict, title: str = "## Beam steering (Table 2): mean beams scanned") -> list[str]:
-    levels = list(m["steering_overhead"])
-    L = [title, "",
-         "| s | hierarchical | paper V2EDA | ours (simulation) | delta | ours eq.(over) | ours authors' eq. |",
-         "|---|---|---|---|---|---|---|"]
-    for k in levels:
-        s, so = int(k[1:]), m["steering_overhead"][k]
-        L.append(f"| {s} | {so['hierarchical']:.1f} | {_f(PAPER_STEERING.get(s))} | {_f(so['v2eda'])} | "
-                 f"{_d(so['v2eda'], PAPER_STEERING.get(s))} | {_f(m['v2eda_paper_eq'][k])} | "
-                 f"{_f(m['v2eda_authors_eq'][k])} |")
-    return L
-
-
-def hit_rate_section(m: dict, title: str = "## Hit rates of the recorded VSI (Fig. 10)") -> list[str]:
-    levels = list(m["steering_overhead"])
-    L = [title, "",
-         "| s | I1 (paper) | I2 | I3 | I4 | miss (paper) | top3 (paper) | top4 (paper) |",
-         "|---|---|---|---|---|---|---|---|"]
-    for k in levels:
-        s, h, tk = int(k[1:]), m["hit_rates"][k], m["top_k"].get(k, {})
-        p = PAPER_FIG10.get(s, (None,) * 4)
-        L.append(f"| {s} | {_f(h['I1'], 3)} ({_f(p[0], 3)}) | {_f(h['I2'], 3)} | {_f(h['I3'], 3)} | "
-                 f"{_f(h['I4'], 3)} | {_f(h['miss'], 3)} ({_f(p[3], 3)}) | {_f(tk.get('top3'), 3)} "
-                 f"({_f(p[1], 3)}) | {_f(tk.get('top4'), 3)} ({_f(p[2], 3)}) |")
-    return L
-
-
-def tracking_section(m: dict, title: str = "## Tracking (Table 3, paper at SNR 0 dB): mean beams scanned",
-                     paper: dict | None = None) -> list[str]:
-    """``paper``: method -> level -> the paper's value (default: Table 3 at SNR 0 dB)."""
-    levels = list(m["steering_overhead"])
-    paper = PAPER_TRACKING if paper is None else paper
-    L = [title, "",
-         "| method | " + " | ".join(f"{k} ours (paper, delta)" for k in levels) + " |",
-         "|---|" + "---|" * len(levels)]
-    for name, row in m["tracking_overhead"].items():
-        pap = paper.get(name, {})
-        L.append(f"| {name} | " + " | ".join(
-            f"{_f(row.get(k))} ({_f(pap.get(int(k[1:])))}, {_d(row.get(k), pap.get(int(k[1:])))})"
-            for k in levels) + " |")
-    return L
-
-
-def rmse_section(m: dict, title: str = "## Angle RMSE [deg] (paper: authors' logged results, SNR 0 dB)",
-                 paper: dict | None = None) -> list[str]:
-    """``paper``: estimator -> (az, el) of the paper, None where not given (default: SNR 0 dB)."""
-    paper = PAPER_RMSE_SNR0 if paper is None else paper
-    L = [title, "",
-         "| estimator | n | az ours | az paper | az delta | el ours | el paper | el delta |",
-         "|---|---|---|---|---|---|---|---|"]
-    for name, r in m["rmse_deg"].items():
-        p = paper.get(name, (None, None))
-        L.append(f"| {name} | {r.get('n', 0)} | {_f(r['az'])} | {_f(p[0])} | {_d(r['az'], p[0])} | {_f(r['el'])} | "
-                 f"{_f(p[1])} | {_d(r['el'], p[1])} |")
-    return L
-
-
-def comm_section(m: dict) -> list[str]:
-    L = ["| s | T_comm steering paper / FR2 [ms] | T_comm MMFE tracking paper / FR2 [ms] |", "|---|---|---|"]
-    for k in m["comm_time_ms"]:
-        c = m["comm_time_ms"][k]
-        f2 = lambda x: f"{_f(x['paper']['t_comm_ms'], 3)} / {_f(x['fr2']['t_comm_ms'], 3)}" if x else "–"  # noqa: E731
-        L.append(f"| {k[1:]} | {f2(c.get('steering'))} | {f2(c.get('tracking_mmfe'))} |")
-    return L
 
 
 def _verdict(m: dict) -> str:
@@ -494,7 +432,7 @@ def main(argv: list[str] | None = None) -> int:
     metrics.update({"partial": data["partial"], "read_errors": data["errors"], "rejected_messages": data["rejected"],
                     "inputs": [str(p) for p in args.inputs]})
     args.out.mkdir(parents=True, exist_ok=True)
-    # recovery per fault window (issue 9, ccisac_bringup.study.recovery): only when fault windows are recorded
+    # recovery per fault window (docs/reliability.md, ccisac_bringup.study.recovery): only when faults are recorded
     from .recovery import recovery_from_recordings, report_lines
 
     recovery = recovery_from_recordings(args.inputs, allow_partial=args.allow_partial)
@@ -510,7 +448,7 @@ def main(argv: list[str] | None = None) -> int:
     so = metrics["steering_overhead"]
     print(f"ccisac-eval: {metrics['frames']} frames{' (PARTIAL)' if data['partial'] else ''} -> {args.out}: "
           f"metrics.json, report.md, {', '.join(figs)}; steering " +
-          ", ".join(f"{k} {_f(v['v2eda'], 3)} vs {v['hierarchical']}" for k, v in so.items()))
+          ", ".join(f"{k} {fmt(v['v2eda'], 3)} vs {v['hierarchical']}" for k, v in so.items()))
     return 0
 
 

@@ -1,4 +1,4 @@
-"""Recovery after injected faults (issue 9): how fast and how cheaply the BS gets its track back.
+"""Recovery after injected faults (docs/reliability.md): how fast and how cheaply the BS gets its track back.
 
 Pure Python (numpy; no rclpy). Inputs are the beam decisions of a recording, one per sensing
 slot (stamp, phase, hit, beams scanned), whether the true UAV was inside the camera's angle
@@ -22,11 +22,12 @@ continuity); ``baseline`` is the TRACK fraction and beams per slot outside every
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from .report import fmt
 
 #: Phase codes of ``ccisac_msgs_py.types.Phase`` (kept numeric so this module needs no message types).
 PHASE_TRACK = 2
@@ -219,10 +220,6 @@ def recovery_from_recordings(paths, allow_partial: bool = False) -> dict | None:
     return {"by_kind": aggregate(all_rows), "files": files}
 
 
-def _fmt(v, nd=2) -> str:
-    return "–" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.{nd}f}"
-
-
 def report_lines(rec: dict) -> list[str]:
     """The "Recovery" section of ccisac-eval's report.md."""
     lines = ["", "## Recovery after injected faults", "",
@@ -234,12 +231,12 @@ def report_lines(rec: dict) -> list[str]:
              "|---|---|---|---|---|---|---|---|"]
     for kind, a in rec["by_kind"].items():
         lines.append(
-            f"| {kind} | {a['windows']} | {a['reacquired']} | {_fmt(a['reacquire_slots']['max'], 0)} / "
-            f"{_fmt(a['reacquire_slots']['median'], 1)} | {_fmt(a['reacquire_s']['max'])} / "
-            f"{_fmt(a['reacquire_s']['median'])} | {_fmt(a['first_slot_after_s']['max'])} | "
-            f"{_fmt(a['beams_in_recovery']['max'], 0)} | {_fmt(a['track_continuity_mean'], 3)} |")
+            f"| {kind} | {a['windows']} | {a['reacquired']} | {fmt(a['reacquire_slots']['max'], 0)} / "
+            f"{fmt(a['reacquire_slots']['median'], 1)} | {fmt(a['reacquire_s']['max'], 2)} / "
+            f"{fmt(a['reacquire_s']['median'], 2)} | {fmt(a['first_slot_after_s']['max'], 2)} | "
+            f"{fmt(a['beams_in_recovery']['max'], 0)} | {fmt(a['track_continuity_mean'], 3)} |")
     for f in rec["files"]:
         b = f["baseline"]
         lines += ["", f"{f['input']}: outside the fault windows {b['slots']} slots, TRACK fraction "
-                  f"{_fmt(b['track_fraction'], 3)}, {_fmt(b['beams_per_slot'])} beams per slot."]
+                  f"{fmt(b['track_fraction'], 3)}, {fmt(b['beams_per_slot'], 2)} beams per slot."]
     return lines

@@ -16,7 +16,7 @@ Per sample frame of a flight of the default scenario (``scene_node.yaml``):
 
 Every ``frame_stride``-th camera frame is a sample, so the history windows of MMFE span
 ``P x stride`` frames (10 Hz at the default stride 3 and 30 fps; DeepSense scenario 23 has an
-effective ~6.5-8 Hz, REFERENCE.md section 4). ``frame_index`` in the table counts samples.
+effective ~6.5-8 Hz, docs/reference.md section 4). ``frame_index`` in the table counts samples.
 
 CLI: ``python -m ccisac_bringup.study.simulate --out sim.npz`` (camera + echo), then
 ``python -m ccisac_bringup.study.simulate --add-vsi sim.npz [--weights DIR]``; the SNR sweep:
@@ -35,6 +35,7 @@ import torch
 from ccisac_bs.models.v2eda import V2EDA
 from ccisac_bs.training.datasets import FrameTable, load_table, save_table
 from ccisac_bs.training.train import load_training_config
+from ccisac_msgs_py.config import package_parameters
 from ccisac_msgs_py.types import CROP_SIZE_PX
 
 CONFIG_NODE = "ccisac_simulate"
@@ -172,7 +173,7 @@ def add_vsi_cross_fitted(table: FrameTable, model: V2EDA, fold_models: list[V2ED
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = load_training_config(node=CONFIG_NODE)
+    cfg = package_parameters("ccisac_bringup", CONFIG_NODE, "study.yaml")
     ap = argparse.ArgumentParser(prog="ccisac-simulate-data", description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", help="write the camera + echo table here (.npz)")
     ap.add_argument("--add-vsi", metavar="TABLE", help="fill the VSI of TABLE (.npz, in place) with V2EDA")

@@ -6,7 +6,7 @@
   relative form as MMFE (angles relative to the newest echo; see ``mmfe``).
 * **MMFE w/o Fuse**: :func:`mmfe_nofuse` = MMFE with the simple fusion rule ``(v + e) / 2``.
 * **KF-based** (:class:`ConstantVelocityKF`): per angle a constant-velocity Kalman filter on the
-  history ESI, the authors' settings (REFERENCE.md section 2): state ``[angle, rate]`` in normalised
+  history ESI, the authors' settings (docs/reference.md section 2): state ``[angle, rate]`` in normalised
   angle units per frame, ``dt = 1`` frame, ``Q = 1e-4 I``, ``R = 1e-2``, ``x0 = [z_0, z_1 - z_0]``,
   ``P0 = I`` (not stated by the authors; filterpy's default); update with ``z_1 .. z_{P-1}``, then one
   prediction to frame ``t``. Hand-written in numpy, vectorised over the batch and both angles (a
@@ -38,7 +38,7 @@ from .mmfe import (
     residual_head,
 )
 
-#: KF settings of the authors (REFERENCE.md section 2), on normalised angles, dt = 1 frame.
+#: KF settings of the authors (docs/reference.md section 2), on normalised angles, dt = 1 frame.
 KF_PROCESS_NOISE = 1e-4
 KF_MEASUREMENT_NOISE = 1e-2
 KF_INITIAL_COVARIANCE = 1.0

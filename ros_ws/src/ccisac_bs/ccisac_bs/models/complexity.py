@@ -7,7 +7,7 @@ counting, since its single kernel is invisible to the counter); size [MB] = byte
 / 10^6; CPU latency of one batch-1 call on one thread (``torch.set_num_threads(1)``) of the form the
 BS node runs (the frozen TorchScript of :mod:`ccisac_bs.models.inference`; ``--eager`` measures the
 eager module instead): 10 warm-up calls, then the mean and the 99th percentile of ``--runs`` calls
-(>= 30, REFERENCE.md section 2).
+(>= 30, docs/reference.md section 2).
 
 The shipped weights are used where they exist (latency and FLOPs do not depend on the values).
 """
@@ -23,16 +23,16 @@ import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from . import build_model, example_inputs
+from . import MODEL_NAMES, build_model, example_inputs
 from .inference import freeze_for_inference
 
-#: The models reported, in the order of the table.
-REPORTED = ("v2eda", "v2eda-nocrop", "v2eda-concat", "v2eda-single-token", "mmfe", "mmfe-nofuse", "echo-only")
-#: Warm-up calls before timing and the least number of timed calls (REFERENCE.md section 2).
+#: The models reported, in the order of the table: every model of the registry (``ccisac_bs.models``).
+REPORTED = MODEL_NAMES
+#: Warm-up calls before timing and the least number of timed calls (docs/reference.md section 2).
 WARMUP_CALLS = 10
 MIN_RUNS = 30
 DEFAULT_RUNS = 300
-#: Paper Table 1 (REFERENCE.md section 1): params, FLOPs, latency [ms]; None = not given.
+#: Paper Table 1 (docs/reference.md section 1): params, FLOPs, latency [ms]; None = not given.
 PAPER_TABLE1 = {
     "v2eda": {"name": "Vision-only (V2EDA)", "params": 9_226, "flops": 290_000, "latency_ms": 0.91},
     "echo-only": {"name": "Echo-only", "params": 2_545, "flops": 27_500, "latency_ms": 0.51},

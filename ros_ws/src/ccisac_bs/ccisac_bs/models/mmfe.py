@@ -32,7 +32,7 @@ The head's last layer starts at zero, so an untrained model holds the last echo.
 newest echo, the modality-aware imputation of ``robust`` puts the VSI azimuth there.)
 
 GRIF (gated recurrent-information fusion after the paper's ref. [9341177]; the authors' form,
-REFERENCE.md section 2): per angle, a 1x1 convolution (here the equivalent ``Linear(2, 2)``) turns the
+docs/reference.md section 2): per angle, a 1x1 convolution (here the equivalent ``Linear(2, 2)``) turns the
 pair ``(v, e)`` into two gate weights ``w = Sigmoid(W [v, e] + c)``, and
 ``fused = (w_1 v + w_2 e) / (w_1 + w_2 + eps)``, ``eps = 1e-8``: a learned, input-dependent
 convex combination that leans on the modality that predicts the truth better.
@@ -71,7 +71,7 @@ GRIF_EPS = 1e-8
 #: Scale of the radial velocity feature [m/s]: the top of the paper's 0..27 m/s UAV speeds.
 SPEED_SCALE_MPS = 27.0
 #: Scale of the range feature [m]: order of the ranges of the default scenario (a UAV up to
-#: ~400 m over a camera 100 m from the BS, REFERENCE.md sections 1 and 4).
+#: ~400 m over a camera 100 m from the BS, docs/reference.md sections 1 and 4).
 RANGE_SCALE_M = 500.0
 #: Clamp of the normalised angle before the logit of the relative output. The step enters the logit
 #: divided by RELATIVE_SCALE ref (1 - ref), so the clamp bounds that gain: with 1e-4, a last echo on or

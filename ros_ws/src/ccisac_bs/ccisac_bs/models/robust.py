@@ -4,7 +4,7 @@
 current VSI into the predicted BS angles ``(theta, phi)`` [rad] with the method actually used and
 whether it fell back. The BS node (one window per slot) and the offline tools (batches) call it.
 
-Paths (the paper's Sec. V-B, the authors' evaluation in REFERENCE.md section 2):
+Paths (the paper's Sec. V-B, the authors' evaluation in docs/reference.md section 2):
 
 * **Missing echo** (``esi_valid[i]`` False), modality-aware imputation:
   for MMFE and MMFE w/o Fuse the azimuth comes from the VSI of that step, the elevation (and the

@@ -20,7 +20,7 @@ Architecture (``variant="full"``, ``l_vis = 16``, batch ``B``; ``G = 4`` cells p
     W^pro:    (a, b) = Sigmoid(MLP_{l-8-2}(f_fuse))                         (B, 2), in [0, 1]
     eqs. (26)-(27): theta = a (theta_max - theta_min) + theta_min, likewise phi [rad]
 
-Why the token sets (REFERENCE.md section 2): the authors' code gives each stream ONE token, so each
+Why the token sets (docs/reference.md section 2): the authors' code gives each stream ONE token, so each
 softmax is over a single score and equals 1; both blocks collapse to their value projections and
 W_Q, W_K never receive a gradient. Here both streams carry ``T`` tokens that are spatially aligned:
 sem token ``j >= 1`` is the CNN feature of crop cell ``j`` (a ``G x G`` grid over the crop), and geo
@@ -43,10 +43,11 @@ form, 1.55 / 3.53 deg az / el) lost to the single-token form (1.48 / 3.10); this
 Notes against the paper's text: Alg. 1 lists ``W_K^sem`` among the parameters, but eqs. (23)-(24)
 never use it (eq. (24) reuses ``K_1``); we follow the equations, so that matrix does not exist here.
 The paper calls the output map ``W^pro`` a linear projection; like the authors' code we use a
-16-8-2 MLP (REFERENCE.md section 2). The residual connection and the global readout token are ours
+16-8-2 MLP (docs/reference.md section 2). The residual connection and the global readout token are ours
 (the paper's eqs. (23)-(24) have neither; its single-token blocks need neither).
 
-Ablations (paper Sec. VI-A and the issue), selected by ``variant``:
+Ablations (paper Sec. VI-A; the single-token one after the authors' code, docs/reference.md section 2), selected
+by ``variant``:
 
 * ``"nocrop"``: box only (w/o ``i_c``): ``f_fuse = ResMLP(W_b^emb b)`` (one token), no CNN.
 * ``"concat"``: w/o fusion: ``f_fuse = Linear_{2l->l}([mean f_geo, mean f_sem])`` over the ``N`` cell
@@ -74,7 +75,7 @@ from ccisac_msgs_py.types import CROP_SIZE_PX
 L_VIS = 16
 #: Cells per crop side of the CNN's output map: 64 px -> avg-pool 2 -> three stride-2 convs -> 4.
 GRID_CELLS = 4
-#: Channels of the four 3x3 convolutions (authors' code, REFERENCE.md section 2: 3-8-16-16-16).
+#: Channels of the four 3x3 convolutions (authors' code, docs/reference.md section 2: 3-8-16-16-16).
 CNN_CHANNELS = (3, 8, 16, 16, 16)
 #: Strides of those convolutions (a documented choice: 32 -> 16 -> 8 -> 4 -> 4 keeps the FLOPs near
 #: the paper's Table 1, 290 K).

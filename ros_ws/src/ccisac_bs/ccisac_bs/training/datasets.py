@@ -276,7 +276,7 @@ def mmfe_model_inputs(name: str, w: Window, window: frames.AngleWindow = frames.
 # --- splits ----------------------------------------------------------------------------------
 
 #: Train / validation / test fractions (a documented choice; the paper's 80/20 has no validation
-#: split and chose checkpoints on the test set, REFERENCE.md section 2).
+#: split and chose checkpoints on the test set, docs/reference.md section 2).
 SPLIT_FRACTIONS = (0.7, 0.1, 0.2)
 
 
