@@ -30,7 +30,7 @@ COPY ros_ws/src /ws/src
 # satisfied from the pins are skipped so that one version of each library is installed.
 RUN source /opt/ros/jazzy/setup.bash \
  && apt-get update \
- && rosdep install --from-paths src --ignore-src -y --skip-keys "python3-pytest python3-numpy python3-scipy python3-opencv python3-matplotlib python3-tqdm" \
+ && rosdep install --from-paths src --ignore-src -y --skip-keys "python3-pytest python3-numpy python3-scipy python3-opencv python3-matplotlib python3-tqdm python3-torch" \
  && rm -rf /var/lib/apt/lists/* \
  && colcon build --base-paths src
 

@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 import pytest
-from ccisac_bringup.study import recording as evaluate
 
+from ccisac_bringup.study import recording as evaluate
 from ccisac_bs.codebook import Beam
 from ccisac_msgs_py import convert, frames, topics
 from ccisac_msgs_py.mcap_io import McapWriter

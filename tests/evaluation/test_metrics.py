@@ -4,8 +4,8 @@ import math
 
 import numpy as np
 import pytest
-from ccisac_bringup.study import metrics as evaluation
 
+from ccisac_bringup.study import metrics as evaluation
 from ccisac_bs.codebook import Beam, beam_center_psi
 from ccisac_msgs_py import frames
 

@@ -16,8 +16,8 @@ from dataclasses import fields
 
 import numpy as np
 import pytest
-from ccisac_bringup.study import paper
 
+from ccisac_bringup.study import paper
 from ccisac_bs.models.robust import Window
 from ccisac_bs.training import datasets
 from ccisac_msgs_py import frames

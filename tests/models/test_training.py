@@ -169,7 +169,6 @@ def test_cross_fit_folds_cover_the_training_flights_only():
 
 def test_cross_fitted_vsi_comes_from_the_model_that_did_not_see_the_flight(make_table):
     from ccisac_bringup.study.simulate import add_vsi, add_vsi_cross_fitted
-
     from ccisac_bs.models import build_model
 
     table = make_table(n_flights=9, n_frames=6, seed=4)

@@ -6,9 +6,9 @@ import math
 
 import numpy as np
 import pytest
+
 from ccisac_bringup.study import recovery
 from ccisac_bringup.study.recovery import FaultWindow, Slots
-
 from ccisac_msgs_py import faults
 
 pytestmark = pytest.mark.reliability
