@@ -1,8 +1,11 @@
-"""``ccisac-echo-check [--snr-db X] [--range-m D] [--trials N] [--seed K] [--json]``.
+"""``ccisac-echo-check [--snr-db X] [--range-m D] [--trials N] [--seed K] [--gate-sigma G] [--json]``.
 
 A seeded Monte-Carlo of dwells on and off target (:func:`ccisac_bs.radar.echo_check`): detection
-probability on target (``pd``), false alarms off target (``pfa``), MUSIC RMSE and the CRB
-(``music_rmse_deg``, ``crb_deg``), range and velocity RMSE and the median cost of one dwell.
+probability on target (``pd``), the fraction of valid ESIs (``valid_fraction``), false alarms off
+target (``pfa``), MUSIC RMSE of the valid ESIs and the CRB (``music_rmse_deg``, ``crb_valid_deg``,
+``rmse_over_crb``; ``music_rmse_all_deg`` over every detection), range and velocity RMSE and the
+median cost of one dwell. ``--gate-sigma`` overrides ``music.max_focus_disagreement_sigma`` (the ESI
+quality gate; ``inf`` = none), for the measurement of docs/physics.md section 6, "ESI quality".
 """
 
 from __future__ import annotations
@@ -10,7 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from .physics_config import load_physics_config
+from .physics_config import load_physics_config, replace
 from .radar import echo_check
 
 
@@ -21,9 +24,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--trials", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--config", default=None, help="bs_node.yaml (default: the installed one)")
+    p.add_argument("--gate-sigma", type=float, default=None,
+                   help="ESI quality gate music.max_focus_disagreement_sigma (inf = none; default: the config's)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
-    out = echo_check(load_physics_config(args.config), args.snr_db, args.range_m, args.trials, args.seed)
+    cfg = load_physics_config(args.config)
+    if args.gate_sigma is not None:
+        try:
+            cfg = replace(cfg, music={"max_focus_disagreement_sigma": args.gate_sigma})
+        except ValueError as exc:
+            p.error(str(exc))
+    out = echo_check(cfg, args.snr_db, args.range_m, args.trials, args.seed)
     if args.json:
         print(json.dumps(out))
     else:

@@ -242,6 +242,22 @@ def crb_angles(theta_rad, phi_rad, snr_post_lin, n_h: int, n_v: int) -> np.ndarr
     return out
 
 
+def disagreement_sigma(psi_a: tuple[float, float], psi_b: tuple[float, float], snr_post_lin: float,
+                       n_h: int, n_v: int) -> float:
+    """Distance of two direction estimates in CRB standard deviations at ``snr_post_lin``.
+
+    ``sqrt((d_h / sigma_h)^2 + (d_v / sigma_v)^2)`` with ``d`` the differences of the spatial frequencies
+    as reported (each folded into [-pi, pi) and the visible disk, like the ESI angles; not wrapped again:
+    an estimate folded across +-pi and one that is not are as far apart as their angles) and
+    ``sigma = sqrt(CRB(psi))`` (:func:`crb_psi`). The ESI quality measure (docs/physics.md section 6,
+    "ESI quality"): MUSIC against the Doppler-focused ML direction of the same dwell, at the SNR the
+    dwell itself measured.
+    """
+    c_h, c_v = crb_psi(max(float(snr_post_lin), 1e-300), n_h, n_v)
+    d_h, d_v = psi_a[0] - psi_b[0], psi_a[1] - psi_b[1]
+    return math.sqrt(d_h * d_h / float(c_h) + d_v * d_v / float(c_v))
+
+
 def crb_std_deg(theta_rad, phi_rad, snr_post_lin, n_h: int, n_v: int) -> tuple[float, float]:
     """sqrt of the CRB diagonal in degrees: (azimuth, elevation)."""
     c = crb_angles(theta_rad, phi_rad, snr_post_lin, n_h, n_v)

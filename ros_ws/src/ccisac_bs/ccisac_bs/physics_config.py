@@ -105,12 +105,19 @@ class MusicConfig:
     grid_points: int = 64
     power_iterations: int = 8
     newton_iterations: int = 3
+    #: ESI quality gate (docs/physics.md section 6, "ESI quality"): a hit's ESI is valid only when MUSIC's
+    #: direction lies within this many CRB standard deviations (the CRB at the ESI's own SNR) of the
+    #: Doppler-focused ML direction; inf = no gate (every detection valid).
+    max_focus_disagreement_sigma: float = 1.75
 
     def __post_init__(self) -> None:
         for name, lo in (("grid_points", 4), ("power_iterations", 1), ("newton_iterations", 0)):
             v = getattr(self, name)
             if not (isinstance(v, int) and v >= lo):
                 raise ValueError(f"music.{name}: expected an integer >= {lo}, got {v!r}")
+        k = self.max_focus_disagreement_sigma
+        if not (isinstance(k, (int, float)) and not isinstance(k, bool) and k > 0):  # NaN fails k > 0
+            raise ValueError(f"music.max_focus_disagreement_sigma: expected a number > 0 (inf = no gate), got {k!r}")
 
 
 @dataclass(frozen=True)

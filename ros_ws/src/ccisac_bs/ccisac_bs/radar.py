@@ -17,6 +17,10 @@ Chain of one dwell (one illuminated beam):
 6. The strongest detection gives range and radial velocity (optional parabolic sub-bin
    interpolation of the log power; the range is corrected for the range-Doppler coupling).
 7. 2-D MUSIC (:mod:`ccisac_bs.music`) on the per-element range-bin snapshots -> angles.
+8. ESI quality: MUSIC's direction against the Doppler-focused ML direction of the same dwell, in
+   CRB standard deviations at the snapshot SNR the dwell measured (``music.disagreement_sigma``); a
+   hit whose MUSIC estimate lies farther than ``music.max_focus_disagreement_sigma`` is an outlier
+   of MUSIC's threshold region and its ESI is marked invalid (docs/physics.md section 6, "ESI quality").
 
 :class:`EchoSimulator` runs echo synthesis (fast or full path) and this chain for a UAV
 truth and one beam and returns a :class:`DwellResult` carrying the ESI of the contract.
@@ -39,9 +43,10 @@ from scipy.optimize import brentq
 
 from ccisac_msgs_py import frames, types
 
-from .codebook import Beam
+from .codebook import Beam, array_side
 from .echo import (
     HANN_NOISE_FACTOR,
+    HANN_PROCESSING_GAIN_PER_SAMPLE,
     EchoTarget,
     FmcwParams,
     RangeDopplerData,
@@ -53,7 +58,7 @@ from .echo import (
     synthesize_fast,
     synthesize_if,
 )
-from .music import Music2D, MusicResult
+from .music import Music2D, MusicResult, disagreement_sigma
 from .physics_config import PhysicsConfig, RadarConfig
 
 
@@ -245,6 +250,12 @@ def cfar_detect(rd: RangeDopplerData, cfg: PhysicsConfig) -> Peak | None:
 
 
 # ---- the dwell ---------------------------------------------------------------------------------
+def _visible(psi_h: float, psi_v: float) -> tuple[float, float]:
+    """Spatial frequencies pulled radially into the visible disk ``psi_h^2 + psi_v^2 <= pi^2`` (as MUSIC's)."""
+    r = math.hypot(psi_h, psi_v) / np.pi
+    return (psi_h / r, psi_v / r) if r > 1.0 else (psi_h, psi_v)
+
+
 @dataclass(frozen=True)
 class DwellResult:
     """One illuminated beam, processed: detection, estimates, and the ESI of the contract.
@@ -252,9 +263,12 @@ class DwellResult:
     ``hit`` is the physical hit criterion (``detected`` and the Doppler-focused direction
     estimate inside the beam's cell grown by ``scan.angle_gate_cells``); ``psi_*_rad`` are
     MUSIC's (the ESI angles), ``psi_*_focused_rad`` the focused estimate. A detection that is
-    not a hit skips MUSIC (``music = None``) and reports the focused direction instead.
+    not a hit skips MUSIC (``music = None``) and reports the focused direction instead, in an invalid ESI.
     ``snr_db``: detection SNR of the peak, 10 log10(peak power / noise floor), the floor =
-    median map power / ln 2.
+    median map power / ln 2. ``quality_sigma``: the ESI quality of a hit, MUSIC's distance from the
+    focused direction in CRB standard deviations (:meth:`EchoSimulator.esi_quality_sigma`; NaN without
+    MUSIC); ``esi.valid`` is False for a hit beyond ``music.max_focus_disagreement_sigma`` (the ESI's
+    other fields as for a valid one: the angles are MUSIC's). ``hit`` does not depend on it.
     """
 
     beam: Beam
@@ -269,6 +283,7 @@ class DwellResult:
     music: MusicResult | None = None
     psi_h_focused_rad: float = 0.0  # Doppler-focused (ML) direction: the angle gate's input
     psi_v_focused_rad: float = 0.0
+    quality_sigma: float = math.nan  # MUSIC vs focused direction [CRB sigmas]; the ESI is valid up to the gate
 
 
 class EchoSimulator:
@@ -319,17 +334,48 @@ class EchoSimulator:
         # robust to the target's own leakage, unlike the CFAR training mean.
         floor = float(np.median(rd.power)) / math.log(2.0)
         snr_db = 10.0 * math.log10(max(peak.power / max(floor, 1e-300), 1e-10))
+        esi_snr_db = float(np.clip(snr_db, -99, 199))
+        focused = _visible(gate_h, gate_v)
+        quality, valid = math.nan, False  # a detection that is not this beam's hit carries no valid ESI
         if hit:
             mres = self.music.estimate(snaps, init_vector=u_d)
             psi_h, psi_v, theta, phi = mres.psi_h_rad, mres.psi_v_rad, mres.theta_rad, mres.phi_rad
-        else:  # not this beam's echo (sidelobe or false alarm): the scanner moves on, MUSIC is skipped
+            quality = self.esi_quality_sigma((psi_h, psi_v), focused, esi_snr_db, beam)
+            valid = quality <= self.cfg.music.max_focus_disagreement_sigma
+        else:  # not this beam's echo (sidelobe or false alarm): the scanner moves on, MUSIC is skipped, and
+            # the ESI (the focused direction, outside the beam's gate) is invalid: nothing the BS can vouch for
             mres = None
-            r = math.hypot(gate_h, gate_v) / np.pi
-            psi_h, psi_v = (gate_h / r, gate_v / r) if r > 1.0 else (gate_h, gate_v)
+            psi_h, psi_v = focused
             theta, phi = (float(x) for x in frames.angles_from_spatial_frequencies(psi_h, psi_v))
-        esi = types.ESI(stamp_ns=stamp_ns, valid=True, theta_rad=theta, phi_rad=phi,
-                        radial_velocity_mps=vel, range_m=max(rng_m, 0.0), snr_db=float(np.clip(snr_db, -99, 199)))
-        return DwellResult(beam, True, hit, esi, snr_db, rng_m, vel, psi_h, psi_v, mres, gate_h, gate_v)
+        esi = types.ESI(stamp_ns=stamp_ns, valid=valid, theta_rad=theta, phi_rad=phi,
+                        radial_velocity_mps=vel, range_m=max(rng_m, 0.0), snr_db=esi_snr_db)
+        return DwellResult(beam, True, hit, esi, snr_db, rng_m, vel, psi_h, psi_v, mres, gate_h, gate_v, quality)
+
+    def snapshot_snr_from_detection(self, snr_db: float, beam: Beam) -> float:
+        """The snapshots' coherent post-processing SNR (linear, the CRB's) estimated from a detection SNR.
+
+        The detection cell sums the chirps through a Hann window (SNR gain 2/3 N_c instead of the focused
+        sum's N_c) and the elements through the receive combiner of ``beam`` (n_sub of the M elements), so
+        ``SNR_post = SNR_det * (3/2) * M / n_sub`` on the combiner's axis (docs/physics.md sections 3, 6);
+        off axis and with Doppler scalloping the detection SNR is lower, so this errs low (a wider gate).
+        """
+        e = self.cfg.echo
+        side = array_side(beam.level)
+        n_sub = min(e.rx_elements_h, side) * min(e.rx_elements_v, side)
+        m = e.rx_elements_h * e.rx_elements_v
+        return 10.0 ** (snr_db / 10.0) / HANN_PROCESSING_GAIN_PER_SAMPLE * m / n_sub
+
+    def esi_quality_sigma(self, psi_music: tuple[float, float], psi_focused: tuple[float, float], snr_db: float,
+                          beam: Beam) -> float:
+        """The ESI quality measure: MUSIC's distance from the Doppler-focused ML direction, in CRB sigmas.
+
+        Both estimates come from the same dwell; the focused one is the single-target ML direction (at its
+        CRB down to ~21 dB below MUSIC's threshold), so a MUSIC estimate many sigmas away from it is a
+        threshold-region outlier. The sigma is the CRB at the snapshot SNR estimated from the detection SNR ``snr_db``
+        (:meth:`snapshot_snr_from_detection`): no truth enters.
+        """
+        snr = self.snapshot_snr_from_detection(snr_db, beam)
+        return disagreement_sigma(psi_music, psi_focused, snr, self.cfg.echo.rx_elements_h, self.cfg.echo.rx_elements_v)
 
 
 # ---- Monte-Carlo check of the dwell (the figures of ccisac-echo-check) ----------------------------
@@ -347,16 +393,21 @@ def echo_check(cfg: PhysicsConfig, snr_db: float | None = None, range_m: float =
     Per trial a UAV at a uniform direction of the camera FoV window (``frames.FOV_WINDOW``) and
     a uniform radial velocity in +-20 m/s; the on-target beam is the level-s beam containing
     it, the off-target beam is three cells away. Returns ``pd`` (on-target detection), ``hit``
-    (on-target physical hit), ``pfa`` (off-target physical hit: detection plus angle gate),
-    ``pfa_raw`` (off-target CFAR detection through sidelobes or noise), MUSIC RMSE and the
-    mean CRB in degrees (``az``/``el``), range and velocity RMSE, and the median and p99 dwell
-    time [ms] (includes synthesis).
+    (on-target physical hit), ``valid_fraction`` (on-target ESIs flagged valid, of all trials),
+    ``pfa`` (off-target physical hit: detection plus angle gate), ``pfa_raw`` (off-target CFAR
+    detection through sidelobes or noise), ``music_rmse_deg`` (RMSE of the valid ESIs' angles),
+    ``music_rmse_all_deg`` (of every detection's, valid or not: the figure before the ESI quality
+    gate), ``crb_deg`` (sqrt of the mean CRB over all trials) and ``crb_valid_deg`` (over the
+    valid ones: the bound to compare ``music_rmse_deg`` with), ``rmse_over_crb`` (valid ESIs:
+    az/el in degrees and psi_h/psi_v in spatial frequency, each RMSE over the root mean CRB of the
+    same trials), all in degrees (``az``/``el``), range and velocity RMSE over the detections, and
+    the median and p99 dwell time [ms] (includes synthesis).
     """
     import time
 
     from . import physics_config as pc
     from .echo import snapshot_post_snr
-    from .music import crb_angles
+    from .music import crb_angles, crb_psi
 
     if snr_db is not None:
         cfg = pc.replace(cfg, echo={"snr_db": float(snr_db)})
@@ -366,8 +417,10 @@ def echo_check(cfg: PhysicsConfig, snr_db: float | None = None, range_m: float =
     rng = np.random.default_rng(seed)
     level = cfg.codebook.level
     win = frames.FOV_WINDOW
+    n_h, n_v = cfg.echo.rx_elements_h, cfg.echo.rx_elements_v
     det = hit = fa = fa_raw = 0
-    err_az, err_el, err_r, err_v, crb_az, crb_el, times = [], [], [], [], [], [], []
+    err_r, err_v, crb_az, crb_el, times = [], [], [], [], []
+    ang = []  # per detection: (valid, err_az, err_el, err_psi_h, err_psi_v, crb_az, crb_el, crb_psi_h, crb_psi_v)
     for _ in range(trials):
         theta = rng.uniform(win.theta_min_rad, win.theta_max_rad)
         phi = rng.uniform(win.phi_min_rad, win.phi_max_rad)
@@ -380,25 +433,35 @@ def echo_check(cfg: PhysicsConfig, snr_db: float | None = None, range_m: float =
         off = sim.dwell(target, _off_target_beam(beam), rng, fast=fast)
         fa += off.hit
         fa_raw += off.detected
-        cov = crb_angles(theta, phi, snapshot_post_snr(target, beam, cfg.echo), cfg.echo.rx_elements_h,
-                         cfg.echo.rx_elements_v)
+        post = snapshot_post_snr(target, beam, cfg.echo)
+        cov = crb_angles(theta, phi, post, n_h, n_v)
+        c_h, c_v = crb_psi(post, n_h, n_v)
         crb_az.append(cov[0, 0])
         crb_el.append(cov[1, 1])
         if res.detected:
             det += 1
             hit += res.hit
-            err_az.append((res.esi.theta_rad - theta + np.pi) % (2 * np.pi) - np.pi)
-            err_el.append(res.esi.phi_rad - phi)
+            ang.append((res.esi.valid, (res.esi.theta_rad - theta + np.pi) % (2 * np.pi) - np.pi, res.esi.phi_rad - phi,
+                        res.psi_h_rad - target.psi_h_rad, res.psi_v_rad - target.psi_v_rad, cov[0, 0], cov[1, 1],
+                        float(c_h), float(c_v)))
             err_r.append(res.range_m - range_m)
             err_v.append(res.radial_velocity_mps - v)
-    rms = lambda e: float(np.sqrt(np.mean(np.square(e)))) if e else float("nan")  # noqa: E731
+    rms = lambda e: float(np.sqrt(np.mean(np.square(e)))) if len(e) else float("nan")  # noqa: E731
+    a = np.asarray(ang, float).reshape(-1, 9)
+    ok = a[:, 0] > 0
+    deg = lambda x: float(np.degrees(x))  # noqa: E731
+    root_mean = lambda x: float(np.sqrt(np.mean(x))) if len(x) else float("nan")  # noqa: E731
+    ratio = lambda e, c: rms(e) / root_mean(c) if len(e) else float("nan")  # noqa: E731
     return {
         "snr_db": cfg.echo.snr_db, "range_m": range_m, "trials": trials, "seed": seed, "level": level,
-        "pd": det / trials, "hit": hit / trials, "pfa": fa / trials, "pfa_raw": fa_raw / trials,
-        "music_rmse_deg": {"az": float(np.degrees(rms(err_az))), "el": float(np.degrees(rms(err_el)))},
-        "crb_deg": {"az": float(np.degrees(np.sqrt(np.mean(crb_az)))),
-                    "el": float(np.degrees(np.sqrt(np.mean(crb_el))))},
+        "pd": det / trials, "hit": hit / trials, "valid_fraction": int(ok.sum()) / trials,
+        "pfa": fa / trials, "pfa_raw": fa_raw / trials,
+        "music_rmse_deg": {"az": deg(rms(a[ok, 1])), "el": deg(rms(a[ok, 2]))},
+        "music_rmse_all_deg": {"az": deg(rms(a[:, 1])), "el": deg(rms(a[:, 2]))},
+        "crb_deg": {"az": deg(np.sqrt(np.mean(crb_az))), "el": deg(np.sqrt(np.mean(crb_el)))},
+        "crb_valid_deg": {"az": deg(root_mean(a[ok, 5])), "el": deg(root_mean(a[ok, 6]))},
+        "rmse_over_crb": {"az": ratio(a[ok, 1], a[ok, 5]), "el": ratio(a[ok, 2], a[ok, 6]),
+                          "psi_h": ratio(a[ok, 3], a[ok, 7]), "psi_v": ratio(a[ok, 4], a[ok, 8])},
         "range_rmse_m": rms(err_r), "velocity_rmse_mps": rms(err_v),
         "dwell_ms": float(np.median(times) * 1e3), "dwell_p99_ms": float(np.percentile(times, 99) * 1e3),
     }
-
