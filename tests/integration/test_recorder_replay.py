@@ -107,7 +107,8 @@ def test_replay_republishes_in_order_with_recorded_timing(ros_context, spin, pro
     col = Collector(sink, topics.VSI)
     spin(sink)
     t0 = time.monotonic()
-    proc = processes.start(LIB / "replay", str(path), "--rate", "2.0", "--ros-args", "-p", "discovery_wait_s:=2.0")
+    proc = processes.start(LIB / "replay", str(path), "--rate", "2.0", "--ros-args", "-p", "discovery_wait_s:=60.0",
+                           "-p", "wait_for_subscribers:=1")  # starts when the sink has matched: no load race
     got = col.wait(n, timeout_s=30.0)
     proc.wait(timeout=30)
     assert proc.returncode == 0, processes.output(proc)
@@ -179,3 +180,31 @@ def test_disk_full_gives_a_clear_error_and_a_readable_file(ros_context, spin, pr
     msgs = list(mcap_io.read_messages(out, [topics.CROP.name], allow_partial=True, report=report))
     assert 1 <= len(msgs) < 60 and report.partial
     assert all(convert.crop_from_msg(m.deserialize()).image.shape == (64, 64, 3) for m in msgs)
+
+
+def test_replay_waits_for_its_subscribers_on_events_not_a_fixed_time():
+    """wait_for_subscribers: starts as soon as every topic has its subscribers, gives up at the timeout."""
+    from ccisac_msgs_py.replay import wait_for_subscribers
+
+    class Pub:
+        def __init__(self, counts):
+            self.counts = iter(counts)
+            self.last = 0
+
+        def get_subscription_count(self):
+            self.last = next(self.counts, self.last)
+            return self.last
+
+    t = [0.0]
+
+    def sleep(dt):
+        t[0] += dt
+
+    pubs = {"a": Pub([0, 0, 1]), "b": Pub([1])}
+    assert wait_for_subscribers(pubs, 1, 10.0, now=lambda: t[0], sleep=sleep)
+    assert t[0] < 0.5  # two polls, not the 10 s timeout
+    t[0] = 0.0
+    assert not wait_for_subscribers({"a": Pub([0])}, 1, 2.0, now=lambda: t[0], sleep=sleep)
+    assert t[0] >= 2.0
+    t[0] = 0.0
+    assert wait_for_subscribers({"a": Pub([0])}, 0, 1.5, now=lambda: t[0], sleep=sleep) and t[0] == 1.5

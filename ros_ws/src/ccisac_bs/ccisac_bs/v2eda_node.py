@@ -7,7 +7,8 @@ with the same stamp:
 
 * detected and its crop here -> V2EDA -> VSI(valid, theta, phi, score of the detection);
 * "no detection" -> VSI(valid = False) at once (the BS then tracks Echo-only);
-* detected but its crop not here within ``crop_wait_s`` -> VSI(valid = False), counted (``crop_missing``).
+* detected but its crop not here within ``crop_wait_s`` (on the node's ROS clock: simulated time with
+  ``use_sim_time``, docs/graph.md "Clocks") -> VSI(valid = False), counted (``crop_missing``).
 
 A detection or crop at or before the newest published stamp, or a second detection of a waiting frame,
 is counted (``stale_or_duplicate``); at most ``buffer_frames`` detections and crops wait (the oldest
@@ -18,7 +19,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 from rclpy.node import Node
 
 from ccisac_msgs_py import convert, topics
@@ -28,14 +28,16 @@ from ccisac_msgs_py.node_runtime import (
     InputGuard,
     Param,
     ParameterError,
+    RosClock,
     declare_parameters,
     node_defaults,
     node_main,
 )
-from ccisac_msgs_py.timing import MonotonicClock, StampJoin
+from ccisac_msgs_py.timing import StampJoin
 from ccisac_msgs_py.types import VSI
 
 from .model_names import V2EDA_NAMES
+from .vsi import VsiEstimator
 
 PARAMS = (
     Param("model", "V2EDA variant to run", choices=V2EDA_NAMES),
@@ -64,10 +66,11 @@ class V2edaNode(Node):
         except (FileNotFoundError, ValueError, KeyError) as exc:
             raise ParameterError(f"parameter 'model'/'weights_dir': cannot load {p['model']}: {exc}") from None
         self.model = FrozenV2EDA(model.eval(), p["model"])  # batch-1 frozen program (models/inference.py)
+        self.vsi = VsiEstimator(self.model)  # detection + crop -> VSI (vsi.py, shared with the offline engine)
         self.uses_crop = p["model"] != "v2eda-nocrop"
         self.diag = Diagnostics(self)
         self.guard = InputGuard(self.diag, self.get_logger())
-        self.clock = MonotonicClock()  # the clock of the crop waits (RosClock(self): the ROS clock)
+        self.clock = RosClock(self)  # the crop waits: the node's clock (use_sim_time: /clock, docs/graph.md Clocks)
         self.frames = StampJoin(
             (DETECTION, CROP) if self.uses_crop else (DETECTION,), int(p["buffer_frames"]), self.clock,
             wait_s=float(p["crop_wait_s"]), deadline_parts=(DETECTION,),
@@ -90,7 +93,7 @@ class V2edaNode(Node):
             self.diag.count("stale_or_duplicate")
             return
         if not det.detected:
-            self._publish(VSI(det.stamp_ns, False))
+            self._publish(self.vsi.vsi(det, None))
             return
         self._paired(self.frames.add(DETECTION, det.stamp_ns, det))
 
@@ -109,9 +112,9 @@ class V2edaNode(Node):
         if frame is not None:
             det, crop = frame if self.uses_crop else (frame[0], None)
             t0 = time.perf_counter()
-            theta, phi = self.model.predict_angles(np.array([det.box_xywh]), None if crop is None else crop.image[None])
+            vsi = self.vsi.vsi(det, crop)
             self.diag.latency("v2eda", time.perf_counter() - t0)
-            self._publish(VSI(det.stamp_ns, True, float(theta[0]), float(phi[0]), det.score))
+            self._publish(vsi)
         self.expire_timer.arm(self.frames.next_deadline(), self.clock.now_ns())
 
     def _on_expire_timer(self) -> None:

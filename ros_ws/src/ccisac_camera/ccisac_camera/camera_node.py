@@ -29,11 +29,11 @@ from ccisac_msgs_py.node_runtime import (
     Param,
     ParameterError,
     RateLimitedLog,
+    RosClock,
     declare_parameters,
     node_defaults,
     node_main,
 )
-from ccisac_msgs_py.timing import MonotonicClock, WallClock
 from ccisac_msgs_py.types import ContractError
 
 from . import frame_pipeline as fp
@@ -109,10 +109,12 @@ class CameraNode(Node):
         self.frames = 0
         self.diag = Diagnostics(self)
         self.rlog = RateLimitedLog(self.get_logger())
-        self.clock = MonotonicClock()  # arrivals in the join (RosClock(self): the ROS clock)
+        # the node's ROS clock (simulated time with use_sim_time): arrivals in the join, and the frame age, whose
+        # stamps are capture times on that same clock (under --clock lockstep a frame's age is 0)
+        self.clock = RosClock(self)
         self.truths = fp.TruthPairing(self.clock, lambda n: self.diag.count("unpaired", n))
         self.pipeline = fp.FramePipeline(self.renderer, self.detector, camera_faults, float(p["max_frame_age_s"]),
-                                         WallClock(), self.diag, self.rlog.warn)  # frame age: stamps are wall time
+                                         self.clock, self.diag, self.rlog.warn)
         # the compressed full frame is encoded and published on a worker thread (cv2.imencode releases the GIL),
         # off the detection's critical path; one frame in flight at most, so frames stay in order
         compressed = self.publish_image == "compressed"

@@ -3,9 +3,11 @@
 :class:`FramePipeline` turns a :class:`ccisac_msgs_py.types.UAVTruth` into the frame's detection, crop
 and rendered image (:class:`FrameOutput`), or nothing (the frame is too old):
 
-* a frame whose turn comes more than ``max_frame_age_s`` [s] after its capture (its stamp, on the stamp
-  clock: ``ccisac_msgs_py.timing.WallClock``) is dropped (``dropped_frames``): a camera that falls behind
-  drops frames rather than lag, and the BS runs that slot without VSI;
+* a frame whose turn comes more than ``max_frame_age_s`` [s] after its capture (its stamp, on the clock of
+  the stamps: camera_node's ROS clock, simulated time under ``use_sim_time``) is dropped
+  (``dropped_frames``): a camera that falls behind drops frames rather than lag, and the BS runs that slot
+  without VSI. Under the lockstep clock (docs/graph.md, "Clocks") the clock waits for the camera, the age is
+  0 and no frame is dropped;
 * camera faults (:class:`CameraFaults`, docs/reliability.md; all off by default): ``fault.camera_blackout``
   windows and ``fault.camera_blackout_period_s`` / ``_duration_s`` (the camera is blind: no render, the
   explicit "no detection", no frame), ``fault.occlusion`` windows (the UAV's box is painted over with the

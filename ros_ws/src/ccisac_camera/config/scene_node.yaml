@@ -21,3 +21,5 @@ scene_node:
     start_frame: 0               # first global frame of the scenario
     wait_for_subscribers: 0      # start the flight once this many nodes subscribe to /ccisac/truth (launcher sets it)
     wait_timeout_s: 10.0         # ... or after this long [s]
+    clock: "wall"                # wall: frames at fps on the node's clock | lockstep: publishes /clock, a frame per BS decision (docs/graph.md, Clocks)
+    lockstep.watchdog_s: 10.0    # lockstep: longest wait [s of host time] for a frame's decision before the clock advances without it

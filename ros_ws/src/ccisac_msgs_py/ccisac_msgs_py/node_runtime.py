@@ -6,13 +6,22 @@
   ``ros2 param describe``) and validates the values actually given (YAML, ``--ros-args
   -p``); a bad value raises :class:`ParameterError` naming the parameter and the
   allowed range, and :func:`run_node` turns that into a clear message and exit code 2.
+  ``use_sim_time`` is not among them: rclpy declares it on every node (its time source, from the
+  ``--params-file`` / ``-p`` overrides at construction) and :func:`declare_parameters` leaves it alone
+  (:data:`USE_SIM_TIME`; in one process it is a ``parameter_overrides`` entry of the node's constructor).
 * Diagnostics: :class:`Diagnostics` keeps counters (received, published, rejected,
   fallbacks, ...) and per-stage latencies and publishes a
-  ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` once a second.
+  ``diagnostic_msgs/DiagnosticArray`` on ``/diagnostics`` once a second of the host's steady clock
+  (a heartbeat for whoever watches), stamped with the node's ROS clock.
 * :class:`RateLimitedLog`: one log line per key per interval, with the count of what
-  was suppressed, so hostile input cannot flood the log.
-* :class:`DeadlineTimer`: the one deadline timer of a node (re-armed, never cancelled) and
-  :class:`RosClock`, the ROS clock as a ``ccisac_msgs_py.timing.Clock`` for the node cores.
+  was suppressed, so hostile input cannot flood the log. Its interval is monotonic host time on
+  purpose: it bounds the log's volume, it is no part of the physics.
+* Time (docs/graph.md, "Clocks"): :class:`RosClock`, the node's ROS clock (system time, or simulated
+  time from ``/clock`` with ``use_sim_time``) as a ``ccisac_msgs_py.timing.Clock`` for the node cores,
+  the clock of every stamp, wait and deadline; :class:`DeadlineTimer`, the one deadline timer of a
+  node (re-armed, never cancelled) on that same clock, so it follows ``/clock`` under simulated time;
+  :func:`steady_clock` for the timers that are about the host, not the physics (diagnostics, the
+  recorder's flush, the lockstep watchdog).
 * :func:`run_node`: init, construct, spin, clean shutdown on SIGINT/SIGTERM; SIGUSR1 writes
   every thread's Python stack to stderr (the node's log), so a node that does not stop can be
   asked where it is (ccisac-launch does so before it escalates), and a teardown that hangs ends
@@ -52,6 +61,8 @@ MIN_TIMER_S = 0.0005
 #: callback can meet the executor taking the same timer as ready ("timer is canceled", RCLError), which a
 #: multi-threaded executor (ccisac-launch --single-process) hit; an idle wake-up per second costs nothing.
 IDLE_TIMER_S = 1.0
+#: rclpy's own parameter that switches a node's ROS clock to ``/clock`` (declared by rclpy, never by us).
+USE_SIM_TIME = "use_sim_time"
 
 
 class ParameterError(ValueError):
@@ -106,6 +117,8 @@ def declare_parameters(node, specs: Sequence[Param], defaults: dict) -> dict:
 
     values = {}
     for spec in specs:
+        if spec.name == USE_SIM_TIME:
+            raise ParameterError(f"parameter '{USE_SIM_TIME}': declared by rclpy itself, not a node parameter")
         if spec.name not in defaults:
             raise ParameterError(f"parameter '{spec.name}': no default in the node's YAML file")
         default = defaults[spec.name]
@@ -139,7 +152,8 @@ class DeadlineTimer:
 
     :meth:`arm` sets the period from the deadline (:func:`deadline_period_ns`) and restarts the timer; the
     timer is never cancelled (``IDLE_TIMER_S``: why). ``deadline_ns`` and ``now_ns`` come from the cores'
-    clock; only their difference is used, so any ``ccisac_msgs_py.timing.Clock`` does.
+    clock, which must be the node's clock (:class:`RosClock`): the timer runs on it, so under
+    ``use_sim_time`` it fires when ``/clock`` reaches the deadline, however long that takes on the wall.
     """
 
     def __init__(self, node, callback: Callable[[], None]):
@@ -153,13 +167,37 @@ class DeadlineTimer:
 
 class RosClock:
     """The clock of an rclpy node (``node.get_clock()``: ROS time, simulated time with ``use_sim_time``) as
-    a ``ccisac_msgs_py.timing.Clock`` [ns]."""
+    a ``ccisac_msgs_py.timing.Clock`` [ns].
+
+    Under simulated time a message's arrival (``ccisac_msgs_py.timing.arrival_ns``) is never before its stamp:
+    ``/clock`` and the data are different topics, so a node can take frame k before the ``/clock`` tick of
+    frame k, and a wait counted from the old tick would be cut short by a whole frame period. Before the
+    first ``/clock`` message the simulated clock reads 0 (ROS: "not set").
+    """
 
     def __init__(self, node):
         self._clock = node.get_clock()
 
     def now_ns(self) -> int:
         return int(self._clock.now().nanoseconds)
+
+    @property
+    def simulated(self) -> bool:
+        """True while the node's clock follows ``/clock`` (``use_sim_time``)."""
+        return bool(getattr(self._clock, "ros_time_is_active", False))
+
+    def arrival_ns(self, stamp_ns: int) -> int:
+        """Arrival [ns] of a message stamped ``stamp_ns`` taken now: now; simulated, not before the stamp."""
+        now = self.now_ns()
+        return max(now, int(stamp_ns)) if self.simulated else now
+
+
+def steady_clock():
+    """A host-steady rclpy clock, for timers about the host rather than the physics (they keep their wall
+    pace under ``use_sim_time``: ``node.create_timer(period, callback, clock=steady_clock())``)."""
+    from rclpy.clock import Clock, ClockType
+
+    return Clock(clock_type=ClockType.STEADY_TIME)
 
 
 class RateLimitedLog:
@@ -206,7 +244,8 @@ class InputGuard:
 
 
 class Diagnostics:
-    """Counters and stage latencies of one node, published on ``/diagnostics`` at 1 Hz."""
+    """Counters and stage latencies of one node, published on ``/diagnostics`` at 1 Hz of host time (steady),
+    stamped with the node's ROS clock (simulated time under ``use_sim_time``)."""
 
     WINDOW = 512  # latency samples kept per stage
 
@@ -217,7 +256,7 @@ class Diagnostics:
         self.counters: dict[str, int] = defaultdict(int)
         self._lat: dict[str, deque] = defaultdict(lambda: deque(maxlen=self.WINDOW))
         self._pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC.name, topics.DIAGNOSTICS.to_rclpy())
-        self._timer = node.create_timer(period_s, self.publish)
+        self._timer = node.create_timer(period_s, self.publish, clock=steady_clock())  # a heartbeat: host time
         self.level_override: int | None = None
         self.message = "ok"
 

@@ -3,10 +3,16 @@
 Subscribes *raw* (CDR bytes, no deserialisation) to each contract topic with the
 topic's own QoS, and writes them with :class:`ccisac_msgs_py.mcap_io.McapWriter`
 (profile ros2, ros2msg schemas, cdr, ``offered_qos_profiles`` and ``topic_type_hash``
-channel metadata). Log time = receive time; publish time = the DDS source timestamp.
+channel metadata). Log time = receive time on the node's ROS clock, as ``ros2 bag record`` logs it:
+system time, or simulated time with ``use_sim_time`` (under ``ccisac-launch --clock lockstep`` the
+recording's log times are then on the time base of its header stamps, and ``ccisac-replay --clock``
+plays them back as that simulated time; a message taken before the first ``/clock`` is logged at 0,
+as rosbag2 does); publish time = the DDS source timestamp (host time). ``/clock`` itself is not
+recorded (``topics.CLOCK``).
 
 Losing nothing:
-* the open chunk is flushed every ``flush_period_s`` and whenever it exceeds
+* the open chunk is flushed every ``flush_period_s`` (host time: the bound on what SIGKILL loses holds
+  under simulated time too) and whenever it exceeds
   ``chunk_size_bytes``, so SIGKILL loses at most that much and the file stays readable
   up to its last chunk;
 * SIGINT/SIGTERM finish the file (summary, index): a complete MCAP;
@@ -25,7 +31,16 @@ from rclpy.node import Node
 
 from . import topics
 from .mcap_io import McapWriter
-from .node_runtime import Diagnostics, Param, ParameterError, declare_parameters, node_defaults, run_node
+from .node_runtime import (
+    Diagnostics,
+    Param,
+    ParameterError,
+    RosClock,
+    declare_parameters,
+    node_defaults,
+    run_node,
+    steady_clock,
+)
 
 PARAMS = (
     Param("output", "MCAP file to write (its directory is created)"),
@@ -53,18 +68,19 @@ class RecorderNode(Node):
         self.writer = McapWriter(self.path, chunk_size=int(p["chunk_size_bytes"]), compression=p["compression"])
         self.failed: OSError | None = None
         self.diag = Diagnostics(self)
+        self.clock = RosClock(self)  # log times: the node's clock (simulated time with use_sim_time)
         for t in self.topics:
             self.create_subscription(
                 t.msg_class, t.name, lambda data, info, t=t: self._on_raw(t, data, info), t.qos.to_rclpy(), raw=True
             )
-        self.create_timer(float(p["flush_period_s"]), self._flush)
+        self.create_timer(float(p["flush_period_s"]), self._flush, clock=steady_clock())
         self.get_logger().info(f"recording {len(self.topics)} topics to {self.path}")
 
     def _on_raw(self, topic: topics.Topic, data: bytes, info) -> None:
         if self.failed is not None:
             self.diag.count("dropped_after_error")
             return
-        recv = time.time_ns()
+        recv = self.clock.now_ns()
         sent = info.get("source_timestamp", recv) if isinstance(info, dict) else recv
         t0 = time.perf_counter()
         try:

@@ -1,11 +1,19 @@
-"""``replay`` / ``ccisac-replay FILE.mcap [--rate R] [--topics ...] [--loop]``: play an MCAP back onto the graph.
+"""``replay`` / ``ccisac-replay FILE.mcap [--rate R] [--topics ...] [--loop] [--clock [HZ]]``: play an MCAP back.
 
 Like ``ros2 bag play``: republishes the recorded CDR bytes (no deserialisation) with
 the recorded inter-message timing (log times), scaled by ``--rate``, each topic with
 its contract QoS, so ``v2eda_node`` / ``bs_node`` can be re-run on a recorded camera
-stream. Header stamps are the recorded ones (capture times of the original frames).
+stream; at the end it waits (at most ``ACK_WAIT_S``) until the reliable topics' subscribers
+acknowledged everything. Header stamps are the recorded ones (capture times of the original frames).
 A damaged or foreign file stops with an error naming the file and byte offset before
 anything is published.
+
+``--clock [HZ]`` (parameter ``clock_hz``; as ``ros2 bag play --clock``, docs/reference.md section 6; 40 Hz
+without a value): publishes ``/clock`` from the log times, the playback time ``log0 + elapsed x rate``, at HZ
+while it waits between messages and, before each message, that message's log time (never backwards within
+one pass; ``--loop`` starts the time over). Nodes with ``use_sim_time`` then live in the recording's time:
+a recorded truth is as old, by their clock, as it was when it was recorded, not too old to use
+(docs/graph.md, "Clocks").
 """
 
 from __future__ import annotations
@@ -23,8 +31,18 @@ PARAMS = (
     Param("rate", "playback speed factor", lo=0.01, hi=1000.0),
     Param("topics", "topics to republish; [''] = every contract topic in the file except /diagnostics"),
     Param("loop", "start over at the end"),
-    Param("discovery_wait_s", "wait for subscribers before the first message [s]", lo=0.0, hi=60.0),
+    Param("discovery_wait_s", "wait for subscribers before the first message [s] (the longest wait when "
+          "wait_for_subscribers > 0)", lo=0.0, hi=600.0),
+    Param("wait_for_subscribers", "start once every replayed topic has this many subscribers (0 = wait "
+          "discovery_wait_s)", lo=0, hi=64),
+    Param("clock_hz", "publish /clock from the log times at this rate [Hz] and before each message (0 = no "
+          "/clock)", lo=0.0, hi=10_000.0),
 )
+#: ``--clock`` without a value: the rate [Hz] of ``ros2 bag play --clock``.
+DEFAULT_CLOCK_HZ = 40.0
+#: Longest wait [s] at the end for the subscribers to acknowledge what was published (reliable topics): a
+#: replay that exits at once can take its last messages down with its DDS writers.
+ACK_WAIT_S = 2.0
 
 
 def check_file(path: Path) -> dict[str, int]:
@@ -48,25 +66,87 @@ def replayable(counts: dict[str, int], names: list[str] | None) -> list[topics.T
     return out
 
 
-def play(publishers: dict, path: Path, rate: float, loop: bool, stop=lambda: False) -> int:
-    """Publish the messages of ``path`` on ``publishers`` (topic -> publisher) with their recorded timing."""
+class ClockPublisher:
+    """``/clock`` of a replay: ``publish(t_ns)`` sends ``t_ns`` [ns] unless it would step back (or repeat)
+    within a pass; :meth:`restart` begins a new pass (``--loop``: the time starts over)."""
+
+    def __init__(self, publisher):
+        self._pub = publisher
+        self.last_ns: int | None = None
+        self.published = 0
+
+    def publish(self, t_ns: int) -> None:
+        t_ns = int(t_ns)
+        if self.last_ns is not None and t_ns <= self.last_ns:
+            return
+        from .convert import stamp_to_msg
+
+        msg = topics.CLOCK.msg_class()
+        msg.clock = stamp_to_msg(max(t_ns, 0))
+        self._pub.publish(msg)
+        self.last_ns = t_ns
+        self.published += 1
+
+    def restart(self) -> None:
+        self.last_ns = None
+
+
+def play(publishers: dict, path: Path, rate: float, loop: bool, stop=lambda: False,
+         clock: ClockPublisher | None = None, clock_hz: float = 0.0) -> int:
+    """Publish the messages of ``path`` on ``publishers`` (topic -> publisher) with their recorded timing;
+    with ``clock``, ``/clock`` from the log times (module docstring) at ``clock_hz`` between messages."""
     published = 0
+    period = 1.0 / clock_hz if clock is not None and clock_hz > 0 else None
     while True:
         t_wall0 = None
         t_log0 = None
+        if clock is not None:
+            clock.restart()
         for rec in read_messages(path, list(publishers)):
             if stop():
                 return published
             if t_wall0 is None:
                 t_wall0, t_log0 = time.monotonic(), rec.log_time_ns
             due = t_wall0 + (rec.log_time_ns - t_log0) / 1e9 / rate
-            delay = due - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+            while (delay := due - time.monotonic()) > 0:
+                if period is None:
+                    time.sleep(delay)
+                    break
+                time.sleep(min(delay, period))
+                if stop():
+                    return published
+                elapsed_ns = int((time.monotonic() - t_wall0) * rate * 1e9)
+                clock.publish(min(t_log0 + elapsed_ns, rec.log_time_ns))  # the playback time, up to this message
+            if clock is not None:
+                clock.publish(rec.log_time_ns)  # the message's own time, before the message
             publishers[rec.topic].publish(rec.data)
             published += 1
         if not loop or published == 0:
             return published
+
+
+#: Poll period [s] of the wait for subscribers.
+SUBSCRIBER_POLL_S = 0.05
+
+
+def wait_for_subscribers(publishers: dict, count: int, timeout_s: float, now=time.monotonic,
+                         sleep=time.sleep) -> bool:
+    """Wait until every publisher has ``count`` matched subscriptions, at most ``timeout_s`` [s].
+
+    ``count`` 0: wait ``timeout_s`` (discovery time for subscribers we do not know of). Returns whether the
+    subscribers are there (True for ``count`` 0). Volatile topics lose what is published before a
+    subscriber matches, so a consumer that must see every message sets ``count``.
+    """
+    if count <= 0:
+        sleep(timeout_s)
+        return True
+    deadline = now() + timeout_s
+    while True:
+        if all(pub.get_subscription_count() >= count for pub in publishers.values()):
+            return True
+        if now() >= deadline:
+            return False
+        sleep(SUBSCRIBER_POLL_S)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -79,6 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rate", type=float, default=None, help="speed factor (default 1.0)")
     parser.add_argument("--topics", nargs="+", default=None, help="only these topics")
     parser.add_argument("--loop", action="store_true", help="start over at the end")
+    parser.add_argument("--clock", type=float, nargs="?", const=DEFAULT_CLOCK_HZ, default=None, metavar="HZ",
+                        help=f"publish /clock from the log times (as ros2 bag play --clock), at HZ between "
+                        f"messages (default {DEFAULT_CLOCK_HZ:g}) and before each message")
     from rclpy.utilities import remove_ros_args
 
     args = parser.parse_args(remove_ros_args(argv)[1:])
@@ -93,7 +176,8 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init(args=argv)
     node = Node("replay")
     try:
-        overrides = {k: v for k, v in (("rate", args.rate), ("loop", args.loop or None)) if v is not None}
+        overrides = {k: v for k, v in (("rate", args.rate), ("loop", args.loop or None), ("clock_hz", args.clock))
+                     if v is not None}
         if args.topics:
             overrides["topics"] = args.topics
         try:
@@ -106,11 +190,27 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         chosen = replayable(counts, names)
         publishers = {t.name: node.create_publisher(t.msg_class, t.name, t.qos.to_rclpy()) for t in chosen}
-        time.sleep(float(p["discovery_wait_s"]))
+        clock_hz = float(p["clock_hz"])
+        clock = None
+        if clock_hz > 0:
+            clock = ClockPublisher(node.create_publisher(topics.CLOCK.msg_class, topics.CLOCK.name,
+                                                         topics.CLOCK.qos.to_rclpy()))
+        matched = wait_for_subscribers(publishers, int(p["wait_for_subscribers"]), float(p["discovery_wait_s"]))
+        if not matched:
+            print(f"replay: not every topic has {p['wait_for_subscribers']} subscriber(s) after "
+                  f"{p['discovery_wait_s']:g} s; publishing anyway", file=sys.stderr, flush=True)
         total = sum(counts[t.name] for t in chosen)
-        print(f"replay: {args.file}: {total} messages on {len(chosen)} topics at rate {p['rate']}", flush=True)
-        published = play(publishers, args.file, float(p["rate"]), bool(p["loop"]), stop=lambda: not rclpy.ok())
-        print(f"replay: published {published} messages", flush=True)
+        with_clock = f", /clock at {clock_hz:g} Hz" if clock is not None else ""
+        print(f"replay: {args.file}: {total} messages on {len(chosen)} topics at rate {p['rate']}{with_clock}",
+              flush=True)
+        published = play(publishers, args.file, float(p["rate"]), bool(p["loop"]), stop=lambda: not rclpy.ok(),
+                         clock=clock, clock_hz=clock_hz)
+        from rclpy.duration import Duration
+
+        for pub in publishers.values():  # the last messages reach their subscribers before the writers go
+            pub.wait_for_all_acked(Duration(seconds=ACK_WAIT_S))
+        ticks = f", {clock.published} /clock ticks" if clock is not None else ""
+        print(f"replay: published {published} messages{ticks}", flush=True)
         return 0
     except KeyboardInterrupt:
         return 0

@@ -1,10 +1,16 @@
 """Time for the node cores: an injected clock and a bounded join of messages by stamp (pure Python, no rclpy).
 
-* :class:`Clock`: anything with ``now_ns() -> int`` [ns]. :class:`MonotonicClock` (``time.monotonic_ns``:
-  waits and deadlines), :class:`WallClock` (``time.time_ns``: the clock of the header stamps, the capture
-  times) and :class:`FakeClock` (tests: set and advanced by hand, no sleeps). A node hands its cores one
-  of these (``ccisac_msgs_py.node_runtime.RosClock`` for the ROS clock), so the timing policy of a node is
-  tested without DDS and without a host's load deciding the outcome.
+* :class:`Clock`: anything with ``now_ns() -> int`` [ns]. :class:`MonotonicClock` (``time.monotonic_ns``),
+  :class:`WallClock` (``time.time_ns``) and :class:`FakeClock` (tests: set and advanced by hand, no
+  sleeps). Every node hands its cores its ROS clock (``ccisac_msgs_py.node_runtime.RosClock``: system time,
+  or simulated time from ``/clock`` with ``use_sim_time``), the clock of its header stamps too, so stamps,
+  waits and deadlines share one time base (docs/graph.md, "Clocks"); the timing policy of a node is tested
+  on a fake clock, without DDS and without a host's load deciding the outcome.
+* Arrivals (:func:`arrival_ns`): a message's arrival is its clock's now; a clock that simulates time may
+  say otherwise (``arrival_ns(stamp_ns)``: the ROS clock under ``use_sim_time`` never puts an arrival before
+  the message's stamp, since a node can take a message before the ``/clock`` tick of its own instant).
+* The lockstep clock (docs/graph.md, "Clocks"): frame k is captured at :func:`lockstep_stamp_ns` ``(k, fps)``
+  = :data:`LOCKSTEP_T0_NS` + k / fps, on every machine and at any load.
 * :class:`StampJoin`: the parts of one frame that arrive on different topics (odometry + camera truth,
   detection + crop, truth + VSI), keyed by the frame's stamp [ns]. Bounded per part (the oldest stamps
   are dropped first, counted), with a deadline per entry (arrival of a deadline part + ``wait_s``), and
@@ -23,11 +29,21 @@ from typing import Protocol, runtime_checkable
 
 #: Nanoseconds per second.
 NS_PER_S = 1_000_000_000
+#: Simulated time [ns] of frame 0 under the lockstep clock: 1 s, not 0 (ROS time 0 means "not set yet").
+LOCKSTEP_T0_NS = NS_PER_S
 
 
 def seconds_to_ns(seconds: float) -> int:
     """``seconds`` [s] as integer nanoseconds (rounded to the nearest ns)."""
     return int(round(float(seconds) * NS_PER_S))
+
+
+def lockstep_stamp_ns(k: int, fps: float, t0_ns: int = LOCKSTEP_T0_NS) -> int:
+    """Capture time [ns] of frame ``k`` (global frame index, >= 0) at ``fps`` [1/s] under the lockstep clock:
+    ``t0_ns + k / fps``, rounded to the nearest ns (deterministic: a function of k and fps alone)."""
+    if k < 0 or not fps > 0:
+        raise ValueError(f"lockstep_stamp_ns: expected k >= 0 and fps > 0, got k={k}, fps={fps}")
+    return int(t0_ns) + int(round(int(k) * NS_PER_S / float(fps)))
 
 
 @runtime_checkable
@@ -40,27 +56,42 @@ class Clock(Protocol):
 
 
 class MonotonicClock:
-    """``time.monotonic_ns()`` [ns]: never jumps; the clock of waits and deadlines."""
+    """``time.monotonic_ns()`` [ns]: never jumps (tools that time themselves; the nodes use their ROS clock)."""
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
 
 
 class WallClock:
-    """``time.time_ns()`` [ns since the Unix epoch]: the clock of the header stamps (capture times)."""
+    """``time.time_ns()`` [ns since the Unix epoch]: system time, what a node's ROS clock reads without
+    ``use_sim_time`` (the capture times of a wall-clock run)."""
 
     def now_ns(self) -> int:
         return time.time_ns()
 
 
-class FakeClock:
-    """A clock for tests: it stands still until :meth:`advance` or :meth:`set` moves it."""
+def arrival_ns(clock: Clock, stamp_ns: int) -> int:
+    """Arrival instant [ns] on ``clock`` of a message stamped ``stamp_ns`` [ns] that is taken now: the clock's
+    ``arrival_ns(stamp_ns)`` where it defines one (a simulated clock: never before the stamp), else its now."""
+    arrival = getattr(clock, "arrival_ns", None)
+    return int(arrival(int(stamp_ns))) if callable(arrival) else clock.now_ns()
 
-    def __init__(self, t_ns: int = 0):
+
+class FakeClock:
+    """A clock for tests: it stands still until :meth:`advance` or :meth:`set` moves it.
+
+    ``simulated=True`` models a node on simulated time (:func:`arrival_ns`: never before the stamp)."""
+
+    def __init__(self, t_ns: int = 0, simulated: bool = False):
         self.t_ns = int(t_ns)
+        self.simulated = bool(simulated)
 
     def now_ns(self) -> int:
         return self.t_ns
+
+    def arrival_ns(self, stamp_ns: int) -> int:
+        """:func:`arrival_ns`: now; with ``simulated``, not before ``stamp_ns``."""
+        return max(self.t_ns, int(stamp_ns)) if self.simulated else self.t_ns
 
     def advance(self, seconds: float) -> int:
         """Move forward by ``seconds`` [s] (>= 0); return the new instant [ns]."""
@@ -92,7 +123,8 @@ class StampJoin:
       that is already here is replaced (it keeps its first arrival instant).
     * Each part holds at most ``capacity`` stamps: past it the oldest stamp of that part loses the part
       (counted in :attr:`overflows` per part, and ``on_overflow(part, stamp_ns)`` is called).
-    * Deadline of an entry: the earliest arrival [ns] of one of its ``deadline_parts`` + ``wait_s`` [s];
+    * Deadline of an entry: the earliest arrival [ns] (:func:`arrival_ns` on the clock) of one of its
+      ``deadline_parts`` + ``wait_s`` [s];
       an entry without one of them has none. :meth:`expired` pops the entries whose deadline has come,
       :meth:`next_deadline` says when the next one comes (for a deadline timer). ``wait_s = None``: no
       deadlines at all.
@@ -136,7 +168,8 @@ class StampJoin:
         stamp_ns = int(stamp_ns)
         entry = self._entries.setdefault(stamp_ns, _Entry())
         entry.values[part] = value
-        entry.arrived_ns.setdefault(part, self.clock.now_ns())
+        if part not in entry.arrived_ns:
+            entry.arrived_ns[part] = arrival_ns(self.clock, stamp_ns)
         self._trim(part)
         entry = self._entries.get(stamp_ns)
         if entry is None or len(entry.values) < len(self.parts):

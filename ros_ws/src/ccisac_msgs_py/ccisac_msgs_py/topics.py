@@ -11,6 +11,12 @@ QoS policy (plain data here, so offline tools can read it without rclpy):
   decisions and resources (the record of the run). 50 messages is 1.7 s at 30 fps,
   enough to ride out a stalled subscriber without unbounded memory.
 * ``DIAGNOSTICS``: reliable, keep last 10, volatile (``/diagnostics``, the ROS convention).
+* ``CLOCK_QOS``: best effort, keep last 1, volatile: ``/clock``, what rclpy's time source subscribes with.
+
+``/clock`` (:data:`CLOCK`) is named here but is not in :data:`ALL_TOPICS`, the recorded contract: as with
+``ros2 bag record``, a recording does not hold it (under ``--clock lockstep`` every tick is a truth
+stamp already, and the log times are simulated time), and ``ccisac-replay --clock`` makes it again from
+the log times (docs/graph.md, "Clocks").
 
 Run ``ccisac-topics`` to print the table.
 """
@@ -66,6 +72,7 @@ class QosSpec:
 SENSOR = QosSpec("sensor", Reliability.BEST_EFFORT, Durability.VOLATILE, 5)
 STATE = QosSpec("state", Reliability.RELIABLE, Durability.VOLATILE, 50)
 DIAGNOSTICS = QosSpec("diagnostics", Reliability.RELIABLE, Durability.VOLATILE, 10)
+CLOCK_QOS = QosSpec("clock", Reliability.BEST_EFFORT, Durability.VOLATILE, 1)
 
 
 @dataclass(frozen=True)
@@ -172,7 +179,17 @@ DIAGNOSTICS_TOPIC = Topic(
     "counters (received, published, rejected, fallbacks) and stage latencies",
 )
 
-#: Every topic of the graph, in pipeline order.
+#: Simulated time (not recorded: module docstring). Under ``--clock lockstep`` scene_node publishes it (frame k's
+#: capture time, once per frame and again while it waits), ``ccisac-replay --clock`` from the log times.
+CLOCK = Topic(
+    "/clock",
+    "rosgraph_msgs/msg/Clock",
+    CLOCK_QOS,
+    "scene_node (lockstep), ccisac-replay --clock",
+    "simulated time of the nodes with use_sim_time",
+)
+
+#: Every topic of the graph, in pipeline order (the recorded contract; /clock is not in it).
 ALL_TOPICS: tuple[Topic, ...] = (
     TRUTH,
     TRUTH_CAMERA,
@@ -217,6 +234,9 @@ def main(argv: list[str] | None = None) -> int:
         q = t.qos
         qos = f"{q.reliability.value:<11} depth {q.depth:<3}"
         print(f"{t.name:<{width}}  {t.msg_type:<38} {qos} {t.publisher:<12} {t.description}")
+    q = CLOCK.qos
+    print(f"(not recorded) {CLOCK.name} {CLOCK.msg_type} {q.reliability.value} depth {q.depth}: {CLOCK.description}, "
+          f"from {CLOCK.publisher}")
     return 0
 
 

@@ -1,8 +1,8 @@
 """``ccisac-launch``: start the CC-ISAC graph, one OS process per node (as ``ros2 launch`` would).
 
     ccisac-launch [--config FILE] [--duration S] [--seed N] [--snr-db X] [--level S] [--method M]
-                  [--fps F] [--out DIR] [--respawn] [--single-process] [--nodes NODE,...]
-                  [--fault KIND=VALUE ...]
+                  [--fps F] [--latency-ms L] [--clock wall|lockstep] [--out DIR] [--respawn]
+                  [--single-process] [--nodes NODE,...] [--fault KIND=VALUE ...]
 
 1. Writes ``DIR/params.yaml``: every node's parameter overrides (the ``--config`` file, a
    ROS parameter YAML with sections per node, then the flags and ``--fault``) and starts each node of
@@ -21,6 +21,16 @@
    and exits 1 if the run failed: a node died during it, or the recorder did not finish its file
    (:func:`.supervisor.run_verdict`). A node that fails only to stop cleanly after a complete run is a
    warning, not a failure. Bad flags, a bad ``--config`` or a node not installed exit 2 before the run.
+
+``--clock`` (docs/graph.md, "Clocks"): ``wall`` (the default) runs every node on host time; ``lockstep``
+makes scene_node the owner of a simulated ``/clock`` that advances a frame once bs_node's decision of the
+last frame is out, every other node on ``use_sim_time`` (:func:`.graph.clock_params`): no frame is dropped
+at any load, and a run is repeatable bit for bit. A decision that does not come within scene_node's
+``lockstep.watchdog_s`` of host time is given up and the clock advances; the run's host-time bound is
+then frames x watchdog (:func:`.graph.lockstep_bound_s`). With ``--respawn`` under lockstep every node but
+scene_node is restarted (the frames it misses are given up by the watchdog); scene_node's death fails the
+run (a new one would start the clock over). ``--latency-ms`` sets bs_node's processing latency L of the
+echo physics (``latency_ms``; -1 measures it on the node clock, which is 0 under lockstep).
 
 ``--single-process`` runs all nodes in this process on one multi-threaded executor
 (each node module exposes ``NODE_CLASS``), which is convenient for profiling.
@@ -51,7 +61,19 @@ from ccisac_msgs_py.summary import json_safe, summarise
 from ccisac_msgs_py.types import LEVEL_MAX, LEVEL_MIN, Method
 
 from . import fault_flags
-from .graph import FLAG_PARAMS, NodeSpec, build_params, select_graph, summary_params, write_params_file
+from .graph import (
+    CLOCKS,
+    DEFAULT_CLOCK,
+    FLAG_PARAMS,
+    LOCKSTEP_NO_RESPAWN,
+    NodeSpec,
+    build_params,
+    is_lockstep,
+    lockstep_bound_s,
+    select_graph,
+    summary_params,
+    write_params_file,
+)
 from .supervisor import RunResult, run_processes, run_single_process, run_verdict
 
 
@@ -64,6 +86,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--snr-db", type=float, dest="snr_db", help="transmit SNR p/sigma^2 [dB]")
     parser.add_argument("--level", type=int, choices=range(LEVEL_MIN, LEVEL_MAX + 1), help="codebook level s")
     parser.add_argument("--method", choices=[m.cli_name for m in Method])
+    parser.add_argument("--latency-ms", type=float, dest="latency_ms",
+                        help="bs_node's processing latency L of the echo physics [ms] (-1: measured on its clock)")
+    parser.add_argument("--clock", choices=CLOCKS, default=DEFAULT_CLOCK,
+                        help="wall: every node on host time (default); lockstep: scene_node publishes /clock and "
+                        "advances a frame once bs_node's decision is out, the others on use_sim_time "
+                        "(no drops, repeatable; docs/graph.md, Clocks)")
     parser.add_argument("--out", type=Path, default=Path("runs/latest"), help="output directory")
     parser.add_argument("--respawn", action="store_true", help="restart nodes that die")
     parser.add_argument("--single-process", action="store_true", help="all nodes in this process")
@@ -116,16 +144,18 @@ def configure(args) -> tuple[tuple[NodeSpec, ...], dict[str, dict], list[fault_f
     fault_flags.check_kills(kills, graph, respawn=args.respawn, single_process=args.single_process)
     flags = {flag: getattr(args, flag) for flag in FLAG_PARAMS}
     params = build_params(args.config, flags, args.out.resolve(), graph, faults=faults,
-                          launcher_truth_subscribers=int(watches_faults(args)))
+                          launcher_truth_subscribers=int(watches_faults(args)), clock=args.clock)
     return graph, params, kills
 
 
 def run_graph(args, graph, params: dict, params_file: Path, kills, log) -> RunResult:
     """The run itself: in this process (``--single-process``) or one process per node."""
+    bound_s = lockstep_bound_s(params)  # None: the flight's own duration bounds the run
     if args.single_process:
-        return RunResult(codes=run_single_process(params, args.duration, graph, log=log))
+        return RunResult(codes=run_single_process(params, args.duration, graph, log=log, flight_bound_s=bound_s))
     return run_processes(args.out.resolve(), params_file.resolve(), graph, kills, respawn=args.respawn,
-                         watch_faults=watches_faults(args), duration_s=args.duration, log=log)
+                         watch_faults=watches_faults(args), duration_s=args.duration, log=log,
+                         flight_bound_s=bound_s, no_respawn=LOCKSTEP_NO_RESPAWN if is_lockstep(params) else ())
 
 
 def write_summary(out: Path, result: RunResult, params: dict, faults: list[str] | None,

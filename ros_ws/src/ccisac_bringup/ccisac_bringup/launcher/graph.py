@@ -3,8 +3,9 @@ which node parameters the launcher's flags set.
 
 This is the one place in the launcher that knows node parameter names (besides the fault
 parameters, which live with their ``--fault`` kinds in :mod:`.fault_flags`): the flag table
-:data:`FLAG_PARAMS`, what the summary reads back (:data:`SUMMARY_PARAMS`), the recorder's output,
-scene_node's start condition and the respawned node's flight clock (:data:`T0_PARAM`).
+:data:`FLAG_PARAMS`, the clock of the run (``--clock``: :func:`clock_params`, docs/graph.md "Clocks"),
+what the summary reads back (:data:`SUMMARY_PARAMS`), the recorder's output, scene_node's start
+condition and the respawned node's flight clock (:data:`T0_PARAM`).
 """
 
 from __future__ import annotations
@@ -75,6 +76,7 @@ FLAG_PARAMS: dict[str, list[tuple[str, str]]] = {
     "snr_db": [("bs_node", "echo.snr_db")],
     "level": [("bs_node", "codebook.level")],
     "method": [("bs_node", "method")],
+    "latency_ms": [("bs_node", "latency_ms")],
 }
 #: ``summary.json`` key -> the (node, parameter) whose effective value (the node's installed default
 #: or the run's override) the summary reports: the BS's configuration of the run.
@@ -82,6 +84,26 @@ SUMMARY_PARAMS: dict[str, tuple[str, str]] = {key: FLAG_PARAMS[key][0] for key i
 #: Parameters the launcher sets itself: the recorder's output file, scene_node's start condition.
 RECORDER_OUTPUT_PARAM = "output"
 WAIT_FOR_SUBSCRIBERS_PARAM = "wait_for_subscribers"
+
+
+#: ``--clock`` (docs/graph.md, "Clocks"): ``wall``, every node on host time (the default), or ``lockstep``: the
+#: clock owner publishes ``/clock`` and advances a frame once the decider's decision of the last one is out,
+#: every other node of the run follows ``/clock`` (``use_sim_time``).
+CLOCKS = ("wall", "lockstep")
+DEFAULT_CLOCK = "wall"
+#: The node that owns the lockstep clock, and the node whose decisions advance it (both must be in the run).
+CLOCK_OWNER = "scene_node"
+CLOCK_DECIDER = "bs_node"
+#: The clock owner's parameters: its clock, and its wall-clock bound on the wait for one decision [s].
+CLOCK_PARAM = "clock"
+WATCHDOG_PARAM = "lockstep.watchdog_s"
+#: rclpy's parameter that puts a node on ``/clock`` (ccisac_msgs_py.node_runtime.USE_SIM_TIME).
+USE_SIM_TIME_PARAM = "use_sim_time"
+#: Nodes never respawned under lockstep: a new clock owner would start the clock over at frame 0, behind
+#: every stamp the graph has seen (every frame stale); its death fails the run.
+LOCKSTEP_NO_RESPAWN = (CLOCK_OWNER,)
+#: scene_node's frame rate and flight length, for the wall-clock bound of a lockstep run.
+FPS_PARAM, DURATION_PARAM = "fps", "duration_s"
 
 
 def select_graph(nodes: str | None) -> tuple[NodeSpec, ...]:
@@ -95,10 +117,56 @@ def select_graph(nodes: str | None) -> tuple[NodeSpec, ...]:
     return tuple(NODES[n] for n in names)
 
 
+def clock_params(clock: str, graph=GRAPH) -> dict[str, dict]:
+    """The parameters ``--clock CLOCK`` sets on the nodes of ``graph`` (``{node: {parameter: value}}``): none for
+    ``wall``; for ``lockstep`` the clock owner's :data:`CLOCK_PARAM` and ``use_sim_time`` on every other node.
+    ``ValueError`` for an unknown clock, or lockstep without the clock owner and the decider in the run."""
+    if clock not in CLOCKS:
+        raise ValueError(f"--clock {clock}: expected one of {list(CLOCKS)}")
+    if clock == "wall":
+        return {}
+    names = [spec.name for spec in graph]
+    missing = [n for n in (CLOCK_OWNER, CLOCK_DECIDER) if n not in names]
+    if missing:
+        raise ValueError(f"--clock {clock}: needs {' and '.join(missing)} in the graph (--nodes): {CLOCK_OWNER} "
+                         f"publishes /clock and advances it on {CLOCK_DECIDER}'s decisions")
+    return {n: ({CLOCK_PARAM: clock} if n == CLOCK_OWNER else {USE_SIM_TIME_PARAM: True}) for n in names}
+
+
+def is_lockstep(params: dict[str, dict]) -> bool:
+    """Whether the run's parameters put the clock owner on the lockstep clock."""
+    return params.get(CLOCK_OWNER, {}).get(CLOCK_PARAM) == "lockstep"
+
+
+def lockstep_bound_s(params: dict[str, dict]) -> float | None:
+    """Longest host time [s] the frames of a lockstep flight can take: frames x the owner's watchdog (each frame
+    waits at most that long for its decision); None when the run is not lockstep or the flight is unbounded."""
+    if not is_lockstep(params):
+        return None
+    from ccisac_msgs_py.node_runtime import node_defaults
+
+    scene = {**node_defaults(NODES[CLOCK_OWNER].package, CLOCK_OWNER), **params[CLOCK_OWNER]}
+    frames = round(float(scene[DURATION_PARAM]) * float(scene[FPS_PARAM]))
+    return frames * float(scene[WATCHDOG_PARAM]) if frames > 0 else None
+
+
+def sim_time_overrides(params: dict) -> tuple[dict, list]:
+    """A node's overrides split for a node built in this process: (ours, rclpy's ``parameter_overrides``).
+    ``use_sim_time`` is rclpy's own (declared by the node's time source at construction), so in one process
+    it must reach the ``Node`` constructor, not the node's parameter declarations."""
+    ours = {k: v for k, v in params.items() if k != USE_SIM_TIME_PARAM}
+    if USE_SIM_TIME_PARAM not in params:
+        return ours, []
+    from rclpy.parameter import Parameter
+
+    return ours, [Parameter(USE_SIM_TIME_PARAM, value=bool(params[USE_SIM_TIME_PARAM]))]
+
+
 def build_params(config: Path | None, flags: dict, out_dir: Path, graph=GRAPH, *, faults: dict | None = None,
-                 launcher_truth_subscribers: int = 0) -> dict[str, dict]:
-    """Parameter overrides per node of ``graph``: the ``--config`` file, then the flags, then the faults
-    (``{node: {parameter: value}}``, :func:`.fault_flags.parse_faults`), then the output path.
+                 launcher_truth_subscribers: int = 0, clock: str = DEFAULT_CLOCK) -> dict[str, dict]:
+    """Parameter overrides per node of ``graph``: the ``--config`` file, then the flags, then the clock
+    (:func:`clock_params`), then the faults (``{node: {parameter: value}}``, :func:`.fault_flags.parse_faults`),
+    then the output path.
 
     ``flags`` maps keys of :data:`FLAG_PARAMS` to values (None: not given). ``launcher_truth_subscribers``:
     truth subscribers of the launcher itself (the fault supervisor), which scene_node waits for too.
@@ -122,6 +190,8 @@ def build_params(config: Path | None, flags: dict, out_dir: Path, graph=GRAPH, *
         for node, key in FLAG_PARAMS[flag]:
             if node in params:
                 params[node][key] = value
+    for node, section in clock_params(clock, graph).items():
+        params[node].update(section)
     for node, section in (faults or {}).items():
         if node in params:
             params[node].update(section)

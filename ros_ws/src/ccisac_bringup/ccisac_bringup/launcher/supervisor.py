@@ -23,7 +23,7 @@ from pathlib import Path
 from ccisac_msgs_py.node_runtime import STACK_DUMP_SIGNAL
 
 from .fault_flags import KillFault
-from .graph import FAULT_NODES, FLIGHT_NODE, GRAPH, RECORDER_NODE, T0_PARAM, NodeSpec
+from .graph import FAULT_NODES, FLIGHT_NODE, GRAPH, RECORDER_NODE, T0_PARAM, NodeSpec, sim_time_overrides
 from .progress import Progress
 
 #: Grace periods [s] when stopping a node: after SIGINT before SIGTERM, then after SIGTERM before SIGKILL.
@@ -182,8 +182,10 @@ class Launcher:
     or report a dead node, :meth:`inject_kills`), stop with escalation, recorder last (:meth:`stop`)."""
 
     def __init__(self, out_dir: Path, params_file: Path, graph=GRAPH, respawn: bool = False, log=print,
-                 supervisor: FaultSupervisor | None = None):
+                 supervisor: FaultSupervisor | None = None, no_respawn: tuple[str, ...] = ()):
         self.supervisor = supervisor
+        #: Nodes not restarted even with ``respawn`` (the lockstep clock's owner): their death fails the run.
+        self.no_respawn = tuple(no_respawn)
         self.out_dir = out_dir
         self.params_file = params_file
         self.graph = graph
@@ -225,7 +227,9 @@ class Launcher:
                 return "flight_over"
             r.exit_codes.append(code)
             self.log(f"{name} exited with code {code}; see {r.log}")
-            if self.respawn and r.respawns < MAX_RESPAWNS:
+            if self.respawn and name in self.no_respawn:
+                self.log(f"{name} is not respawned (it owns the lockstep clock); the run fails")
+            elif self.respawn and r.respawns < MAX_RESPAWNS:
                 r.respawns += 1
                 t0 = self.supervisor.t0_ns if self.supervisor is not None else None
                 r.proc = self._spawn(r.spec, {T0_PARAM: t0} if t0 and name in FAULT_NODES else None)
@@ -308,8 +312,12 @@ def wait_for_discovery(node_names: list[str], timeout_s: float, alive=lambda: Tr
         ctx.try_shutdown()
 
 
-def run_single_process(params: dict, duration_s: float | None, graph=GRAPH, log=print) -> dict[str, int]:
-    """All nodes on one MultiThreadedExecutor in this process; returns exit codes (0 = clean)."""
+def run_single_process(params: dict, duration_s: float | None, graph=GRAPH, log=print,
+                       flight_bound_s: float | None = None) -> dict[str, int]:
+    """All nodes on one MultiThreadedExecutor in this process; returns exit codes (0 = clean).
+
+    ``use_sim_time`` reaches each node's constructor (:func:`.graph.sim_time_overrides`); ``flight_bound_s``: the
+    host-time bound of a flight that is not paced by the wall (lockstep), instead of ``duration_s``."""
     import rclpy
     from rclpy.executors import MultiThreadedExecutor
 
@@ -318,7 +326,8 @@ def run_single_process(params: dict, duration_s: float | None, graph=GRAPH, log=
     try:
         for spec in graph:
             cls = importlib.import_module(spec.module).NODE_CLASS
-            node = cls(params.get(spec.name, {}))
+            ours, ros_overrides = sim_time_overrides(params.get(spec.name, {}))
+            node = cls(ours, parameter_overrides=ros_overrides) if ros_overrides else cls(ours)
             if hasattr(node, "exit_when_done"):
                 node.exit_when_done = False  # the flight's end stops the loop below, not the process
             nodes.append(node)
@@ -327,7 +336,8 @@ def run_single_process(params: dict, duration_s: float | None, graph=GRAPH, log=
         for n in nodes:
             ex.add_node(n)
         margin = FLIGHT_START_MARGIN_S if any(s.name == FLIGHT_NODE for s in graph) else 0.0
-        t_end = time.monotonic() + (duration_s + margin if duration_s else math.inf)
+        flight_s = flight_bound_s if flight_bound_s is not None else duration_s
+        t_end = time.monotonic() + (flight_s + margin if flight_s else math.inf)
         try:
             while rclpy.ok() and time.monotonic() < t_end:
                 ex.spin_once(timeout_sec=0.1)
@@ -389,15 +399,19 @@ class RunResult:
 
 
 def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...], kills: list[KillFault], *,
-                  respawn: bool, watch_faults: bool, duration_s: float, log=print) -> RunResult:
+                  respawn: bool, watch_faults: bool, duration_s: float, log=print,
+                  flight_bound_s: float | None = None, no_respawn: tuple[str, ...] = ()) -> RunResult:
     """Run ``graph`` as processes: start it, wait for discovery, run until the flight ends (or ``duration_s``
     plus a margin without scene_node), a node fails, or Ctrl-C; then stop it (recorder last).
 
     ``watch_faults``: follow the flight with a :class:`FaultSupervisor` (kills, respawns with ``fault.t0_ns``).
+    ``flight_bound_s``: the host-time bound of a flight not paced by the wall (lockstep: frames x watchdog),
+    instead of ``duration_s``; ``no_respawn``: nodes whose death fails the run even with ``respawn``.
     Raises ``FileNotFoundError`` (after stopping what had started) when an executable is not installed.
     """
     supervisor = FaultSupervisor(kills, log=log) if watch_faults else None
-    launcher = Launcher(out_dir, params_file, graph, respawn=respawn, log=log, supervisor=supervisor)
+    launcher = Launcher(out_dir, params_file, graph, respawn=respawn, log=log, supervisor=supervisor,
+                        no_respawn=no_respawn)
     if supervisor is not None:
         supervisor.start()  # subscribed before the flight starts: it sees frame 0
     try:
@@ -417,7 +431,7 @@ def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...],
         else:
             log("graph up: every node discovered")
             progress.start()
-            failed = _watch(launcher, duration_s)
+            failed = _watch(launcher, duration_s if flight_bound_s is None else flight_bound_s)
     except KeyboardInterrupt:
         log("interrupted")
     finally:
@@ -445,8 +459,9 @@ def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...],
 def _watch(launcher: Launcher, duration_s: float) -> bool:
     """Poll the running graph until the flight is over or the time is up; True when the run failed.
 
-    With scene_node in the graph the flight itself lasts ``duration_s`` (it starts once every truth
-    consumer is subscribed) and its end stops the run; the margin only bounds a hang.
+    With scene_node in the graph the flight itself lasts ``duration_s`` of host time (it starts once every
+    truth consumer is subscribed; under lockstep the caller passes the flight's bound instead) and its end
+    stops the run; the margin only bounds a hang.
     """
     margin = FLIGHT_START_MARGIN_S if any(s.name == FLIGHT_NODE for s in launcher.graph) else 0.0
     t_end = time.monotonic() + duration_s + margin
