@@ -31,6 +31,7 @@ setup(
             "ccisac-simulate-data = ccisac_bringup.study.simulate:main",
             "ccisac-echo-plots = ccisac_bringup.figures.echo_plots:main",
             "ccisac-coherence = ccisac_bringup.figures.coherence:main",
+            "ccisac-closed-loop = ccisac_bringup.engine.closed_loop:main",
         ],
     },
 )

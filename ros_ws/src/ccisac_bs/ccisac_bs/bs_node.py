@@ -8,10 +8,11 @@ CFAR, MUSIC), the predictor :class:`ccisac_bs.models.robust.Predictor`, the slot
 Timing (``ccisac_bs.slots``, the rules there): the slot of frame k runs when the VSI of frame k has
 arrived, when a later VSI has, or ``vsi_wait_s`` after the truth of frame k arrived (vision missing:
 Echo-only), in frame order; while no target is known, a slot without a VSI searches around a late VSI
-at most ``late_vsi_max_age_s`` older. The echo of every illuminated beam is synthesised from the UAV's
-*true* state at the slot instant (``/ccisac/truth``), shifted by the synchronisation offset of the
-robustness study (``sync_offset_mode``: none | delay [-t, 0] | random [-t, t] | advance [0, t],
-t = ``sync_offset_max_s``), propagated at the truth's velocity.
+at most ``late_vsi_max_age_s`` older. The slot is :class:`ccisac_bs.slot_physics.SlotCore`: the echo of
+every illuminated beam is synthesised from the UAV's *true* state (``/ccisac/truth``) at the instant that
+beam is lit, capture + ``latency_ms`` (-1: measured on the node clock) + its SSB position (``beam_timing``),
+shifted by the synchronisation offset of the robustness study (``sync_offset_mode``: none | delay [-t, 0] |
+random [-t, t] | advance [0, t], t = ``sync_offset_max_s``), propagated at the truth's velocity.
 
 Fault injection (docs/reliability.md, ``ccisac_bs.bs_faults``; all off by default): echo-loss bursts,
 SNR steps, clock jitter, over flight time since frame 0 (``fault.t0_ns``); the configuration and the
@@ -26,7 +27,6 @@ from __future__ import annotations
 
 import time
 
-import numpy as np
 from rclpy.node import Node
 
 from ccisac_msgs_py import convert, topics
@@ -36,21 +36,24 @@ from ccisac_msgs_py.node_runtime import (
     InputGuard,
     Param,
     ParameterError,
+    RosClock,
     declare_parameters,
     node_defaults,
     node_main,
 )
-from ccisac_msgs_py.timing import MonotonicClock
 from ccisac_msgs_py.types import Method
 
-from .bs_faults import BsFaults
-from .echo import EchoTarget
-from .physics_config import physics_config_from_parameters
-from .radar import EchoSimulator
+from .slot_physics import (
+    BEAM_TIMINGS,
+    MAX_FIXED_LATENCY_MS,
+    PHYSICS_PREFIXES,
+    BsParameterError,
+    SlotCore,
+    bs_from_parameters,
+)
 from .slots import Slot, SlotConfig, SlotScheduler
-from .tracker import SYNC_OFFSET_MODES, CcIsacTracker, TrackerConfig, sync_offset_s
+from .tracker import SYNC_OFFSET_MODES
 
-PHYSICS_PREFIXES = ("echo.", "radar.", "music.", "codebook.", "scan.")
 NODE_PARAMS = (
     Param("method", "tracking predictor", choices=tuple(m.cli_name for m in Method)),
     Param("vsi_wait_s", "bounded wait for a frame's VSI after its truth [s]", lo=0.0, hi=1.0),
@@ -58,6 +61,10 @@ NODE_PARAMS = (
     Param("sync_offset_mode", "VSI/ESI time offset of the robustness study", choices=SYNC_OFFSET_MODES),
     Param("sync_offset_max_s", "largest VSI/ESI offset t [s] (paper: half a frame)", lo=0.0, hi=1.0),
     Param("echo_loss_rate", "probability that a slot's echo is lost (fault injection)", lo=0.0, hi=1.0),
+    Param("latency_ms", "capture -> slot start L [ms] of the echo physics (-1 = measured on the node clock)",
+          lo=-1.0, hi=MAX_FIXED_LATENCY_MS),
+    Param("beam_timing", "instant of the j-th beam in a slot: SSB positions of a numerology (none = slot start)",
+          choices=BEAM_TIMINGS),
     Param("min_vision_score", "detection score below which the VSI is unreliable", lo=0.0, hi=1.0),
     Param("seed", "seed of the echo noise and the fault injection", lo=0, hi=2**31 - 1),
     Param("weights_dir", "directory of the model weights ('' = the shipped ones)"),
@@ -80,36 +87,19 @@ class BsNode(Node):
         physics_keys = sorted(k for k in defaults if k.startswith(PHYSICS_PREFIXES))
         specs = (*NODE_PARAMS, *(Param(k, "physics parameter, see docs/physics.md") for k in physics_keys))
         p = declare_parameters(self, specs, defaults)
-        try:
-            self.physics = physics_config_from_parameters({k: p[k] for k in physics_keys})
-        except (ValueError, TypeError) as exc:
-            raise ParameterError(f"physics parameters: {exc}") from None
-        from .models.robust import Predictor
-
-        self.method = Method.from_cli_name(p["method"])
-        try:
-            self.predictor = Predictor.from_weights(
-                self.method, p["weights_dir"] or None, min_vision_score=float(p["min_vision_score"])
-            )
-        except (FileNotFoundError, ValueError) as exc:
-            raise ParameterError(f"parameter 'weights_dir': cannot load the {p['method']} weights: {exc}") from None
-        self.sim = EchoSimulator(self.physics)
-        try:
-            self.faults = BsFaults(p, self.physics, self.sim)
-        except ValueError as exc:
+        try:  # physics, predictor, echo simulator, faults, tracker, seeded generator (the slot core's BS)
+            self.bs = bs_from_parameters(p)
+        except BsParameterError as exc:
             raise ParameterError(str(exc)) from None
-        self.tracker = CcIsacTracker(
-            TrackerConfig(level=self.physics.codebook.level, method=self.method), self.predictor
-        )
-        self.rng = np.random.default_rng(int(p["seed"]))
-        self.offset_mode = p["sync_offset_mode"]
-        self.offset_max_s = float(p["sync_offset_max_s"])
-        self.echo_loss_rate = float(p["echo_loss_rate"])
+        self.physics, self.method, self.predictor = self.bs.physics, self.bs.method, self.bs.predictor
+        self.sim, self.faults, self.tracker, self.rng = self.bs.sim, self.bs.faults, self.bs.tracker, self.bs.rng
         self.diag = Diagnostics(self)
         self.guard = InputGuard(self.diag, self.get_logger())
-        self.clock = MonotonicClock()  # the clock of the VSI waits (RosClock(self): the ROS clock)
+        self.clock = RosClock(self)  # the VSI waits: the node's clock (use_sim_time: /clock, docs/graph.md Clocks)
         slot_config = SlotConfig(float(p["vsi_wait_s"]), float(p["late_vsi_max_age_s"]), int(p["truth_buffer"]))
         self.slots = SlotScheduler(slot_config, self.clock, self._slot, lambda: self.tracker.phase, self.diag.counters)
+        # the slot's physics; a measured latency_ms reads the node clock when the slot runs (stamps are on it)
+        self.slot_core = SlotCore(self.bs, lambda: self.clock.now_ns(), self.diag.counters)
         self.pubs = {
             t.name: self.create_publisher(t.msg_class, t.name, t.qos.to_rclpy())
             for t in (topics.ESI, topics.MSI, topics.BEAM, topics.RESOURCES)
@@ -151,20 +141,8 @@ class BsNode(Node):
     # --- slots ----------------------------------------------------------------------------------------
     def _slot(self, slot: Slot) -> None:
         t0 = time.perf_counter()
-        stamp = slot.stamp_ns
-        # The order of the draws from self.rng is part of a seeded run: jitter, sync offset, echo loss, dwells.
-        burst, sim, jitter = self._fault_state(stamp)
-        dt = sync_offset_s(self.offset_mode, self.offset_max_s, self.rng) + jitter
-        pos = np.asarray(slot.truth.position_enu_m) + dt * np.asarray(slot.truth.velocity_enu_mps)
-        target = EchoTarget.from_enu(pos, slot.truth.velocity_enu_mps)
-
-        def illuminate(beam):
-            return sim.dwell(target, beam, self.rng, stamp_ns=stamp)
-
-        lost = burst or (self.echo_loss_rate > 0 and self.rng.random() < self.echo_loss_rate)
-        if burst:
-            self.diag.count("fault.echo_loss_burst_slots")
-        out = self.tracker.step(stamp, slot.vsi, illuminate, echo_lost=lost)
+        run = self.slot_core.run(slot)  # faults, offsets, echo loss, the tracker's scan (slot_physics)
+        out = run.outcome
         self.pubs[topics.ESI.name].publish(convert.esi_to_msg(out.esi))
         self.pubs[topics.MSI.name].publish(convert.msi_to_msg(out.msi))
         self.pubs[topics.RESOURCES.name].publish(convert.resources_to_msg(out.resources))
@@ -174,9 +152,12 @@ class BsNode(Node):
         self.diag.count("beams", out.beam.beams_scanned)
         if out.msi.fallback:
             self.diag.count("fallbacks")
-        if lost:
+        if run.burst:
+            self.diag.count("fault.echo_loss_burst_slots")
+        if run.echo_lost:
             self.diag.count("echo_lost")
         self.diag.latency("slot", time.perf_counter() - t0)
+        self.diag.latency("capture_to_slot", run.latency_s)
 
 
 #: The node class, for running several nodes in one process (ccisac-launch --single-process).

@@ -30,6 +30,7 @@ beam in every accounting.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -57,11 +58,18 @@ AUTHORS_STAGE_COST = {types.ScanStage.I1: 1.0, types.ScanStage.I2: 3.5, types.Sc
 
 def diffusive_sets(center: Beam) -> tuple[tuple[Beam, ...], ...]:
     """Eq. (13) around ``center``, beams outside ``[1, 2^s]^2`` removed: four tuples I1..I4."""
-    n = beams_per_axis(center.level)
+    return _diffusive_sets(center.level, center.m_h, center.m_v)
+
+
+@functools.lru_cache(maxsize=8192)
+def _diffusive_sets(level: int, m_h: int, m_v: int) -> tuple[tuple[Beam, ...], ...]:
+    """:func:`diffusive_sets` of the beam ``(level, m_h, m_v)``, built once per centre (immutable: the slots of a
+    run share them; at most 4^6 centres per level)."""
+    n = beams_per_axis(level)
     out = []
     for offsets in DIFFUSIVE_OFFSETS:
-        out.append(tuple(Beam(center.level, center.m_h + dh, center.m_v + dv) for dh, dv in offsets
-                         if 1 <= center.m_h + dh <= n and 1 <= center.m_v + dv <= n))
+        out.append(tuple(Beam(level, m_h + dh, m_v + dv) for dh, dv in offsets
+                         if 1 <= m_h + dh <= n and 1 <= m_v + dv <= n))
     return tuple(out)
 
 

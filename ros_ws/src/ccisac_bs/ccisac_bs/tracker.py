@@ -22,6 +22,8 @@ the caller: the BS synthesises each beam's echo from the UAV's *true* state at t
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -53,6 +55,18 @@ def sync_offset_s(mode: str, max_offset_s: float, rng) -> float:
     if mode == "none":
         return 0.0
     raise ValueError(f"sync offset mode: expected one of {SYNC_OFFSET_MODES}, got {mode!r}")
+
+
+@functools.lru_cache(maxsize=512)
+def _resources_of(beams: int) -> SlotResources:
+    """``resources.slot_resources(beams)`` at stamp 0, computed once per beam count (both numerologies)."""
+    return slot_resources(beams, 0)
+
+
+def resources_of_slot(beams: int, stamp_ns: int) -> SlotResources:
+    """``resources.slot_resources(beams, stamp_ns)`` from the per-count table (the same values; the FR2 symbol
+    table is not rebuilt every slot)."""
+    return dataclasses.replace(_resources_of(int(beams)), stamp_ns=stamp_ns)
 
 
 @dataclass(frozen=True)
@@ -176,4 +190,4 @@ class CcIsacTracker:
             found,
             result.stage if result is not None else ScanStage.NONE,
         )
-        return SlotOutcome(decision, esi, msi, slot_resources(beams, stamp_ns), result, self.phase)
+        return SlotOutcome(decision, esi, msi, resources_of_slot(beams, stamp_ns), result, self.phase)

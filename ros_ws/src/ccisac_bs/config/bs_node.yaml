@@ -34,6 +34,8 @@ bs_node:
     music.grid_points: 64                # coarse grid per axis over psi in [-pi, pi)
     music.power_iterations: 8            # dominant eigenvector of R by power iteration
     music.newton_iterations: 3           # local refinement of the spectrum peak (quadratic convergence)
+    music.max_focus_disagreement_sigma: 1.75 # ESI valid only if MUSIC is within this many CRB sigmas (at the ESI's SNR) of the
+                                         # Doppler-focused ML direction; .inf = no gate (docs/physics.md section 6, ESI quality: Monte-Carlo)
     # --- codebook and beam scanning ---------------------------------------------------------
     codebook.level: 4                    # s in 2..6
     scan.hit_criterion: "physical"       # "physical" (CFAR + angle gate) or "geometric" (Fig. 10)
@@ -46,6 +48,9 @@ bs_node:
     sync_offset_mode: "none"             # none | delay [-t,0] | random [-t,t] | advance [0,t] (Sec. VI-B)
     sync_offset_max_s: 0.0166667         # t = half a frame period at 30 fps
     echo_loss_rate: 0.0                  # P(slot's echo lost): few = 0.2, many = 0.9 (Sec. VI-B)
+    latency_ms: -1.0                     # capture -> slot start L [ms]: each beam's echo comes from the truth at capture + L + its SSB start
+                                         # (docs/physics.md section 12); -1 = measured (node clock now - stamp: wall mode), >= 0 = fixed (lockstep, offline)
+    beam_timing: "paper"                 # paper (4 symbols of 1/15 ms per beam, Sec. III-E) | fr2 (SSB case D positions) | none (all at the slot start)
     min_vision_score: 0.5                # detection score below which the VSI is "unreliable" (Sec. V-B)
     seed: 0                              # echo noise and fault injection
     weights_dir: ""                      # "" = the shipped weights (share/ccisac_bs/weights)
