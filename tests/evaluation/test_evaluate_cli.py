@@ -2,7 +2,8 @@
 
 The recording is one flight of 40 frames inside the camera's FoV window with a *perfect* VSI and
 ESI (equal to the truth), a detection equal to the truth box and beam decisions with known
-latency: steering then costs one beam with an I1 hit at every level.
+latency: steering then costs one beam with an I1 hit at every level. Its closed loop (beam, MSI,
+resources: :func:`slot_of`) has one loss with a known reacquisition.
 """
 
 from __future__ import annotations
@@ -15,9 +16,10 @@ import pytest
 
 from ccisac_bringup.study import recording as evaluate
 from ccisac_bs.codebook import Beam
+from ccisac_bs.resources import slot_resources
 from ccisac_msgs_py import convert, frames, topics
 from ccisac_msgs_py.mcap_io import McapWriter
-from ccisac_msgs_py.types import ESI, VSI, BeamDecision, Crop, Detection, Phase, ScanStage, UAVTruth
+from ccisac_msgs_py.types import ESI, MSI, VSI, BeamDecision, Crop, Detection, Method, Phase, ScanStage, UAVTruth
 
 N_FRAMES = 40
 T0_NS = 1_700_000_000 * 1_000_000_000  # wall-clock stamps: "synthetic"
@@ -26,6 +28,24 @@ LATENCY_NS = 20_000_000
 FIGURES = ("fig7_v2eda.png", "fig8_tracking_errors.png", "fig10_hit_rates.png", "fig11_comm_time.png",
            "latency.png")
 LEVEL_KEYS = [f"s{s}" for s in range(2, 7)]
+
+
+#: The recorded closed loop: a search that finds the UAV in the first frame, then MMFE tracking (MSI 0.2 deg off in
+#: azimuth) with one loss at LOSS_FRAME (26 beams), re-found by the Echo-only re-scan of the next (LOST) slot.
+LOSS_FRAME = 20
+MSI_AZ_ERR_DEG = 0.2
+
+
+def slot_of(i: int, stamp: int, th: float, ph: float):
+    """(phase, hit, beams, stage, MSI) of frame ``i``'s slot."""
+    if i == 0:
+        return Phase.SEARCH, True, 1, ScanStage.I1, MSI(stamp, True, Method.VISION_ONLY, th, ph)
+    if i == LOSS_FRAME + 1:
+        return Phase.LOST, True, 2, ScanStage.I2, MSI(stamp, True, Method.ECHO_ONLY, th, ph, fallback=True)
+    msi = MSI(stamp, True, Method.MMFE, th + math.radians(MSI_AZ_ERR_DEG), ph)
+    if i == LOSS_FRAME:
+        return Phase.TRACK, False, 26, ScanStage.NONE, msi
+    return Phase.TRACK, True, 1, ScanStage.I1, msi
 
 
 def write_recording(path, n=N_FRAMES, chunk_size=16 * 1024, t0_ns=T0_NS):
@@ -49,9 +69,12 @@ def write_recording(path, n=N_FRAMES, chunk_size=16 * 1024, t0_ns=T0_NS):
             w.write(topics.VSI, convert.vsi_to_msg(VSI(stamp, True, th, ph, 0.9)), stamp)
             w.write(topics.ESI, convert.esi_to_msg(ESI(stamp, True, th, ph, 0.0, truth.range_m, 20.0)), stamp)
             b = Beam.from_angles(th, ph, 4)
-            beam = BeamDecision(stamp_ns=stamp, level=4, m_h=b.m_h, m_v=b.m_v, beams_scanned=1, phase=Phase.TRACK,
-                                hit=True, stage=ScanStage.I1)
+            phase, hit, n_beams, stage, msi = slot_of(i, stamp, th, ph)
+            beam = BeamDecision(stamp_ns=stamp, level=4, m_h=b.m_h, m_v=b.m_v, beams_scanned=n_beams, phase=phase,
+                                hit=hit, stage=stage)
             w.write(topics.BEAM, convert.beam_to_msg(beam), stamp + LATENCY_NS)
+            w.write(topics.MSI, convert.msi_to_msg(msi), stamp + LATENCY_NS)
+            w.write(topics.RESOURCES, convert.resources_to_msg(slot_resources(n_beams, stamp)), stamp + LATENCY_NS)
             w.flush()
     return path
 
@@ -97,6 +120,29 @@ def test_a_perfect_vsi_steers_with_one_beam_and_hits_i1_at_every_level(evaluated
         assert m["hit_rates"][key] == {"I1": 1.0, "I2": 0.0, "I3": 0.0, "I4": 0.0, "miss": 0.0}
     assert m["rmse_deg"]["vision-only"]["az"] == pytest.approx(0.0, abs=1e-4)  # float32 model units
     assert m["rmse_deg"]["vsi-recorded"]["el"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_the_recorded_closed_loop_is_under_its_level_and_method(evaluated):
+    out, m = evaluated
+    assert list(m["closed_loop"]) == ["s4"] and list(m["closed_loop"]["s4"]) == ["mmfe"]
+    c = m["closed_loop"]["s4"]["mmfe"]
+    n_track = N_FRAMES - 2  # the first slot searched, the one after the loss re-scanned (LOST)
+    assert c["counts"]["slots"] == N_FRAMES and c["counts"]["track_slots"] == n_track
+    assert c["counts"]["losses"] == 1 and c["counts"]["fallback_slots"] == 0
+    assert c["search_beams"] == 1.0 and c["lost_beams"] == 2.0
+    assert c["track_beams"] == pytest.approx((n_track - 1 + 26) / n_track)
+    assert c["track_fraction"] == pytest.approx(n_track / N_FRAMES)
+    assert c["frame_period_s"] == pytest.approx(DT_NS / 1e9)
+    assert c["losses_per_min"] == pytest.approx(1 / (N_FRAMES * DT_NS / 1e9 / 60))
+    # entry into view at frame 0 found at once (one period), the loss re-found by the next slot (two)
+    assert c["reacquire_ms_p50"] == pytest.approx(1.5 * DT_NS / 1e6) and c["counts"]["reacquisitions"] == 2
+    assert c["rmse_deg"]["n"] == n_track and c["rmse_deg"]["az"] == pytest.approx(MSI_AZ_ERR_DEG, abs=1e-6)
+    assert c["rmse_deg"]["el"] == pytest.approx(0.0, abs=1e-6)
+    beams = [1] + [1] * (LOSS_FRAME - 1) + [26, 2] + [1] * (N_FRAMES - LOSS_FRAME - 2)
+    assert c["t_comm_ms"] == pytest.approx(np.mean([max(0, 70 - 4 * b) / 15 for b in beams]))
+    report = (out / "report.md").read_text()
+    assert "## Closed loop of the recorded run beside the paper's protocol" in report
+    assert "| 4 | mmfe | 40 |" in report and "Echo-only fallback" in report
 
 
 def test_levels_option_selects_the_keys(recording, tmp_path):

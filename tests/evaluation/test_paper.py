@@ -2,7 +2,8 @@
 
 Unit tests on constructed inputs with known answers (held-out flights, cases, offsets and the
 offset echo, window selection, the generated verdicts), then ``ccisac-paper --quick`` end to end
-(a module fixture, about a minute on 2 cores) and the determinism of a rerun from the camera cache.
+(a module fixture, one to two minutes on 2 cores, the closed loop included) and the determinism of a
+rerun from the camera cache. The closed loop's own tests: test_closed_loop_metrics.py.
 """
 
 from __future__ import annotations
@@ -189,13 +190,26 @@ def test_quick_run_writes_every_case_and_the_report(quick_run):
     assert res["snr0"]["imputed_echo_fraction"] == 0.0
     assert res["many_lost"]["imputed_echo_fraction"] > res["few_lost"]["imputed_echo_fraction"] > 0.0
     assert math.isclose(res["offset_delay"]["case"]["offset_max_s"], T_HALF_FRAME, rel_tol=1e-6)
+    # the closed loop of every case, level and method (the first quick flight: 80 slots), beside the protocol
+    for case, m in res.items():
+        cl = m["closed_loop"]
+        assert list(cl) == LEVEL_KEYS, case
+        for key, by_method in cl.items():
+            assert tuple(by_method) == paper.CLOSED_LOOP_METHODS, (case, key)
+            for name, c in by_method.items():
+                assert c["counts"]["slots"] == 80 and c["frame_period_s"] == pytest.approx(0.1), (case, key, name)
+                assert 0.0 <= c["track_fraction"] <= 1.0 and c["t_comm_ms"] is not None
+                assert (c["rmse_deg"]["n"] == 0) == (name == paper.HIERARCHICAL_ONLY)
     report = (out / "report.md").read_text()
+    assert "## H. Closed loop beside the paper's protocol" in report and "| 4 | hierarchical-only | 80 |" in report
     for case in paper.ALL_CASES:
         assert f"`{case}`" in report
     for section in ("Table 2", "Fig. 10", "Table 3", "Table 1", "Fig. 4", "What matches"):
         assert section in report
     run = json.loads((out / "run.json").read_text())
     assert len(run["flights"]) == 3 and set(run["flights"]) <= set(run["held_out_flights"])
+    assert run["closed_loop"]["flights"] == run["flights"][: paper.load_config()["quick_closed_loop_flights"]]
+    assert run["closed_loop"]["runs"] == len(paper.ALL_CASES) * 5 * len(paper.CLOSED_LOOP_METHODS)
     assert run["camera_cache"]["hits"] == 0
     for f in ("complexity.json", "coherence_d100.png", "coherence_d200.png", "fig9_rmse_by_case.png",
               "figures/snr0/fig10_hit_rates.png", "figures/many_lost/fig8_tracking_errors.png"):
@@ -210,8 +224,13 @@ def test_a_rerun_from_the_camera_cache_gives_the_same_numbers(quick_run):
     res = paper.run_study(out, quick=True, cases=["snr0", "offset_delay"], workers=1, complexity_runs=30,
                           progress=False)
     assert res["run"]["camera_cache"]["hits"] == 3
-    for case in ("snr0", "offset_delay"):
+    for case in ("snr0", "offset_delay"):  # the closed loop included: in this process, not the two workers
         assert json.dumps(res["paper"][case], sort_keys=True) == json.dumps(first[case], sort_keys=True)
+    # without the closed loop, the paper's protocol alone: the same numbers, no closed_loop key
+    bare = paper.run_study(out, quick=True, cases=["snr0"], workers=1, complexity_runs=30, progress=False,
+                           closed_loop=False)["paper"]["snr0"]
+    assert "closed_loop" not in bare
+    assert bare == {k: v for k, v in first["snr0"].items() if k != "closed_loop"}
 
 
 def test_why_text_says_which_tracker_is_more_robust_to_echo_loss():

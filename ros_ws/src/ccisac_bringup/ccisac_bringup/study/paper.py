@@ -29,6 +29,13 @@ section ``ccisac_paper``):
    plus ``case`` (the condition), ``windows``, ``imputed_echo_fraction`` (history echoes the windows
    lack, after the case's losses), and over the frames of the windows' histories ``esi_valid_fraction``
    and ``esi_rmse_deg`` (ESI vs truth at the frame instant: an offset case's error includes the offset).
+   **The closed loop** (docs/paper.md, "Two protocols"): every case, level and method (the five trackers and
+   hierarchical-only: :class:`HierarchicalOnlyTracker`) also runs as a system, through the offline closed-loop
+   engine (``ccisac_bringup.engine.closed_loop``) on the same camera part and VSI (:func:`closed_loop_frames`),
+   the case as bs_node's parameters (:func:`case_parameters`); ``closed_loop.closed_loop_metrics`` of the runs
+   pooled over the flights is ``paper.json[case]["closed_loop"]["s<level>"][method]``. ``--quick``: on the
+   first ``quick_closed_loop_flights`` flight(s) (config/study.yaml). The (case, level) jobs share the worker
+   pool with the cases' evaluation.
 5. ``DIR/complexity.json`` (``ccisac_bs.models.complexity.measure``), the Fig. 4 heatmaps
    (``ccisac_bringup.figures.coherence``),
    figures per case under ``DIR/figures/<case>/`` (``recording.write_figures``) and
@@ -66,7 +73,18 @@ from .paper_reference import (
     PAPER_STEERING_REDUCTION,
     PAPER_TABLE3,
 )
-from .report import MISSING, comm_section, fmt, hit_rate_section, steering_section, tracking_section
+from .recording import METHODS
+from .report import (
+    HIERARCHICAL_ONLY,
+    MISSING,
+    closed_loop_section,
+    closed_loop_text,
+    comm_section,
+    fmt,
+    hit_rate_section,
+    steering_section,
+    tracking_section,
+)
 
 CONFIG_NODE = "ccisac_paper"
 #: Every case the study knows (names of paper.json's keys).
@@ -221,7 +239,8 @@ def _camera_part(flight: int, frame_stride: int, scene_seed: int, base_snr_db: f
 
 def simulate_flight(job: dict) -> dict:
     """One flight: the camera part (cache) and the ESI of every echo key. ``job``: flight, frame_stride,
-    scene_seed, base_snr_db, cache_path, echo_keys [(snr_db, offset_mode)], max_offset_s, seed."""
+    scene_seed, base_snr_db, cache_path, echo_keys [(snr_db, offset_mode)], max_offset_s, seed, truths (also
+    return the scene's truth of every sample, :func:`flight_truths`, for the closed loop)."""
     from .simulate import resimulate_echo
 
     table, truth_box, in_view, cached = _camera_part(job["flight"], job["frame_stride"], job["scene_seed"],
@@ -232,8 +251,10 @@ def simulate_flight(job: dict) -> dict:
                                                         job["flight"])
         t = resimulate_echo(table, snr_db, job["frame_stride"], job["scene_seed"], offset_s=off)
         echoes[(snr_db, mode)] = (t.esi, t.esi_valid, np.zeros(len(table)) if off is None else off)
+    truths = (flight_truths(job["flight"], table.frame_index, job["scene_seed"], job["frame_stride"], table.stamp_ns)
+              if job.get("truths") else None)
     return {"flight": job["flight"], "table": table, "truth_box": truth_box, "in_view": in_view,
-            "echoes": echoes, "cached": cached}
+            "echoes": echoes, "cached": cached, "truths": truths}
 
 
 def evaluate_case(job: dict) -> tuple[str, dict, dict]:
@@ -257,6 +278,203 @@ def evaluate_case(job: dict) -> tuple[str, dict, dict]:
     return case.name, m, raw
 
 
+# --- the closed loop (docs/paper.md, "Two protocols") ----------------------------------------------------
+
+#: The closed-loop methods: every tracker of the paper's protocol, then hierarchical search in every slot
+#: without vision (the baseline of Table 2 run as a system).
+CLOSED_LOOP_METHODS = (*METHODS, HIERARCHICAL_ONLY)
+
+
+def case_parameters(case: Case, max_offset_s: float) -> dict:
+    """The closed loop's parameters of ``case``, in bs_node's names (bs_node.yaml): the transmit SNR
+    ``echo.snr_db``; ``echo_loss_rate`` = the case's echo-loss probability, per slot (bs_node.yaml's reading of
+    few / many lost: 0.2 / 0.9 of the slots lose their echo; the paper's protocol drops one history echo in
+    that fraction of the windows instead); ``sync_offset_mode`` and ``sync_offset_max_s`` (half a frame)."""
+    return {"echo.snr_db": float(case.snr_db), "echo_loss_rate": float(case.echo_loss),
+            "sync_offset_mode": case.offset_mode, "sync_offset_max_s": float(max_offset_s)}
+
+
+def closed_loop_seed(seed: int, flight: int, level: int, case_params: dict) -> int:
+    """The BS generator's seed of one run (echo noise, losses, offsets): one stream per (study seed, flight,
+    level, SNR), the same for every method and for the loss and offset cases at that SNR (common random
+    numbers: the first draws agree; the streams part where the methods illuminate different beams)."""
+    snr = int(round((float(case_params["echo.snr_db"]) + 100.0) * 100))
+    return int(np.random.SeedSequence((int(seed), int(flight), 7, int(level), snr)).generate_state(1)[0] >> 1)
+
+
+def flight_truths(flight: int, frame_index, scene_seed: int, frame_stride: int, stamps=None) -> list:
+    """The scene's truth of every sample of ``flight`` (global frame ``flight * frames_per_flight + frame_index
+    * frame_stride``), in the order of ``frame_index``; ``stamps``: the table's, checked against the scene."""
+    from ccisac_camera.scene import Scene, SceneConfig
+
+    scene = Scene(SceneConfig.from_yaml(seed=scene_seed))
+    out = [scene.truth(int(flight) * scene.frames_per_flight + int(j) * frame_stride) for j in frame_index]
+    if stamps is not None and any(u.stamp_ns != int(t) for u, t in zip(out, stamps)):
+        raise ValueError(f"flight {flight}: the table's stamps do not match the scene (wrong seed or frame_stride?)")
+    return out
+
+
+def closed_loop_frames(truths: list, table, rows=slice(None)) -> tuple[list, list]:
+    """The camera part of one flight for the engine, ``(camera_frames, vsis)`` in frame order: per sample the
+    scene's truth (:func:`flight_truths`) with the cached detection of ``table`` (a ``FrameTable`` after
+    ``simulate.add_vsi``; its ``rows`` of the flight), as ``engine.camera_part.CameraFrame``, and the VSI the
+    paper's protocol uses for that frame (V2EDA on the detection; ``valid = False`` without one). The VSIs are
+    given to the engine, so the frames carry no crop."""
+    from ccisac_msgs_py.types import VSI, Detection
+
+    from ..engine.camera_part import CameraFrame
+
+    det, box, score = table.det_valid[rows], table.box[rows], table.score[rows]
+    vsi, ok = table.vsi[rows], table.vsi_valid[rows]
+    if len(det) != len(truths):
+        raise ValueError(f"closed_loop_frames: {len(truths)} truths for {len(det)} table rows")
+    frames, vsis = [], []
+    for j, u in enumerate(truths):
+        d = (Detection(u.stamp_ns, True, *(float(x) for x in box[j]), float(np.clip(score[j], 0.0, 1.0)))
+             if det[j] else Detection.none(u.stamp_ns))
+        frames.append(CameraFrame(u, d, None))
+        if ok[j]:
+            th, ph = (float(x) for x in vsi[j])
+            vsis.append(VSI(u.stamp_ns, True, th % (2 * np.pi), float(np.clip(ph, -np.pi / 2, np.pi / 2)), d.score))
+        else:
+            vsis.append(VSI(u.stamp_ns, False))
+    return frames, vsis
+
+
+class HierarchicalOnlyTracker:
+    """Hierarchical search in every slot without vision (the Table 2 baseline as a system): each slot runs
+    ``scanning.hierarchical_search`` from the root down to level s through the slot's physical illuminator.
+    The slot's phase is TRACK when the previous slot found the UAV (held), else SEARCH; no prediction, so the
+    MSI is invalid; an ESI enters nothing (no history). The interface of ``tracker.CcIsacTracker.step``."""
+
+    def __init__(self, level: int) -> None:
+        from ccisac_bs.codebook import Beam
+        from ccisac_msgs_py.types import Phase
+
+        self.level = int(level)
+        self.phase = Phase.IDLE
+        self.last_beam = Beam(self.level, 1, 1)
+
+    def reset(self) -> None:
+        from ccisac_msgs_py.types import Phase
+
+        self.phase = Phase.IDLE
+
+    def step(self, stamp_ns: int, vsi, illuminate, *, echo_lost: bool = False):
+        from ccisac_bs.resources import slot_resources
+        from ccisac_bs.scanning import ScanResult, hierarchical_search
+        from ccisac_bs.tracker import SlotOutcome
+        from ccisac_msgs_py.types import ESI, MSI, BeamDecision, Phase, ScanStage
+
+        slot_phase = Phase.TRACK if self.phase is Phase.TRACK else Phase.SEARCH
+        beam, illuminated, payload = hierarchical_search(self.level, illuminate)
+        found = beam is not None
+        esi = ESI(stamp_ns, False)
+        if found:
+            got = getattr(payload, "esi", None)
+            if got is not None and got.valid and not echo_lost:
+                esi = got
+            self.last_beam = beam
+        stage = ScanStage.HIERARCHICAL if found else ScanStage.NONE
+        self.phase = Phase.TRACK if found else Phase.IDLE
+        shown = beam if found else self.last_beam
+        decision = BeamDecision(stamp_ns, self.level, shown.m_h, shown.m_v, len(illuminated), slot_phase, found, stage)
+        scan = ScanResult(self.level, found, beam, stage, tuple(illuminated), (0, 0, 0, 0), 0, len(illuminated),
+                          payload)
+        return SlotOutcome(decision, esi, MSI(stamp_ns, False), slot_resources(len(illuminated), stamp_ns), scan,
+                           self.phase)
+
+
+def engine_overrides(case_params: dict, level: int, method: str, seed: int, n_frames: int,
+                     frame_period_s: float, latency_ms: float | None = None) -> dict:
+    """The engine's overrides of one run (``engine.closed_loop.engine_parameters``): scene_node's frame rate and
+    duration of the given frames (1 / ``frame_period_s``, ``n_frames`` of them), bs_node's case parameters,
+    level, method (hierarchical-only: bs_node's default, its tracker is replaced), seed and latency [ms] (None:
+    ``closed_loop_latency_ms`` of config/study.yaml)."""
+    if latency_ms is None:
+        latency_ms = float(load_config()["closed_loop_latency_ms"])
+    bs = {**case_params, "codebook.level": int(level), "seed": int(seed), "latency_ms": float(latency_ms)}
+    if method != HIERARCHICAL_ONLY:
+        bs["method"] = method
+    return {"scene_node": {"fps": 1.0 / frame_period_s, "duration_s": n_frames * frame_period_s}, "bs_node": bs}
+
+
+def run_closed_loop(frames: tuple[list, list], case_params: dict, level: int, method: str, seed: int = 0,
+                    frame_period_s: float = 0.1) -> list:
+    """One closed-loop run of a flight through the offline engine (``ccisac_bringup.engine.closed_loop``,
+    imported here): ``engine.records.SlotRecord`` per frame, in frame order.
+
+    ``frames``: :func:`closed_loop_frames` (the camera part given to the engine, with the frames' VSIs);
+    ``case_params``: :func:`case_parameters`; ``method``: one of :data:`CLOSED_LOOP_METHODS`; ``seed``: the BS
+    generator's (:func:`closed_loop_seed`); ``frame_period_s``: the time between the frames. Hierarchical-only
+    runs the engine's ``ClosedLoop`` (slot scheduler, slot core, physical dwells) with
+    :class:`HierarchicalOnlyTracker` in place of the tracker."""
+    from ..engine import closed_loop as engine
+
+    camera_frames, vsis = frames
+    params = engine.engine_parameters(engine_overrides(case_params, level, method, seed, len(camera_frames),
+                                                       frame_period_s))
+    if engine.run_length(params["scene_node"]) != len(camera_frames):
+        raise ValueError(f"frame_period_s {frame_period_s}: the engine's run length differs from "
+                         f"{len(camera_frames)} frames")
+    loop = engine.ClosedLoop(params)
+    if method == HIERARCHICAL_ONLY:
+        loop.bs.tracker = HierarchicalOnlyTracker(int(level))
+    return loop.run(camera_frames, None, vsis)
+
+
+def closed_loop_job(job: dict) -> tuple[str, str, dict]:
+    """One (case, level) of the closed loop (runs in a worker): every method of ``job["methods"]`` on every
+    flight of ``job["frames"]`` (flight -> :func:`closed_loop_frames`), pooled per method ->
+    ``(case, "s<level>", method -> closed_loop_metrics)``. ``job``: case, case_params, level, methods, frames,
+    seed, frame_period_s."""
+    from .closed_loop import closed_loop_metrics
+
+    level, params = int(job["level"]), job["case_params"]
+    out = {}
+    for method in job["methods"]:
+        records = []
+        for flight, frames in job["frames"].items():
+            records += run_closed_loop(frames, params, level, method,
+                                       closed_loop_seed(job["seed"], flight, level, params), job["frame_period_s"])
+        out[method] = closed_loop_metrics(records, job["frame_period_s"])
+    return job["case"], f"s{level}", out
+
+
+def closed_loop_results(cells) -> dict:
+    """``case -> {"s<level>": {method: metrics}}`` from ``(case, level_key, {method: metrics})`` cells, the levels
+    in increasing order and the methods in :data:`CLOSED_LOOP_METHODS`' order (others after them)."""
+    out: dict = {}
+    for case, key, by_method in cells:
+        out.setdefault(case, {})[key] = by_method
+    order = {m: i for i, m in enumerate(CLOSED_LOOP_METHODS)}
+    return {case: {k: dict(sorted(levels[k].items(), key=lambda kv: (order.get(kv[0], len(order)), kv[0])))
+                   for k in sorted(levels, key=lambda k: int(k[1:]))}
+            for case, levels in out.items()}
+
+
+def closed_loop_jobs(the_cases, levels, per_flight: list[dict], camera, cfg: dict, max_offset_s: float,
+                     frame_period_s: float, flights=None) -> list[dict]:
+    """The (case, level) jobs of :func:`closed_loop_job`, the highest level first (the longest scans). The
+    frames of each flight of ``flights`` (None: all of ``per_flight``): its truths (``simulate_flight``) with
+    its rows of ``camera`` (the concatenated tables of ``per_flight``, in that order, after ``simulate.add_vsi``)."""
+    frames, start = {}, 0
+    for r in per_flight:
+        rows = slice(start, start + len(r["table"]))
+        start = rows.stop
+        if flights is None or int(r["flight"]) in flights:
+            frames[int(r["flight"])] = closed_loop_frames(r["truths"], camera, rows)
+    return [{"kind": "closed_loop", "case": case.name, "case_params": case_parameters(case, max_offset_s),
+             "level": int(s), "methods": CLOSED_LOOP_METHODS, "frames": frames, "seed": int(cfg["seed"]),
+             "frame_period_s": float(frame_period_s)}
+            for s in sorted(levels, reverse=True) for case in the_cases]
+
+
+def _run_job(job: dict):
+    """The pool's one entry point: a case's evaluation or a (case, level) of the closed loop."""
+    return closed_loop_job(job) if job.get("kind") == "closed_loop" else evaluate_case(job)
+
+
 # --- the study ---------------------------------------------------------------------------------------
 
 class _InProcess(contextlib.AbstractContextManager):
@@ -271,8 +489,12 @@ class _InProcess(contextlib.AbstractContextManager):
 
 
 def run_study(out: Path, *, quick: bool = False, flights: list[int] | None = None, cases=None, workers=None,
-              complexity_runs: int | None = None, progress: bool = True) -> dict:
-    """The whole study into ``out``; returns ``{"paper": case -> metrics, "run": run info}``."""
+              complexity_runs: int | None = None, progress: bool = True, closed_loop: bool = True,
+              closed_loop_flights: int | None = None) -> dict:
+    """The whole study into ``out``; returns ``{"paper": case -> metrics, "run": run info}``. ``closed_loop``:
+    also run the closed loop of every case, level and method (``paper[case]["closed_loop"]``) on the first
+    ``closed_loop_flights`` of the flights (None: ``quick_closed_loop_flights`` with ``quick``, else
+    ``closed_loop_flights`` of config/study.yaml)."""
     import torch
     from tqdm import tqdm
 
@@ -297,6 +519,11 @@ def run_study(out: Path, *, quick: bool = False, flights: list[int] | None = Non
         raise ValueError("flights: expected at least one flight")
     levels = tuple(int(s) for s in cfg["levels"])
     workers = int(workers or cfg["workers"])
+    if closed_loop_flights is None:
+        closed_loop_flights = int(cfg["quick_closed_loop_flights"] if quick else cfg["closed_loop_flights"])
+    if closed_loop_flights < 1:
+        raise ValueError(f"closed_loop_flights: expected >= 1, got {closed_loop_flights}")
+    cl_flights = flights[: int(closed_loop_flights)]
     scene_cfg = SceneConfig.from_yaml(seed=cfg["scene_seed"])
     max_offset_s = float(cfg["offset_max_frames"]) / scene_cfg.fps
     key = camera_cache_key(cfg["scene_seed"], cfg["frame_stride"])
@@ -305,7 +532,8 @@ def run_study(out: Path, *, quick: bool = False, flights: list[int] | None = Non
     out.mkdir(parents=True, exist_ok=True)
     jobs = [{"flight": f, "frame_stride": cfg["frame_stride"], "scene_seed": cfg["scene_seed"],
              "base_snr_db": cfg["base_snr_db"], "cache_path": str(cache / f"camera_{key}_f{f:04d}.npz"),
-             "echo_keys": echo_keys, "max_offset_s": max_offset_s, "seed": int(cfg["seed"])} for f in flights]
+             "echo_keys": echo_keys, "max_offset_s": max_offset_s, "seed": int(cfg["seed"]),
+             "truths": closed_loop and f in cl_flights} for f in flights]
 
     if workers > 1:
         import multiprocessing
@@ -344,10 +572,17 @@ def run_study(out: Path, *, quick: bool = False, flights: list[int] | None = Non
             data = {"table": table, "truth_box": truth_box, "in_view": in_view, "beams": [], "snr_db": []}
             eval_jobs.append({"case": case, "data": data, "windows": win, "levels": levels,
                               "max_offset_s": max_offset_s})
-        results = list(tqdm(pool.map(evaluate_case, eval_jobs), total=len(eval_jobs), desc="evaluate cases",
-                            unit="case", disable=not progress, file=sys.stderr))
+        cl_jobs = closed_loop_jobs(the_cases, levels, per_flight, camera, cfg, max_offset_s,
+                                   cfg["frame_stride"] / scene_cfg.fps, cl_flights) if closed_loop else []
+        # the closed loop's (case, level) jobs first, the longest first: the pool stays busy to the end
+        results = list(tqdm(pool.map(_run_job, cl_jobs + eval_jobs), total=len(cl_jobs) + len(eval_jobs),
+                            desc="closed loop + evaluate cases", unit="job", disable=not progress, file=sys.stderr))
+        cl_cells, results = results[:len(cl_jobs)], results[len(cl_jobs):]
     t_eval = time.perf_counter() - t_start - t_sim
     paper = {name: ev.clean(m) for name, m, _ in results}
+    if closed_loop:
+        for name, cl in closed_loop_results(cl_cells).items():
+            paper[name]["closed_loop"] = ev.clean(cl)
     raws = {name: raw for name, _, raw in results}
     (out / "paper.json").write_text(json.dumps(paper, indent=2, allow_nan=False) + "\n")
 
@@ -372,6 +607,12 @@ def run_study(out: Path, *, quick: bool = False, flights: list[int] | None = Non
            "max_offset_s": max_offset_s, "seed": int(cfg["seed"]), "frame_stride": cfg["frame_stride"],
            "fps": float(scene_cfg.fps),
            "complexity_runs": runs, "coherence": buf.getvalue().strip().splitlines(),
+           "closed_loop": {"flights": cl_flights if closed_loop else [],
+                           "runs": len(cl_jobs) * len(CLOSED_LOOP_METHODS) * len(cl_flights),
+                           "methods": list(CLOSED_LOOP_METHODS) if closed_loop else [],
+                           "latency_ms": float(cfg["closed_loop_latency_ms"]),
+                           "frame_period_s": cfg["frame_stride"] / scene_cfg.fps,
+                           "case_parameters": {c.name: case_parameters(c, max_offset_s) for c in the_cases}},
            "seconds": {"simulate": round(t_sim, 1), "evaluate": round(t_eval, 1),
                        "total": round(time.perf_counter() - t_start, 1)}}
     write_report(paper, comp, run, out)
@@ -642,7 +883,51 @@ def write_report(paper: dict, comp: dict, run: dict, out: Path) -> None:
           f"Wall time: {run['seconds']['total']:.0f} s (simulation {run['seconds']['simulate']:.0f} s, evaluation "
           f"{run['seconds']['evaluate']:.0f} s) with {run['workers']} workers; camera cache "
           f"{run['camera_cache']['hits']} of {run['camera_cache']['flights']} flights.", ""]
+    if any("closed_loop" in paper[c] for c in cases):
+        L += closed_loop_report(paper, run)
     (out / "report.md").write_text("\n".join(L) + "\n")
+
+
+def closed_loop_report(paper: dict, run: dict) -> list[str]:
+    """Section H: per case, the closed loop of every level and method beside the paper's protocol (report.py's
+    table), the generated comparison of the two, and the orderings across cases."""
+    cl_run = run.get("closed_loop", {})
+    period = cl_run.get("frame_period_s")
+    flights = cl_run.get("flights", [])
+    intro = ("Each case also runs as a system (docs/paper.md, \"Two protocols\"), through the offline closed-loop "
+             f"engine on held-out flight{'s' if len(flights) != 1 else ''} {', '.join(map(str, flights))} "
+             f"({cl_run.get('runs', 0)} runs): every sample frame of the protocol, with its camera part and VSI, is a "
+             "sensing slot of bs_node's scheduler and slot core (tracker, physical dwells, Echo-only fallback, "
+             f"latency {fmt(cl_run.get('latency_ms'), 0)} ms), {fmt(period * 1e3 if period else None, 0)} ms apart, "
+             "with the case's transmit SNR, echo losses (per slot, bs_node's `echo_loss_rate`) and VSI/ESI offsets; "
+             "hierarchical-only searches hierarchically in every slot without vision. Closed-loop numbers, the "
+             "paper's protocol in brackets (search: V2EDA steering; track: the tracking overhead, for "
+             "hierarchical-only the 2.5 s of Table 2; RMSE: the complete windows; T_comm: MMFE tracking).")
+    L = ["## H. Closed loop beside the paper's protocol", "", intro, "",
+         closed_loop_cases_text(paper), ""]
+    for c, m in paper.items():
+        if "closed_loop" not in m:
+            continue
+        L += closed_loop_section(m, m["closed_loop"], f"### `{c}`")
+        L += [closed_loop_text(m, m["closed_loop"], "the complete 7-frame windows of snr0"), ""]
+    return L
+
+
+def closed_loop_cases_text(paper: dict) -> str:
+    """The orderings of the two protocols side by side over the (case, level) cells."""
+    order_cl, order_pp, track = [], [], []
+    for m in paper.values():
+        for by_method in m.get("closed_loop", {}).values():
+            order_cl.append(ordering_holds({k: (by_method.get(k) or {}).get("rmse_deg_fov", {}).get("az")
+                                            for k in ORDER_RMSE}, ORDER_RMSE))
+            order_pp.append(ordering_holds({k: m["rmse_deg"].get(k, {}).get("az") for k in ORDER_RMSE}, ORDER_RMSE))
+            track.append(ordering_holds({k: (by_method.get(k) or {}).get("track_beams") for k in ORDER_RMSE},
+                                        ORDER_RMSE))
+    (hc, nc), (hp, npp), (ht, nt) = _count(order_cl), _count(order_pp), _count(track)
+    return (f"The azimuth ordering MMFE < Echo-only < KF holds in {hc} of {nc} (case, level) cells of the closed loop "
+            f"(RMSE over the TRACK slots in the FoV window) and in {hp} of {npp} of the paper's protocol (its RMSE "
+            f"does not depend on the level); in closed-loop beams per TRACK slot the same ordering holds in {ht} of "
+            f"{nt} cells.")
 
 
 # --- CLI ----------------------------------------------------------------------------------------------
@@ -657,11 +942,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=int(cfg["workers"]))
     ap.add_argument("--complexity-runs", type=int, default=None)
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument("--no-closed-loop", action="store_true",
+                    help="the paper's protocol only (no closed-loop runs, no paper.json closed_loop keys)")
+    ap.add_argument("--closed-loop-flights", type=int, default=None,
+                    help=f"the closed loop on the first N flights (default: {cfg['quick_closed_loop_flights']} with "
+                    f"--quick, else {cfg['closed_loop_flights']}; config/study.yaml)")
     args = ap.parse_args(argv)
     if args.workers < 1:
         ap.error("--workers must be >= 1")
     res = run_study(args.out, quick=args.quick, flights=args.flights, cases=args.cases, workers=args.workers,
-                    complexity_runs=args.complexity_runs, progress=not args.quiet)
+                    complexity_runs=args.complexity_runs, progress=not args.quiet,
+                    closed_loop=not args.no_closed_loop, closed_loop_flights=args.closed_loop_flights)
     run, paper = res["run"], res["paper"]
     mm = {c: paper[c]["rmse_deg"].get("mmfe", {}) for c in paper}
     print(f"ccisac-paper: {len(run['flights'])} flights, {run['frames']} frames, {run['windows']} windows, "

@@ -10,9 +10,14 @@ What it does
       recorded VSI/ESI windows (``mmfe_windows(complete=False)``: the robustness paths included);
       V2EDA and its ablations on the recorded (detection box, crop); the geometric scan of every
       method's prediction and of the recorded VSI at each codebook level (``evaluation``).
+    * Measures the recorded closed loop itself (docs/paper.md, "Two protocols"): the ``engine.records.SlotRecord``
+      of every frame the BS decided on, joined by header stamp from the truth, VSI, ESI, MSI, beam and resources
+      topics (:func:`slot_records`), through ``closed_loop.closed_loop_metrics``:
+      ``metrics.json["closed_loop"]["s<level>"][method]`` for the level and the method the recording ran
+      (:func:`run_of`).
     * Writes ``DIR/metrics.json`` (no NaN: null), ``DIR/report.md`` (the paper's numbers of
-      docs/reference.md section 1, from ``paper_reference``, beside ours) and the PNG figures fig7, fig8, fig10,
-      fig11, latency.
+      docs/reference.md section 1, from ``paper_reference``, beside ours; the closed loop beside the paper's
+      protocol) and the PNG figures fig7, fig8, fig10, fig11, latency.
 
 ``source``: ``"deepsense"`` when every truth stamp of every file is below one day in nanoseconds
 (the DeepSense importer stamps rows with the time of day since 00:00 UTC; the live graph stamps
@@ -35,7 +40,16 @@ import numpy as np
 from ccisac_msgs_py.types import Method
 
 # The sections of the report, shared with ccisac-paper, print the paper's numbers (paper_reference) beside ours.
-from .report import comm_section, fmt, hit_rate_section, rmse_section, steering_section, tracking_section
+from .report import (
+    closed_loop_section,
+    closed_loop_text,
+    comm_section,
+    fmt,
+    hit_rate_section,
+    rmse_section,
+    steering_section,
+    tracking_section,
+)
 
 #: Offset between the flight ids of successive input files.
 FLIGHT_ID_STRIDE = 1_000_000
@@ -78,14 +92,81 @@ def read_recording(path: Path, allow_partial: bool, flight_offset: int = 0) -> d
     if not path.is_file():
         raise EvalInputError(f"{path}: no such file")
     try:
-        by_topic, rejected = decode_recording(path, (topics.BEAM,), strict=False, allow_partial=allow_partial,
-                                              report=report, on_message=collect)
+        by_topic, rejected = decode_recording(path, (topics.BEAM, topics.MSI, topics.RESOURCES), strict=False,
+                                              allow_partial=allow_partial, report=report, on_message=collect)
     except McapReadError as exc:
         raise EvalInputError(str(exc)) from None
     table, extra = pair_frames(by_topic, flight_offset)
+    slots, bad = slot_records(by_topic, flight_offset)
     return {"table": table, "truth_box": extra["truth_box"], "in_view": extra["in_view"], "beams": beams,
-            "snr_db": snr_db, "partial": report.partial, "error": report.error, "rejected": rejected,
-            "frames": len(table)}
+            "snr_db": snr_db, "partial": report.partial, "error": report.error, "rejected": rejected + bad,
+            "frames": len(table), "run": run_of(slots)}
+
+
+def slot_records(by_topic: dict, flight_offset: int = 0) -> tuple[list, int]:
+    """The closed loop of a recording: one ``engine.records.SlotRecord`` per frame the BS decided on, in stamp
+    order, joined by header stamp (the frame's capture time) from the truth (Odometry + camera record), the
+    VSI (None where none was recorded), and the ESI, MSI, beam and resources of bs_node. A frame that lacks
+    one of bs_node's four records or the truth is no slot. Returns (records, truths that violate the contract
+    once joined with their camera record: counted as rejected)."""
+    from dataclasses import replace
+
+    from ccisac_msgs_py import topics
+    from ccisac_msgs_py.types import ContractError
+
+    from ..engine.records import SlotRecord
+
+    truth, cam = by_topic[topics.TRUTH.name], by_topic[topics.TRUTH_CAMERA.name]
+    parts = [by_topic[t.name] for t in (topics.ESI, topics.MSI, topics.BEAM, topics.RESOURCES)]
+    vsis = by_topic[topics.VSI.name]
+    out, bad = [], 0
+    for s in sorted(set(truth).intersection(cam, *parts)):
+        c = cam[s]
+        try:
+            u = replace(truth[s], in_view=c["in_view"] > 0.5, box_xywh=(c["x_c"], c["y_c"], c["w"], c["h"]),
+                        visible_fraction=c["visible_fraction"], flight_id=int(c["flight_id"]) + flight_offset,
+                        frame_index=int(c["frame_index"]))
+        except (ContractError, KeyError):
+            bad += 1
+            continue
+        esi, msi, beam, res = (p[s] for p in parts)
+        out.append(SlotRecord(s, u.frame_index, u, vsis.get(s), esi, msi, beam, res))
+    return out, bad
+
+
+def run_of(slots: list) -> dict:
+    """What a recording's closed loop ran: the codebook ``level`` (the beam records' most common level), the
+    ``method`` (the most common ``MSI.method`` of the TRACK slots whose MSI did not fall back: the configured
+    predictor, as a fallback MSI says Echo-only and a search MSI Vision-only; ``"unknown"`` without such a
+    slot), the ``frame_period_s`` (the median step between the slots of a flight, 1 / fps) and the records."""
+    from collections import Counter
+
+    from ccisac_msgs_py.types import Phase
+
+    levels = Counter(r.beam.level for r in slots)
+    methods = Counter(r.msi.method for r in slots if r.beam.phase is Phase.TRACK and r.msi.valid and not r.msi.fallback)
+    steps = [(b.stamp_ns - a.stamp_ns) / 1e9 for a, b in zip(slots, slots[1:])
+             if a.truth.flight_id == b.truth.flight_id and b.stamp_ns > a.stamp_ns]
+    return {"level": levels.most_common(1)[0][0] if levels else None,
+            "method": methods.most_common(1)[0][0].cli_name if methods else "unknown",
+            "frame_period_s": float(np.median(steps)) if steps else None, "records": slots}
+
+
+def closed_loop_of_runs(runs: list[dict]) -> dict:
+    """``metrics.json["closed_loop"]``: ``s<level>`` -> method -> ``closed_loop.closed_loop_metrics`` of the
+    runs (:func:`run_of`) that ran at that level with that method (several recordings of one configuration
+    are pooled; their frame period is the median of theirs). Empty when no recording has a slot."""
+    from .closed_loop import closed_loop_metrics
+
+    groups: dict[tuple[int, str], list[dict]] = {}
+    for r in runs:
+        if r["level"] is not None and r["frame_period_s"]:
+            groups.setdefault((r["level"], r["method"]), []).append(r)
+    out: dict = {}
+    for (level, method), rs in sorted(groups.items()):
+        period = float(np.median([r["frame_period_s"] for r in rs]))
+        out.setdefault(f"s{level}", {})[method] = closed_loop_metrics([x for r in rs for x in r["records"]], period)
+    return out
 
 
 def read_all(paths: list[Path], allow_partial: bool) -> dict:
@@ -103,6 +184,7 @@ def read_all(paths: list[Path], allow_partial: bool) -> dict:
         "partial": any(p["partial"] for p in parts),
         "errors": [p["error"] for p in parts if p["error"]],
         "rejected": sum(p["rejected"] for p in parts),
+        "runs": [p["run"] for p in parts],
     }
 
 
@@ -290,6 +372,14 @@ def write_report(m: dict, out: Path, inputs: list[Path], partial: bool, errors: 
           f"Live latency capture -> beam decision (recorder receive time, {lat['n']} decisions): p50 "
           f"{fmt(lat['p50'], 1)} ms, p90 {fmt(lat['p90'], 1)} ms, p99 {fmt(lat['p99'], 1)} ms, "
           f"max {fmt(lat['max'], 1)} ms.", ""] + comm_section(m)
+    if "closed_loop" in m:
+        L += [""] + closed_loop_section(m, m["closed_loop"], "## Closed loop of the recorded run beside the paper's "
+                                        "protocol") + [
+            "The recorded run's own slots (`closed_loop`: the beams bs_node illuminated, its physical hits, losses "
+            "and re-searches, every frame; docs/paper.md, \"Two protocols\"), beside the paper-protocol numbers "
+            "above in brackets (each estimator re-run offline on the recorded windows, geometric hits). "
+            + closed_loop_text(m, m["closed_loop"], "every recorded 7-frame window whose current truth lies in the FoV "
+                               "window")]
     L += ["", "## What matches and what does not", "", _verdict(m), ""]
     (out / "report.md").write_text("\n".join(L) + "\n")
 
@@ -431,6 +521,8 @@ def main(argv: list[str] | None = None) -> int:
     metrics, raw = evaluate(data, args.levels)
     metrics.update({"partial": data["partial"], "read_errors": data["errors"], "rejected_messages": data["rejected"],
                     "inputs": [str(p) for p in args.inputs]})
+    # the recorded closed loop: level -> the method that ran -> closed_loop.closed_loop_metrics (docs/paper.md)
+    metrics["closed_loop"] = closed_loop_of_runs(data["runs"])
     args.out.mkdir(parents=True, exist_ok=True)
     # recovery per fault window (docs/reliability.md, ccisac_bringup.study.recovery): only when faults are recorded
     from .recovery import recovery_from_recordings, report_lines
@@ -456,4 +548,5 @@ if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
 
 
-__all__ = ["main", "evaluate", "read_recording", "read_all", "box_iou", "clean"]
+__all__ = ["main", "evaluate", "read_recording", "read_all", "box_iou", "clean", "slot_records", "run_of",
+           "closed_loop_of_runs"]

@@ -102,5 +102,102 @@ def comm_section(m: dict) -> list[str]:
     return L
 
 
+# --- the closed loop beside the paper's protocol (``closed_loop.closed_loop_metrics``; docs/paper.md) ---------
+
+#: The closed-loop method without vision: hierarchical search in every slot (docs/paper.md, "Two protocols").
+HIERARCHICAL_ONLY = "hierarchical-only"
+
+
+def _protocol_track_beams(m: dict, level_key: str, method: str):
+    """The paper protocol's beams per tracking slot of ``method`` at ``level_key`` (hierarchical-only: the
+    hierarchical baseline of Table 2)."""
+    if method == HIERARCHICAL_ONLY:
+        return (m.get("steering_overhead", {}).get(level_key) or {}).get("hierarchical")
+    return (m.get("tracking_overhead", {}).get(method) or {}).get(level_key)
+
+
+def _protocol_t_comm(m: dict, level_key: str, method: str):
+    c = (m.get("comm_time_ms", {}).get(level_key) or {}).get("tracking_mmfe") if method == "mmfe" else None
+    return (c or {}).get("paper", {}).get("t_comm_ms")
+
+
+def closed_loop_section(m: dict, cl: dict, title: str = "## Closed loop beside the paper's protocol") -> list[str]:
+    """The closed-loop metrics ``cl`` (``s<level>`` -> method -> ``closed_loop_metrics``) beside the paper-protocol
+    numbers of the metrics dict ``m`` (``recording.evaluate``) in brackets: steering for search, the tracking
+    overhead for tracking, the RMSE of its windows beside the closed loop's over the TRACK slots in the FoV window
+    (then over all of them), T_comm of MMFE tracking."""
+    L = [title, ""]
+    if not cl:
+        return L + ["No closed-loop slot (no beam decision with its ESI, MSI and resources at a truth stamp).", ""]
+    L += ["| s | method | slots | in track | losses / min | reacquire p50 / p95 [ms] | search beams (protocol) | "
+          "track beams (protocol) | az / el RMSE in FoV [deg] (protocol) | az / el RMSE all [deg] | "
+          "T_comm [ms] (protocol) | Echo-only fallback |",
+          "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for key, by_method in cl.items():
+        steer = (m.get("steering_overhead", {}).get(key) or {}).get("v2eda")
+        for method, c in by_method.items():
+            r, ra, pr = c["rmse_deg_fov"], c["rmse_deg"], m.get("rmse_deg", {}).get(method, {})
+            L.append(f"| {key[1:]} | {method} | {c['counts']['slots']} | {fmt(c['track_fraction'], 3)} | "
+                     f"{fmt(c['losses_per_min'], 1)} | "
+                     f"{fmt(c['reacquire_ms_p50'], 0)} / {fmt(c['reacquire_ms_p95'], 0)} | "
+                     f"{fmt(c['search_beams'], 2)} ({fmt(None if method == HIERARCHICAL_ONLY else steer, 2)}) | "
+                     f"{fmt(c['track_beams'], 2)} ({fmt(_protocol_track_beams(m, key, method), 2)}) | "
+                     f"{fmt(r['az'], 3)} / {fmt(r['el'], 3)} ({fmt(pr.get('az'), 3)} / {fmt(pr.get('el'), 3)}) | "
+                     f"{fmt(ra['az'], 3)} / {fmt(ra['el'], 3)} | "
+                     f"{fmt(c['t_comm_ms'], 3)} ({fmt(_protocol_t_comm(m, key, method), 3)}) | "
+                     f"{fmt(c['fallback_fraction'], 3)} |")
+    return L + [""]
+
+
+def _span(values, nd: int = 2) -> str:
+    """``lo .. hi`` of ``values`` (one number when they agree), :data:`MISSING` when empty."""
+    if not values:
+        return MISSING
+    lo, hi = fmt(min(values), nd), fmt(max(values), nd)
+    return lo if lo == hi else f"{lo} .. {hi}"
+
+
+def closed_loop_text(m: dict, cl: dict, protocol_windows: str = "the complete windows") -> str:
+    """What differs between the closed loop ``cl`` and the paper's protocol ``m``, and why, from the numbers.
+    ``protocol_windows``: which windows the protocol's RMSE is over (the tool's own)."""
+    cells = [(key, method, c) for key, by_method in cl.items() for method, c in by_method.items()]
+    if not cells:
+        return "No closed-loop run to compare."
+    ratios = [c["track_beams"] / p for key, method, c in cells
+              if c["track_beams"] is not None and (p := _protocol_track_beams(m, key, method))]
+    pooled = lambda name: [c[name] for _, _, c in cells if c.get(name) is not None]  # noqa: E731
+    tracked = [(method, c) for _, method, c in cells if method != HIERARCHICAL_ONLY]
+    hier = [c["counts"]["hierarchical_slots"] / c["counts"]["slots"] for _, c in tracked if c["counts"]["slots"]]
+    rmse = [(c["rmse_deg_fov"]["az"], pr["az"]) for method, c in tracked
+            if c["rmse_deg_fov"].get("az") is not None and (pr := m.get("rmse_deg", {}).get(method, {})).get("az")]
+    outside = [1.0 - c["counts"]["track_slots_in_fov"] / c["rmse_deg"]["n"] for _, c in tracked if c["rmse_deg"]["n"]]
+    grow = [c["rmse_deg"]["az"] / c["rmse_deg_fov"]["az"] for _, c in tracked
+            if c["rmse_deg"].get("az") is not None and c["rmse_deg_fov"].get("az")]
+    cells_txt = f"{len(cells)} (level, method) cell" + ("s" if len(cells) > 1 else "")
+    txt = [f"Over {cells_txt}, a closed-loop TRACK slot scans {_span(ratios)} times the beams the paper's "
+           "protocol charges a tracking slot"
+           + (f", and the closed-loop azimuth RMSE over the TRACK slots in the FoV window is "
+              f"{_span([a / b for a, b in rmse])} times the protocol's." if rmse else ".")]
+    txt.append("The protocol scores every window alone, on a history of echoes from the beam that contains the truth, "
+               "so a miss costs that slot's scan and nothing after it. In the closed loop the UAV is in track in "
+               f"{_span(pooled('track_fraction'), 3)} of the frames and is lost {_span(pooled('losses_per_min'), 1)} "
+               f"times per minute; each loss costs the re-scan of the LOST slots ({_span(pooled('lost_beams'), 1)} "
+               f"beams) and a search ({_span(pooled('search_beams'), 1)} beams per SEARCH slot) the protocol never "
+               f"pays, and the history then holds the gaps of the lost echoes.")
+    txt.append("Its hits are physical (CFAR detection and the angle gate of the dwell, Sec. III-B): a dwell on the "
+               "UAV's beam can miss at a low SNR and a neighbouring beam can pass the gate; "
+               f"{_span(hier, 3)} of the slots of the trackers end in the hierarchical fallback. The protocol's hit "
+               "is the truth's cell.")
+    txt.append(f"Vision is missing in {_span(pooled('vision_gap_fraction'), 3)} of the slots, and "
+               f"{_span(pooled('fallback_fraction'), 3)} of the TRACK slots run the Echo-only fallback (Sec. V-B).")
+    txt.append(f"The protocol's RMSE is over {protocol_windows}; the closed loop keeps tracking on its echoes where "
+               f"the protocol stops, and {_span(outside, 3)} of its TRACK slots have the UAV outside the camera's FoV "
+               "window, where the learned predictors (and the Echo-only fallback's learned model) run on angles "
+               "outside the window they normalise to and were trained in: over every TRACK slot the azimuth RMSE is "
+               f"{_span(grow)} times that inside the window. T_comm counts every slot, the search and lost slots "
+               "too.")
+    return " ".join(txt)
+
+
 __all__ = ["MISSING", "fmt", "delta", "steering_section", "hit_rate_section", "tracking_section", "rmse_section",
-           "comm_section"]
+           "comm_section", "HIERARCHICAL_ONLY", "closed_loop_section", "closed_loop_text"]
