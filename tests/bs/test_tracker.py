@@ -130,3 +130,29 @@ def test_sync_offsets_lie_in_their_intervals():
         assert lo <= min(d) and max(d) <= hi
     with pytest.raises(ValueError, match="sync offset mode"):
         sync_offset_s("sideways", t, rng)
+
+
+def test_a_prediction_past_the_zenith_still_steers_the_beam_it_names():
+    """A predictor that extrapolates past phi = 90 deg (the KF near the zenith) names a beam all the same: the
+    tracker turns it into a real direction with the same spatial frequencies (eq. (6)) instead of failing on
+    the MSI's contract (a study run of the KF at s = 6 once raised ContractError here)."""
+    theta, phi = math.radians(130.0), math.radians(88.0)  # the UAV almost overhead
+
+    class PastZenith(ScriptedPredictor):
+        def predict_one(self, vh, eh, vnow):
+            return theta + math.pi, math.pi - phi, Method.KF, False, True  # the same direction, phi > 90 deg
+
+    tr = CcIsacTracker(TrackerConfig(level=4), PastZenith())
+    tr.step(1, vsi(1, theta, phi), illuminator(theta, phi))
+    out = tr.step(2, vsi(2, theta, phi), illuminator(theta, phi))
+    assert out.msi.valid and abs(out.msi.phi_rad) <= math.pi / 2 and 0 <= out.msi.theta_rad < 2 * math.pi
+    psi = frames.spatial_frequencies(out.msi.theta_rad, out.msi.phi_rad)
+    assert all(math.isclose(a, b, abs_tol=1e-9) for a, b in zip(psi, frames.spatial_frequencies(theta, phi)))
+    assert out.beam.hit and out.beam.beams_scanned == 1  # the predicted beam holds the UAV
+
+
+def test_physical_direction_keeps_a_direction_in_the_domain_bit_for_bit():
+    for t, f in ((THETA, PHI), (0.0, -math.pi / 2), (6.28, math.pi / 2)):
+        assert frames.physical_direction(t, f) == (t, f)
+    t, f = frames.physical_direction(-0.5, 0.2)
+    assert math.isclose(t, 2 * math.pi - 0.5) and f == 0.2

@@ -28,6 +28,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from ccisac_msgs_py import frames
 from ccisac_msgs_py.types import ESI, MSI, VSI, BeamDecision, Method, Phase, ScanStage, SlotResources
 
 from .codebook import Beam
@@ -148,7 +149,8 @@ class CcIsacTracker:
         elif self.phase in (Phase.TRACK, Phase.LOST) and self.history:
             vh, eh = self._padded_history()
             theta, phi, method, fallback, valid = self.predictor.predict_one(vh, eh, vsi)
-            if valid:
+            if valid:  # an extrapolation past the zenith still names a beam: as a real direction (eq. (6))
+                theta, phi = frames.physical_direction(theta, phi)
                 msi = MSI(stamp_ns, True, method, theta, phi, fallback)
                 result = scan_around_angles(theta, phi, self.cfg.level, illuminate)
 

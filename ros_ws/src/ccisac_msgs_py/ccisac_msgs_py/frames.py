@@ -195,6 +195,24 @@ def angles_from_spatial_frequencies(psi_h, psi_v):
     return wrap_bearing(theta), phi
 
 
+def physical_direction(theta_rad: float, phi_rad: float) -> tuple[float, float]:
+    """A predicted ``(theta, phi)`` [rad] as a real direction with the same spatial frequencies (eq. (6)).
+
+    A predictor that extrapolates (the KF, a learned head near the zenith) can return an elevation past
+    +-pi/2 or a bearing outside ``[0, 2 pi)``. The array sees only ``(psi_h, psi_v)``, so such a prediction
+    names a beam all the same: the bearing is wrapped, and an elevation past +-pi/2 is mapped through eq. (6)
+    and back (:func:`angles_from_spatial_frequencies`: the southern branch), which keeps the beam and gives
+    angles the contract accepts. A direction already in the domain is returned unchanged (bit for bit).
+    """
+    theta, phi = float(theta_rad), float(phi_rad)
+    if not 0.0 <= theta < 2.0 * math.pi:
+        theta = float(wrap_bearing(theta))
+    if abs(phi) > math.pi / 2:
+        t, f = angles_from_spatial_frequencies(*spatial_frequencies(theta, phi))
+        theta, phi = float(t), float(f)
+    return theta, phi
+
+
 def normalise_angles(theta_rad, phi_rad, window: AngleWindow = FOV_WINDOW):
     """BS angles [rad] -> model units ``(a, b)`` in ``[0, 1]`` over ``window`` (inverse of eqs. (26)-(27))."""
     a = (np.asarray(theta_rad, dtype=float) - window.theta_min_rad) / window.theta_span_rad
