@@ -93,6 +93,35 @@ def test_bs_node_callbacks_survive_anything_and_keep_tracking(ros_context):
         node.destroy_node()
 
 
+def test_bs_node_counts_a_failed_slot_and_decides_the_next_one(ros_context):
+    """A slot whose core raises (a bug, a predictor's output the contract refuses) is counted and logged; the
+    node keeps deciding the frames after it."""
+    from ccisac_bs.bs_node import NODE_CLASS
+
+    node = NODE_CLASS({"codebook.level": 4}, context=ros_context)
+    try:
+        run, calls = node.slot_core.run, []
+
+        def flaky(slot):
+            calls.append(slot.stamp_ns)
+            if len(calls) == 2:
+                raise ValueError("a broken slot")
+            return run(slot)
+
+        node.slot_core.run = flaky
+        theta, phi, d = math.radians(128.0), math.radians(42.0), 100.0
+        base = 2**31 * 1_000_000_000
+        for k in range(4):
+            stamp = base + k * 33_333_333
+            truth = UAVTruth(stamp, tuple(frames.bs_polar_to_enu(theta, phi, d)), (0.0, 0.0, 0.0))
+            node._on_truth(convert.truth_to_msgs(truth)[0])
+            node._on_vsi(convert.vsi_to_msg(VSI(stamp, True, theta, phi, 0.9)))
+        c = node.diag.counters
+        assert len(calls) == 4 and c["slot_errors"] == 1 and c["slots"] == 3
+    finally:
+        node.destroy_node()
+
+
 def test_v2eda_node_callbacks_survive_anything(ros_context):
     from ccisac_bs.v2eda_node import NODE_CLASS
 

@@ -141,7 +141,13 @@ class BsNode(Node):
     # --- slots ----------------------------------------------------------------------------------------
     def _slot(self, slot: Slot) -> None:
         t0 = time.perf_counter()
-        run = self.slot_core.run(slot)  # faults, offsets, echo loss, the tracker's scan (slot_physics)
+        try:
+            run = self.slot_core.run(slot)  # faults, offsets, echo loss, the tracker's scan (slot_physics)
+        except Exception as exc:  # noqa: BLE001 - one failed slot must not stop the BS (docs/reliability.md)
+            self.diag.count("slot_errors")
+            self.guard.rlog.warn("slot", f"slot of frame {slot.stamp_ns} ns failed ({type(exc).__name__}: {exc}); "
+                                 "no decision for this frame")
+            return
         out = run.outcome
         self.pubs[topics.ESI.name].publish(convert.esi_to_msg(out.esi))
         self.pubs[topics.MSI.name].publish(convert.msi_to_msg(out.msi))
