@@ -109,7 +109,10 @@ def test_stop_escalates_to_sigkill_for_a_node_that_ignores_sigint(tmp_path, monk
 @pytest.mark.slow
 def test_single_process_runs_the_whole_graph_on_one_executor(tmp_path):
     out = tmp_path / "sp"
-    r = run_launch("--single-process", "--duration", "2", "--fps", "10", "--out", str(out), timeout=120)
+    # lockstep: every frame is decided before the next one is captured, so the count below does not depend on
+    # how fast this host runs five nodes on one executor (in wall mode a loaded host leaves late slots unrecorded)
+    r = run_launch("--single-process", "--clock", "lockstep", "--duration", "2", "--fps", "10", "--out", str(out),
+                   timeout=120)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames"] == 20  # the flight ended the run, not the clock
