@@ -28,13 +28,16 @@ from .types import ContractError, Phase
 
 
 def json_safe(obj):
-    """``obj`` with every non-finite float (NaN, +-inf) replaced by None, recursively through dicts, lists
-    and tuples (tuples become lists): JSON has no NaN, so figures without data (e.g. the latency of a
-    run with no beam decisions) are written as null."""
-    if isinstance(obj, (float, np.floating)) and not math.isfinite(obj):
-        return None
+    """``obj`` ready for ``json.dumps``, recursively through dicts, lists and tuples (tuples become lists):
+    every non-finite float (NaN, +-inf) becomes None (JSON has no NaN, so figures without data, e.g. the
+    latency of a run with no beam decisions, are written as null), numpy scalars become Python numbers and
+    dict keys strings (which ``json.dumps`` would reject or rename)."""
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, (np.integer, np.bool_)):
+        return obj.item()
     if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
+        return {str(k): json_safe(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
         return [json_safe(v) for v in obj]
     return obj

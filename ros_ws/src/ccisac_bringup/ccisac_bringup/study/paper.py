@@ -400,7 +400,7 @@ def engine_overrides(case_params: dict, level: int, method: str, seed: int, n_fr
 
 
 def run_closed_loop(frames: tuple[list, list], case_params: dict, level: int, method: str, seed: int = 0,
-                    frame_period_s: float = 0.1) -> list:
+                    frame_period_s: float = 0.1, latency_ms: float | None = None) -> list:
     """One closed-loop run of a flight through the offline engine (``ccisac_bringup.engine.closed_loop``,
     imported here): ``engine.records.SlotRecord`` per frame, in frame order.
 
@@ -413,7 +413,7 @@ def run_closed_loop(frames: tuple[list, list], case_params: dict, level: int, me
 
     camera_frames, vsis = frames
     params = engine.engine_parameters(engine_overrides(case_params, level, method, seed, len(camera_frames),
-                                                       frame_period_s))
+                                                       frame_period_s, latency_ms))
     if engine.run_length(params["scene_node"]) != len(camera_frames):
         raise ValueError(f"frame_period_s {frame_period_s}: the engine's run length differs from "
                          f"{len(camera_frames)} frames")
@@ -427,7 +427,7 @@ def closed_loop_job(job: dict) -> tuple[str, str, dict]:
     """One (case, level) of the closed loop (runs in a worker): every method of ``job["methods"]`` on every
     flight of ``job["frames"]`` (flight -> :func:`closed_loop_frames`), pooled per method ->
     ``(case, "s<level>", method -> closed_loop_metrics)``. ``job``: case, case_params, level, methods, frames,
-    seed, frame_period_s."""
+    seed, frame_period_s, latency_ms (absent: config/study.yaml)."""
     from .closed_loop import closed_loop_metrics
 
     level, params = int(job["level"]), job["case_params"]
@@ -436,7 +436,8 @@ def closed_loop_job(job: dict) -> tuple[str, str, dict]:
         records = []
         for flight, frames in job["frames"].items():
             records += run_closed_loop(frames, params, level, method,
-                                       closed_loop_seed(job["seed"], flight, level, params), job["frame_period_s"])
+                                       closed_loop_seed(job["seed"], flight, level, params), job["frame_period_s"],
+                                       job.get("latency_ms"))
         out[method] = closed_loop_metrics(records, job["frame_period_s"])
     return job["case"], f"s{level}", out
 
@@ -466,7 +467,7 @@ def closed_loop_jobs(the_cases, levels, per_flight: list[dict], camera, cfg: dic
             frames[int(r["flight"])] = closed_loop_frames(r["truths"], camera, rows)
     return [{"kind": "closed_loop", "case": case.name, "case_params": case_parameters(case, max_offset_s),
              "level": int(s), "methods": CLOSED_LOOP_METHODS, "frames": frames, "seed": int(cfg["seed"]),
-             "frame_period_s": float(frame_period_s)}
+             "frame_period_s": float(frame_period_s), "latency_ms": float(cfg["closed_loop_latency_ms"])}
             for s in sorted(levels, reverse=True) for case in the_cases]
 
 

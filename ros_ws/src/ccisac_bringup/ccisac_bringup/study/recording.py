@@ -321,23 +321,10 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
 
 
 def clean(x):
-    """JSON-ready: NaN / inf -> None (``ccisac_msgs_py.summary.json_safe``) after numpy scalars -> Python and
-    dict keys -> str, recursively (json_safe leaves those two, which ``json.dumps`` rejects or renames)."""
+    """JSON-ready (``ccisac_msgs_py.summary.json_safe``: NaN / inf -> None, numpy scalars -> Python, keys -> str)."""
     from ccisac_msgs_py.summary import json_safe
 
-    return json_safe(_plain(x))
-
-
-def _plain(x):
-    if isinstance(x, dict):
-        return {str(k): _plain(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_plain(v) for v in x]
-    if isinstance(x, (np.integer, np.bool_)):
-        return x.item()
-    if isinstance(x, np.floating):
-        return float(x)
-    return x
+    return json_safe(x)
 
 
 def __getattr__(name: str):
