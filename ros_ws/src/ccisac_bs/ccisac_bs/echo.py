@@ -156,6 +156,16 @@ class EchoTarget:
         return cls(float(psi_h), float(psi_v), float(d), float(v))
 
     @classmethod
+    def many_from_enu(cls, positions_enu_m, velocity_enu_mps) -> list[EchoTarget]:
+        """:meth:`from_enu` of each row of ``positions_enu_m`` (B, 3) [m] with one velocity (3,) [m/s], computed
+        as arrays (elementwise: the values of ``B`` :meth:`from_enu` calls)."""
+        p = np.asarray(positions_enu_m, dtype=float)
+        theta, phi, d = frames.enu_to_bs_polar(p)
+        psi_h, psi_v = frames.spatial_frequencies(theta, phi)
+        v = frames.radial_velocity(p, np.broadcast_to(np.asarray(velocity_enu_mps, dtype=float), p.shape))
+        return [cls(float(a), float(b), float(c), float(e)) for a, b, c, e in zip(psi_h, psi_v, d, v)]
+
+    @classmethod
     def from_truth(cls, truth) -> EchoTarget:
         """From a ``ccisac_msgs_py.types.UAVTruth``."""
         return cls.from_enu(truth.position_enu_m, truth.velocity_enu_mps)
@@ -430,3 +440,154 @@ def snapshot_post_snr(target: EchoTarget, beam: Beam, cfg: EchoConfig) -> float:
     alpha = element_amplitude(cfg, target.range_m, beam.gain(target.psi_h_rad, target.psi_v_rad))
     m = cfg.rx_elements_h * cfg.rx_elements_v
     return float(m * cfg.chirps_per_dwell * abs(alpha * tone) ** 2 / (noise_variance(cfg) * HANN_NOISE_FACTOR * n_s))
+
+
+# ---- the fast path for a batch of beams ------------------------------------------------------
+@dataclass
+class FastBatch:
+    """:func:`synthesize_fast` of ``B`` dwells (one target and one beam each, all beams of one level), in order.
+
+    The draws from the generator are those of ``B`` :func:`synthesize_fast` calls in a row (target phase,
+    range-bin noise, outside false alarms, per dwell); what follows them is computed for the whole batch with
+    a leading beam axis: the same operations on the same values as the per-beam path, element by element
+    (tests/bs/test_dwell_batch.py). ``states[i]``: the generator's state after dwell ``i``'s draws, so a caller
+    can give back the draws of the dwells after ``i`` (a dwell that detects draws its snapshots next).
+
+    Shapes: ``cells`` / ``power`` ``(B, n_rows, N_c)`` (rows = absolute range bins ``k0[i] ..``); ``noise_rows``
+    ``(B, n_rows, N_c)`` (synthesize_fast's ``noise_rows`` transposed); ``tone`` ``(B, n_rows)``; ``slow``
+    ``(B, N_c)``; ``alpha`` ``(B,)`` complex amplitudes.
+    """
+
+    targets: list
+    beams: list
+    k0: np.ndarray
+    cells: np.ndarray
+    power: np.ndarray
+    noise_rows: np.ndarray
+    tone: np.ndarray
+    slow: np.ndarray
+    alpha: np.ndarray
+    outside_false_alarms: list
+    states: list
+    half_r: int
+    n_rows: int
+    noise_cell_power: float
+    var_bin: float
+
+    def __len__(self) -> int:
+        return len(self.beams)
+
+    def rd_data(self, i: int, cfg: EchoConfig, rng: np.random.Generator) -> RangeDopplerData:
+        """Dwell ``i`` as the :class:`RangeDopplerData` of :func:`synthesize_fast` (its snapshots draw from ``rng``)."""
+        return RangeDopplerData(cells=self.cells[i], k0=int(self.k0[i]), eval_rows=slice(self.half_r,
+                                self.n_rows - self.half_r), full_map=False, noise_cell_power=self.noise_cell_power,
+                                snapshot_fn=lambda k: self.snapshots(i, k, cfg, rng),
+                                outside_false_alarms=self.outside_false_alarms[i])
+
+    def snapshots(self, i: int, k: int, cfg: EchoConfig, rng: np.random.Generator) -> np.ndarray:
+        """Per-element range-bin outputs of dwell ``i`` at absolute bin ``k``, ``(N_c, N_rh, N_rv)`` (the
+        snapshot draw of :func:`synthesize_fast`)."""
+        n_c = cfg.chirps_per_dwell
+        n_r = cfg.rx_elements_h * cfg.rx_elements_v
+        g = _cn(rng, (n_c, n_r), self.var_bin)
+        row = k - int(self.k0[i])
+        if 0 <= row < self.n_rows:
+            t = self.targets[i]
+            w_flat = _rx_combiner_flat(self.beams[i], cfg)
+            sp = (np.exp(1j * t.psi_h_rad * np.arange(cfg.rx_elements_h))[:, None]
+                  * np.exp(1j * t.psi_v_rad * np.arange(cfg.rx_elements_v))[None, :]).reshape(-1)
+            proj = np.einsum("cm,m->c", g, w_flat.conj())
+            g += (self.noise_rows[i, row] - proj)[:, None] * w_flat[None, :]
+            g += self.alpha[i] * self.tone[i, row] * self.slow[i][:, None] * sp[None, :]
+        return g.reshape(n_c, cfg.rx_elements_h, cfg.rx_elements_v)
+
+
+@functools.lru_cache(maxsize=16)
+def _periodic_hann_ro(n: int) -> np.ndarray:
+    w = periodic_hann(n)
+    w.flags.writeable = False
+    return w
+
+
+def synthesize_fast_batch(targets, beams, cfg: EchoConfig, rcfg: RadarConfig, rng: np.random.Generator,
+                          keep_states: bool = True) -> FastBatch:
+    """:func:`synthesize_fast` of every ``(targets[i], beams[i])`` in order (:class:`FastBatch`); the beams
+    share one level. ``keep_states``: record the generator's state after each dwell's draws."""
+    b = len(beams)
+    if b == 0 or len(targets) != b:
+        raise ValueError(f"synthesize_fast_batch: expected as many targets as beams (>= 1), got {len(targets)}, {b}")
+    level = beams[0].level
+    if any(x.level != level for x in beams):
+        raise ValueError("synthesize_fast_batch: the beams of a batch share one level")
+    fm = FmcwParams(cfg)
+    n_c, n_s = cfg.chirps_per_dwell, cfg.samples_per_chirp
+    psi_h = np.array([t.psi_h_rad for t in targets])
+    psi_v = np.array([t.psi_v_rad for t in targets])
+    d = np.array([t.range_m for t in targets])
+    mu = fm.doppler_hz(np.array([t.radial_velocity_mps for t in targets]))
+    nu_r = fm.range_bin(d, mu)
+    half_r, _ = cfar_half_extent(rcfg)
+    margin = FAST_SEARCH_HALF_BINS + half_r
+    k_center = np.array([int(round(float(x))) for x in nu_r])
+    k0 = k_center - margin
+    n_rows = 2 * margin + 1
+    k = (k0[:, None] + np.arange(n_rows)[None, :]).astype(float)  # (B, n_rows): k_abs[1:-1] of each dwell
+    # _hann_dft_of_tone(k, nu, n_s, +1) of every dwell in one call: the three Dirichlet sums stacked
+    x = 1.0 * (k - nu_r[:, None])
+    dsum = _dirichlet_sum(np.stack([x, x + 1.0, x - 1.0]), n_s)
+    tone = 0.5 * dsum[0] - 0.25 * dsum[1] - 0.25 * dsum[2]
+
+    sigma2 = noise_variance(cfg)
+    var_bin = sigma2 * HANN_NOISE_FACTOR * n_s
+    n = array_side(level)
+    centres = np.array([x.center_psi for x in beams])  # (B, 2)
+    # Beam.gain and rx_combiner_gain of every dwell: the ULA kernels as arrays (elementwise ufuncs), their
+    # complex products as scalars, as the per-beam path forms them (numpy's vectorised complex multiply
+    # rounds differently from its scalar one).
+    g_h, g_v = ula_inner(psi_h, centres[:, 0], n), ula_inner(psi_v, centres[:, 1], n)
+    n_h, n_v = min(cfg.rx_elements_h, n), min(cfg.rx_elements_v, n)
+    n_r = cfg.rx_elements_h * cfg.rx_elements_v
+    r_h, r_v = ula_inner(centres[:, 0], psi_h, n_h), ula_inner(centres[:, 1], psi_v, n_v)
+    refl = reflection_coefficient(d, cfg.rcs_coefficient)
+    sqrt_tx = math.sqrt(cfg.tx_elements_h * cfg.tx_elements_v * transmit_power(cfg))
+    sqrt_sub, sqrt_nr = math.sqrt(n_h * n_v / n_r), math.sqrt(n_r)
+
+    # The draws, dwell by dwell, in synthesize_fast's order.
+    k_lo, k_hi = gate_bins(fm, rcfg)
+    alpha = np.empty(b, np.complex128)
+    ac = np.empty(b, np.complex128)
+    white = np.empty((b, n_c, n_rows + 2), np.complex128)
+    fas_all, states = [], []
+    for i in range(b):
+        a = complex(sqrt_tx * refl[i] * (g_h[i] * g_v[i]))  # element_amplitude
+        a *= np.exp(1j * rng.uniform(0.0, 2.0 * np.pi))
+        alpha[i] = a
+        ac[i] = a * (complex(sqrt_sub * r_h[i] * r_v[i]) * sqrt_nr)  # alpha * comb
+        white[i] = _cn(rng, (n_c, n_rows + 2), sigma2 * n_s)
+        ev_lo, ev_hi = int(k0[i]) + half_r, int(k0[i]) + n_rows - 1 - half_r
+        inside = max(0, min(k_hi, ev_hi) - max(k_lo, ev_lo) + 1)
+        outside_rows = max(0, k_hi - k_lo + 1 - inside)
+        n_fa = int(rng.binomial(outside_rows * n_c, rcfg.cfar_pfa)) if outside_rows else 0
+        fas = []
+        noise_cell = var_bin * HANN_NOISE_FACTOR * n_c
+        for _ in range(n_fa):
+            while True:
+                kk = int(rng.integers(k_lo, k_hi + 1))
+                if not ev_lo <= kk <= ev_hi:
+                    break
+            power = noise_cell * (math.log(1.0 / rcfg.cfar_pfa) + rng.exponential())
+            fas.append((kk, int(rng.integers(0, n_c)), power))
+        fas_all.append(fas)
+        if keep_states:
+            states.append(rng.bit_generator.state)
+    slow = np.exp((2j * np.pi * mu * cfg.chirp_period_s)[:, None] * np.arange(n_c)[None, :])  # (B, N_c)
+    # In (B, rows, chirps) layout, so that the Doppler FFT runs along the contiguous last axis: the same
+    # per-element operations as synthesize_fast's (chirps, rows) arrays, transposed.
+    wt = white.transpose(0, 2, 1)
+    noise_rows = 0.5 * wt[:, 1:-1] - 0.25 * wt[:, :-2] - 0.25 * wt[:, 2:]  # (B, n_rows, N_c)
+    z = (ac[:, None] * slow)[:, None, :] * tone[:, :, None] + noise_rows
+    spec = np.fft.fft(_periodic_hann_ro(n_c) * z, axis=-1)
+    h = n_c // 2  # fftshift along the Doppler axis
+    cells = np.concatenate([spec[..., n_c - h:], spec[..., :n_c - h]], axis=-1)
+    return FastBatch(list(targets), list(beams), k0, cells, cells.real**2 + cells.imag**2, noise_rows, tone, slow,
+                     alpha, fas_all, states, half_r, n_rows, var_bin * HANN_NOISE_FACTOR * n_c, var_bin)

@@ -30,6 +30,7 @@ convention and a rank-1 fast path.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -75,6 +76,53 @@ def dominant_eigenvector(y: np.ndarray, iterations: int, init: np.ndarray | None
         if converged:
             break
     lam = _norm(np.einsum("cm,m->c", yc, u)) ** 2 / n
+    return u, lam
+
+
+#: Largest matrix (elements) of one BLAS matrix-vector product in :func:`dominant_eigenvector_blas` and
+#: :func:`stacked_vecmat`: below OpenBLAS's threading threshold for gemv (1024 x GEMM_MULTITHREAD_THRESHOLD = 4096
+#: elements), so a product never waits on a second thread whatever the process's BLAS threads (a threaded gemv
+#: of a (128, 64) matrix on a loaded machine stalled for milliseconds).
+BLAS_CHUNK_ELEMENTS = 2048
+
+
+@functools.lru_cache(maxsize=64)
+def _row_chunks(n_rows: int, n_cols: int) -> int:
+    """Rows per stacked block: the largest divisor of ``n_rows`` whose block has <= BLAS_CHUNK_ELEMENTS."""
+    best = 1
+    for r in range(1, n_rows + 1):
+        if n_rows % r == 0 and r * n_cols <= BLAS_CHUNK_ELEMENTS:
+            best = r
+    return best
+
+
+def stacked_vecmat(w: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """``w @ y`` for ``w`` (N,) and ``y`` (N, M) as BLAS products of row blocks (:data:`BLAS_CHUNK_ELEMENTS`),
+    summed block by block: the same sum as ``w @ y`` to float precision."""
+    n, m = y.shape
+    r = _row_chunks(n, m)
+    if r == n:
+        return w @ y
+    return (w.reshape(n // r, 1, r) @ y.reshape(n // r, r, m)).sum(axis=0)[0]
+
+
+def dominant_eigenvector_blas(y: np.ndarray, iterations: int, init: np.ndarray) -> tuple[np.ndarray, float]:
+    """:func:`dominant_eigenvector` with the two products of each step as BLAS matrix-vector products
+    (``Y^* x``, then ``Y^T (.)`` by :func:`stacked_vecmat`, in row blocks below OpenBLAS's threading threshold):
+    the same iteration with the sums in another order, so equal to float precision. ``init`` (M,) required."""
+    n, m = y.shape
+    r = _row_chunks(n, m)
+    yc = y.conj().reshape(n // r, r, m)
+    u = np.asarray(init, dtype=complex)
+    u = u / _norm(u)
+    for _ in range(iterations):
+        x = stacked_vecmat((yc @ u).reshape(-1), y)
+        x = x / _norm(x)
+        converged = 1.0 - abs(complex((np.conj(x) * u).sum())) < POWER_ITERATION_TOL
+        u = x
+        if converged:
+            break
+    lam = _norm((yc @ u).reshape(-1)) ** 2 / n
     return u, lam
 
 
@@ -186,11 +234,13 @@ class Music2D:
         return x, y, f
 
     def estimate(self, snapshots: np.ndarray, init_psi: tuple[float, float] | None = None,
-                 init_vector: np.ndarray | None = None) -> MusicResult:
+                 init_vector: np.ndarray | None = None, reference: bool = True) -> MusicResult:
         """MUSIC on snapshots ``(N, n_h, n_v)``.
 
         Power-iteration start: ``init_vector`` (M,) if given, else the steering vector of
-        ``init_psi`` (e.g. the beam centre), else the strongest snapshot.
+        ``init_psi`` (e.g. the beam centre), else the strongest snapshot. ``reference``: the einsum power
+        iteration (:func:`dominant_eigenvector`); False: :func:`dominant_eigenvector_blas` (the dwell's
+        batched path; equal to float precision).
         """
         y = np.asarray(snapshots)
         if y.ndim != 3 or y.shape[1:] != (self.n_h, self.n_v):
@@ -200,7 +250,10 @@ class Music2D:
         if init is None and init_psi is not None:
             init = (ula_steering(init_psi[0], self.n_h)[:, None] * ula_steering(init_psi[1], self.n_v)[None, :])
             init = init.reshape(-1)
-        u, lam = dominant_eigenvector(y, self.cfg.power_iterations, init)
+        if reference or init is None:
+            u, lam = dominant_eigenvector(y, self.cfg.power_iterations, init)
+        else:
+            u, lam = dominant_eigenvector_blas(y, self.cfg.power_iterations, init)
         # Phase reference of the centred steering: u is used with centred indices, |.| is unchanged.
         x, yv, peak = self.peak_from_eigenvector(u)
         m = self.n_h * self.n_v

@@ -48,6 +48,7 @@ from .echo import (
     HANN_NOISE_FACTOR,
     HANN_PROCESSING_GAIN_PER_SAMPLE,
     EchoTarget,
+    FastBatch,
     FmcwParams,
     RangeDopplerData,
     cfar_half_extent,
@@ -56,9 +57,10 @@ from .echo import (
     periodic_hann,
     rx_combiner,
     synthesize_fast,
+    synthesize_fast_batch,
     synthesize_if,
 )
-from .music import Music2D, MusicResult, disagreement_sigma
+from .music import Music2D, MusicResult, disagreement_sigma, stacked_vecmat
 from .physics_config import PhysicsConfig, RadarConfig
 
 
@@ -249,7 +251,77 @@ def cfar_detect(rd: RangeDopplerData, cfg: PhysicsConfig) -> Peak | None:
     return best
 
 
+def cfar_detect_batch(batch: FastBatch, cfg: PhysicsConfig) -> list[Peak | None]:
+    """:func:`cfar_detect` of every dwell of a :class:`ccisac_bs.echo.FastBatch` (CA-CFAR), the maps processed
+    together with a leading beam axis: the same operations per element as the per-dwell path (the
+    cumulative sums run along the same axes in the same order), so the peaks are the same."""
+    rcfg = cfg.radar
+    if rcfg.cfar != "ca":
+        raise ValueError(f"cfar_detect_batch: CA-CFAR only, got {rcfg.cfar!r}")
+    fm = FmcwParams(cfg.echo)
+    n_s = cfg.echo.samples_per_chirp
+    power = batch.power  # (B, n_rows, N_c)
+    b, n_rows, n_c = power.shape
+    hr, hd, mask = cfar_geometry(rcfg)
+    n_train = int(mask.sum())
+    n_eff = _n_eff_cached(rcfg.cfar_guard_range, rcfg.cfar_train_range, rcfg.cfar_guard_doppler,
+                          rcfg.cfar_train_doppler)
+    p = np.concatenate([power[:, :, n_c - hd:], power, power[:, :, :hd]], axis=2) if hd else power
+    c = np.zeros((b, p.shape[1] + 1, p.shape[2] + 1))
+    c[:, 1:, 1:] = np.cumsum(np.cumsum(p, axis=1), axis=2)
+    rows, cols = p.shape[1] - 2 * hr, p.shape[2] - 2 * hd
+
+    def box(h: int, d: int) -> np.ndarray:
+        a0, a1 = hr - h, hr + h + 1
+        b0, b1 = hd - d, hd + d + 1
+        return (c[:, a1:a1 + rows, b1:b1 + cols] - c[:, a0:a0 + rows, b1:b1 + cols]
+                - c[:, a1:a1 + rows, b0:b0 + cols] + c[:, a0:a0 + rows, b0:b0 + cols])
+
+    total = box(hr, hd) - box(rcfg.cfar_guard_range, rcfg.cfar_guard_doppler)
+    noise = total / n_train
+    thr = ca_cfar_factor(rcfg.cfar_pfa, n_eff) * n_eff * noise  # (B, rows_eval, N_c)
+    r_lo, r_hi = batch.half_r, batch.n_rows - batch.half_r
+    rows_abs = np.arange(r_lo, r_hi)
+    k_abs = (batch.k0[:, None] + rows_abs[None, :]) % n_s
+    k_lo, k_hi = gate_bins(fm, rcfg)
+    in_gate = (k_abs >= k_lo) & (k_abs <= k_hi)
+    pe = power[:, r_lo:r_hi]
+    det = (pe > thr) & in_gate[:, :, None]
+    any_det = det.reshape(b, -1).any(axis=1)
+    flat = np.argmax(np.where(det, pe, -1.0).reshape(b, -1), axis=1)
+    lg = lambda x: math.log(max(x, 1e-300))  # noqa: E731
+    out: list[Peak | None] = []
+    for i in range(b):
+        best: Peak | None = None
+        if any_det[i]:
+            r, col = divmod(int(flat[i]), n_c)
+            row = r_lo + r
+            pw = power[i]
+            best = Peak(int(batch.k0[i] + row), int(col), float(pe[i, r, col]), float(noise[i, r, col]))
+            if rcfg.subbin:
+                dcol = _parabolic(lg(pw[row, (col - 1) % n_c]), lg(pw[row, col]), lg(pw[row, (col + 1) % n_c]))
+                dk = 0.0
+                if 0 < row < n_rows - 1:
+                    dk = _parabolic(lg(pw[row - 1, col]), lg(pw[row, col]), lg(pw[row + 1, col]))
+                best = Peak(best.k, best.col, best.power, best.noise, dk, dcol)
+        for kk, cc, pw_fa in batch.outside_false_alarms[i]:
+            if best is None or pw_fa > best.power:
+                best = Peak(int(kk), int(cc), float(pw_fa), float(batch.noise_cell_power))
+        out.append(best)
+    return out
+
+
 # ---- the dwell ---------------------------------------------------------------------------------
+def _median(x: np.ndarray) -> float:
+    """``np.median(x)`` by one partition (its value: the mean of the two middle elements for an even count)."""
+    f = x.reshape(-1)
+    h = f.size // 2
+    if f.size % 2:
+        return float(np.partition(f, h)[h])
+    p = np.partition(f, (h - 1, h))
+    return float((p[h - 1] + p[h]) / 2.0)
+
+
 def _visible(psi_h: float, psi_v: float) -> tuple[float, float]:
     """Spatial frequencies pulled radially into the visible disk ``psi_h^2 + psi_v^2 <= pi^2`` (as MUSIC's)."""
     r = math.hypot(psi_h, psi_v) / np.pi
@@ -287,12 +359,22 @@ class DwellResult:
 
 
 class EchoSimulator:
-    """Eq. (1) echoes of a UAV for one beam, processed to an ESI (fast or full synthesis path)."""
+    """Eq. (1) echoes of a UAV for one beam, processed to an ESI (fast or full synthesis path).
 
-    def __init__(self, cfg: PhysicsConfig) -> None:
+    :meth:`dwell` synthesises one beam (:func:`ccisac_bs.echo.synthesize_fast` or the full path, then
+    :func:`cfar_detect`); :meth:`dwells` several consecutive ones as a batch (fast path, CA-CFAR), with the same
+    draws and the same values. After a detection, MUSIC's power iteration and the Doppler focus run as BLAS
+    matrix-vector products (the same sums in another order: equal to float precision, docs/perf.md section 7);
+    ``reference``: as before these changes (einsum products; :meth:`dwells` refused), the benchmark's baseline."""
+
+    #: The default of ``reference`` (a benchmark switches every simulator of a process with it).
+    REFERENCE_DEFAULT = False
+
+    def __init__(self, cfg: PhysicsConfig, reference: bool | None = None) -> None:
         self.cfg = cfg
         self.fm = FmcwParams(cfg.echo)
         self.music = Music2D(cfg.echo.rx_elements_h, cfg.echo.rx_elements_v, cfg.music)
+        self.reference = bool(self.REFERENCE_DEFAULT if reference is None else reference)
 
     def rd_data(self, target: EchoTarget, beam: Beam, rng: np.random.Generator,
                 fast: bool | None = None) -> RangeDopplerData:
@@ -301,6 +383,11 @@ class EchoSimulator:
         if fast:
             return synthesize_fast(target, beam, self.cfg.echo, self.cfg.radar, rng)
         return process_cube(synthesize_if(target, beam, self.cfg.echo, rng), beam, self.cfg)
+
+    @property
+    def batched(self) -> bool:
+        """Whether :meth:`dwells` may batch (fast path, CA-CFAR, not ``reference``)."""
+        return self.cfg.echo.fast_path and self.cfg.radar.cfar == "ca" and not self.reference
 
     def dwell(self, target, beam: Beam, rng: np.random.Generator, stamp_ns: int = 0,
               fast: bool | None = None) -> DwellResult:
@@ -315,6 +402,38 @@ class EchoSimulator:
         peak = cfar_detect(rd, self.cfg)
         if peak is None:
             return DwellResult(beam, False, False, types.ESI(stamp_ns=stamp_ns, valid=False), float("-inf"))
+        return self._from_peak(beam, peak, rd, stamp_ns, reference=self.reference)
+
+    def dwells(self, targets, beams, rng: np.random.Generator, stamp_ns: int = 0) -> list[tuple[DwellResult, object]]:
+        """Consecutive dwells ``(targets[i], beams[i])`` (beams of one level), processed as one batch: the
+        results of :meth:`dwell` called for each in turn, up to and including the first that detects (its
+        snapshots are drawn next, so the dwells after it would draw other noise: they are not returned, and
+        their draws are given back to ``rng``). Each result comes with the generator's state after its
+        draws (``rng.bit_generator.state``), None for the last (the generator's current state), so a caller
+        that stops early can give back the draws of the rest."""
+        if not self.batched:
+            raise ValueError("dwells: the batched path needs the fast path, CA-CFAR and reference=False")
+        batch = synthesize_fast_batch(targets, beams, self.cfg.echo, self.cfg.radar, rng,
+                                      keep_states=len(beams) > 1)
+        peaks = cfar_detect_batch(batch, self.cfg)
+        last = len(peaks) - 1
+        out: list[tuple[DwellResult, object]] = []
+        for i, peak in enumerate(peaks):
+            beam = batch.beams[i]
+            if peak is None:
+                out.append((DwellResult(beam, False, False, types.ESI(stamp_ns=stamp_ns, valid=False), float("-inf")),
+                            batch.states[i] if i < last else None))
+                continue
+            if i < last:  # give back the draws of the dwells after this one
+                rng.bit_generator.state = batch.states[i]
+            out.append((self._from_peak(beam, peak, batch.rd_data(i, self.cfg.echo, rng), stamp_ns), None))
+            break
+        return out
+
+    def _from_peak(self, beam: Beam, peak: Peak, rd: RangeDopplerData, stamp_ns: int,
+                   reference: bool = False) -> DwellResult:
+        """Steps 6-8 of a dwell whose CFAR detected ``peak``: snapshots, focus, angle gate, MUSIC, the ESI.
+        ``reference``: the einsum products of the per-beam chain (else BLAS: equal to float precision)."""
         n_c = self.cfg.echo.chirps_per_dwell
         mu = float(self.fm.doppler_from_bin(peak.col - n_c // 2 + peak.dcol))
         rng_m = float(self.fm.range_from_bin((peak.k % self.cfg.echo.samples_per_chirp) + peak.dk, mu))
@@ -324,7 +443,10 @@ class EchoSimulator:
         # its beamformer peak is the single-target ML direction, robust far below MUSIC's threshold.
         # It decides the angle gate and seeds MUSIC's power iteration; the ESI angles are MUSIC's.
         focus = np.exp(-2j * np.pi * mu * self.cfg.echo.chirp_period_s * np.arange(n_c))
-        y_d = np.einsum("c,chv->hv", focus, snaps).reshape(-1)
+        if reference:
+            y_d = np.einsum("c,chv->hv", focus, snaps).reshape(-1)
+        else:
+            y_d = stacked_vecmat(focus, snaps.reshape(n_c, -1))
         u_d = y_d / max(math.sqrt(float((y_d.real**2 + y_d.imag**2).sum())), 1e-300)
         gate_h, gate_v, _ = self.music.peak_from_eigenvector(u_d)
         gate_h = (gate_h + np.pi) % (2 * np.pi) - np.pi  # the array's principal psi interval
@@ -332,13 +454,13 @@ class EchoSimulator:
         hit = bool(beam.contains_psi(gate_h, gate_v, self.cfg.scan.angle_gate_cells))
         # Detection SNR: peak over the map's noise floor (median of exponential powers = ln 2 x mean);
         # robust to the target's own leakage, unlike the CFAR training mean.
-        floor = float(np.median(rd.power)) / math.log(2.0)
+        floor = (float(np.median(rd.power)) if reference else _median(rd.power)) / math.log(2.0)
         snr_db = 10.0 * math.log10(max(peak.power / max(floor, 1e-300), 1e-10))
         esi_snr_db = float(np.clip(snr_db, -99, 199))
         focused = _visible(gate_h, gate_v)
         quality, valid = math.nan, False  # a detection that is not this beam's hit carries no valid ESI
         if hit:
-            mres = self.music.estimate(snaps, init_vector=u_d)
+            mres = self.music.estimate(snaps, init_vector=u_d, reference=reference)
             psi_h, psi_v, theta, phi = mres.psi_h_rad, mres.psi_v_rad, mres.theta_rad, mres.phi_rad
             quality = self.esi_quality_sigma((psi_h, psi_v), focused, esi_snr_db, beam)
             valid = quality <= self.cfg.music.max_focus_disagreement_sigma

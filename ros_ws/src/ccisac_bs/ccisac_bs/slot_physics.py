@@ -7,7 +7,9 @@ offline closed-loop engine (docs/physics.md section 12, docs/graph.md).
    at the slot's SNR, clock jitter), the VSI/ESI synchronisation offset (:func:`ccisac_bs.tracker.sync_offset_s`)
    and the random echo loss (``echo_loss_rate``);
 2. the tracker's slot (:meth:`ccisac_bs.tracker.CcIsacTracker.step`) with an ``illuminate(beam)`` that
-   synthesises and processes one dwell (:meth:`ccisac_bs.radar.EchoSimulator.dwell`) per beam.
+   synthesises and processes one dwell (:meth:`ccisac_bs.radar.EchoSimulator.dwell`) per beam (with
+   ``SlotCore.batch_beams``, the beams the scan will ask for next as one batch, :func:`planned_beams`: the
+   same draws and results).
 
 The draws from the BS generator keep one order, part of a seeded run: jitter, sync offset, echo loss, then
 the dwells inside ``tracker.step``. With ``latency_ms = 0`` and ``beam_timing = "none"`` a seeded run is
@@ -27,6 +29,7 @@ offset: the frame's truth propagated at constant velocity (:func:`propagate`), a
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import Counter
 from collections.abc import Callable, Mapping, MutableMapping
@@ -37,6 +40,8 @@ import numpy as np
 from ccisac_msgs_py.timing import NS_PER_S, Clock
 
 from . import resources as res
+from . import scanning
+from .codebook import LEVEL_ROOT, Beam, beams_per_axis
 from .echo import EchoTarget
 from .slots import Slot
 from .tracker import SYNC_OFFSET_MODES, SlotOutcome, sync_offset_s
@@ -101,6 +106,48 @@ def propagate(position_enu_m, velocity_enu_mps, dt_s: float) -> np.ndarray:
     The named simplification of the latency physics (docs/physics.md section 12): the true position differs
     by at most ``max_accel dt^2 / 2`` (trajectories' acceleration limit), the velocity by ``max_accel |dt|``."""
     return np.asarray(position_enu_m, dtype=float) + dt_s * np.asarray(velocity_enu_mps, dtype=float)
+
+
+# ---- the beams a scan will light next (batched dwells) ----------------------------------------
+#: Most dwells synthesised as one batch: a batch ends at its first detection (a sidelobe detection next to
+#: the UAV is common) and the dwells after it are drawn again, and larger arrays lose the cache (measured on
+#: the 2-core VM, docs/perf.md section 7: 8 beams per batch cost more than 8 dwells one at a time).
+MAX_BATCH_BEAMS = 4
+
+
+@functools.lru_cache(maxsize=8192)
+def _diffusive_runs(center: Beam) -> tuple[tuple[Beam, ...], tuple[int, ...]]:
+    """The diffusive scan of ``center`` flattened (I1..I4, eq. (13)) and, per position, where its set ends."""
+    flat, ends = [], []
+    for cand in scanning.diffusive_sets(center):
+        flat += cand
+        ends += [len(flat)] * len(cand)
+    return tuple(flat), tuple(ends)
+
+
+def planned_beams(beam: Beam, first: Beam, j: int) -> list[Beam]:
+    """``beam`` (the ``j``-th of the slot, ``first`` the slot's first) and the beams ``scanning.scan`` lights
+    after it while they miss, to the end of its candidate set: the rest of its diffusive set (eq. (13)) around
+    ``first``, or of its hierarchical level (the root beams, or the four children of its parent, in
+    ``Beam.children`` order). A prediction only: the slot core checks every beam the scan asks for against it
+    (a scan that leaves it gets the draws of the unused dwells back), so it decides speed, never results."""
+    if beam.level == LEVEL_ROOT:
+        cands = _root_beams()
+    else:
+        flat, ends = _diffusive_runs(first)
+        if j < len(flat) and flat[j] == beam and first.level == beam.level:
+            return list(flat[j:ends[j]])
+        cands = beam.parent().children()
+    if beam not in cands:
+        return [beam]
+    return list(cands[cands.index(beam):])
+
+
+@functools.lru_cache(maxsize=1)
+def _root_beams() -> tuple[Beam, ...]:
+    """The root level's beams in ``scanning.hierarchical_search``'s order (``m_v`` major)."""
+    n = beams_per_axis(LEVEL_ROOT)
+    return tuple(Beam(LEVEL_ROOT, m_h, m_v) for m_v in range(1, n + 1) for m_h in range(1, n + 1))
 
 
 # ---- configuration ----------------------------------------------------------------------------
@@ -228,6 +275,12 @@ class SlotCore:
     ``now_ns`` is read for the measured latency only; None: a measured latency is always 0); ``counters``:
     the node's counters (the fault plan records into them; ``latency_unmeasured`` counted here)."""
 
+    #: Light the beams a scan will ask for next, after a slot's first, as one batch (:func:`planned_beams`,
+    #: ``EchoSimulator.dwells``: the same draws, maps and decisions as one dwell per beam). Off by default:
+    #: measured on the 2-core VM it does not pay (docs/perf.md section 7: the dwells are bound by their noise
+    #: draws and array arithmetic, not by Python overhead, and a batch ends at the first sidelobe detection).
+    batch_beams = False
+
     def __init__(self, bs: BsSide, stamp_clock: Clock | Callable[[], int] | None = None,
                  counters: MutableMapping[str, int] | None = None):
         self.bs = bs
@@ -272,14 +325,42 @@ class SlotCore:
         rng = bs.rng
         lit: list = []
         cache: list = [None, None]  # (instant [s], EchoTarget) of the last beam: equal instants share the target
+        # Batched results of the beams predicted to come next: (beam, result, the generator's state after the
+        # dwell before it: where the draws of a result not used are given back from).
+        pending: list = []
 
-        def illuminate(beam):
-            t = dt + (latency + self._ssb_s(len(lit)))  # beam j: capture + L + t_ssb(j), shifted by the offset
+        def target_at(t):
             if cache[0] != t or cache[1] is None:
                 cache[0], cache[1] = t, EchoTarget.from_enu(p0 + t * v0, v)
+            return cache[1]
+
+        def illuminate(beam):
+            j = len(lit)
+            t = dt + (latency + self._ssb_s(j))  # beam j: capture + L + t_ssb(j), shifted by the offset
             lit.append((beam, t))
-            return sim.dwell(cache[1], beam, rng, stamp_ns=stamp)
+            if pending:
+                b, res, state_before = pending.pop(0)
+                if b == beam:
+                    return res
+                give_back(state_before)
+            if j == 0 or not (self.batch_beams and getattr(sim, "batched", False)):  # a first beam: the likeliest hit
+                return sim.dwell(target_at(t), beam, rng, stamp_ns=stamp)
+            plan = planned_beams(beam, lit[0][0], j)[:MAX_BATCH_BEAMS]
+            if len(plan) == 1:
+                return sim.dwell(target_at(t), beam, rng, stamp_ns=stamp)
+            instants = np.array([dt + (latency + self._ssb_s(j + i)) for i in range(len(plan))])
+            targets = EchoTarget.many_from_enu(p0[None, :] + instants[:, None] * v0[None, :], v)
+            out = sim.dwells(targets, plan, rng, stamp)
+            pending.extend((plan[i], out[i][0], out[i - 1][1]) for i in range(1, len(out)))
+            return out[0][0]
+
+        def give_back(state_after_last_used):
+            """The draws of the batched dwells not used go back to the generator."""
+            pending.clear()
+            rng.bit_generator.state = state_after_last_used
 
         lost = burst or (cfg.echo_loss_rate > 0 and rng.random() < cfg.echo_loss_rate)
         out = bs.tracker.step(stamp, slot.vsi, illuminate, echo_lost=lost)
+        if pending:  # the scan stopped before the batched dwells it did not use: give back their draws
+            give_back(pending[0][2])
         return SlotRun(out, bool(lost), bool(burst), latency, tuple(lit))

@@ -21,6 +21,7 @@ frames bitwise (tested).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -52,9 +53,10 @@ class CameraFrame:
     detection: Detection
     crop: Crop | None
 
-    @property
+    @functools.cached_property
     def bs_truth(self) -> UAVTruth:
-        """The truth as bs_node decodes it: ``/ccisac/truth`` alone (``convert.truth_from_odometry``)."""
+        """The truth as bs_node decodes it: ``/ccisac/truth`` alone (``convert.truth_from_odometry``); built once
+        per frame (the runs over the same frames share it: it is immutable)."""
         t = self.truth
         return UAVTruth(t.stamp_ns, t.position_enu_m, t.velocity_enu_mps, t.attitude_xyzw)
 

@@ -38,6 +38,7 @@ from pathlib import Path
 
 import yaml
 
+from ccisac_msgs_py import cli
 from ccisac_msgs_py.config import package_parameters
 from ccisac_msgs_py.timing import FakeClock
 
@@ -267,6 +268,8 @@ def _parse_set(text: str) -> tuple[str, str, object]:
     node, dot, key = node_key.partition(".")
     if not sep or not dot or not key:
         raise argparse.ArgumentTypeError(f"--set: expected NODE.KEY=VALUE, got {text!r}")
+    if node not in NODES:
+        raise argparse.ArgumentTypeError(f"--set {text}: expected NODE one of {sorted(NODES)}")
     return node, key, yaml.safe_load(value)
 
 
@@ -311,14 +314,15 @@ def _print_summary(s: dict, out=sys.stdout) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="ccisac-closed-loop", description=__doc__.split("\n\n")[0])
+    ap = cli.ArgumentParser(prog="ccisac-closed-loop", description=__doc__.split("\n\n")[0])
     ap.add_argument("--flight", type=int, default=None, help="run this flight of the scenario (start_frame = "
                     "flight x frames_per_flight; duration one flight unless --duration)")
-    ap.add_argument("--duration", type=float, default=None, help="seconds of flight (scene_node duration_s)")
+    ap.add_argument("--duration", type=cli.number(0.0, lo_open=True), default=None,
+                    help="seconds of flight (scene_node duration_s)")
     ap.add_argument("--seed", type=int, default=None,
                     help="scenario seed (scene_node and camera_node, as ccisac-launch)")
     ap.add_argument("--bs-seed", type=int, default=None, help="bs_node's seed (echo noise, BS faults)")
-    ap.add_argument("--fps", type=float, default=None)
+    ap.add_argument("--fps", type=cli.number(0.0, lo_open=True), default=None)
     ap.add_argument("--snr-db", dest="snr_db", type=float, default=None)
     ap.add_argument("--level", type=int, default=None, help="codebook level s (2..6)")
     ap.add_argument("--method", default=None, help="tracking predictor (bs_node method)")
@@ -341,7 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
     cache = None if args.no_cache else CameraCache(args.cache)
     if args.sweep_latency:
         from .latency_sweep import DEFAULT_LATENCIES_MS, DEFAULT_LEVELS, DEFAULT_METHODS, sweep_main
@@ -351,7 +356,10 @@ def main(argv: list[str] | None = None) -> int:
                           levels=tuple(args.sweep_levels or DEFAULT_LEVELS),
                           methods=(args.method,) if args.method else DEFAULT_METHODS,
                           cache=cache or CameraCache(DEFAULT_CACHE_DIR), argv=sys.argv[1:] if argv is None else argv)
-    overrides = flight_overrides(args)
+    try:
+        overrides = flight_overrides(args)
+    except argparse.ArgumentTypeError as exc:  # a bad --set
+        parser.error(str(exc))
     stats = EngineStats()
     try:
         if args.profile is not None:
