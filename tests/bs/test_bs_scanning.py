@@ -133,3 +133,75 @@ def test_physical_hierarchical_fallback_finds_the_uav_over_the_range_envelope(li
             near += max(abs(truth.m_h - beam.m_h), abs(truth.m_v - beam.m_v)) <= 1
             assert payload.hit and payload.beam == beam
     assert found >= n - 2 and near == found
+
+
+# --- posterior-ordered scanning (beyond the paper) -----------------------------------------------------------
+
+def _centre_angles(beam):
+    from ccisac_msgs_py import frames
+
+    return frames.angles_from_spatial_frequencies(*beam.center_psi)
+
+
+def test_gaussian_posterior_masses_order_the_cells():
+    from ccisac_bs.vsi import VsiPosterior
+
+    centre = Beam(5, 16, 20)
+    th, ph = _centre_angles(centre)
+    narrow = VsiPosterior.gaussian(math.radians(0.05), math.radians(0.05))
+    cells, mass = narrow.cell_masses(th, ph, 5)
+    assert tuple(cells[0]) == (16, 20) and mass[0] > 0.99  # a sharp posterior: the VSI's own cell
+    wide = VsiPosterior.gaussian(math.radians(0.1), math.radians(1.2))  # much wider in elevation
+    cells, mass = wide.cell_masses(th, ph, 5)
+    assert mass.sum() == pytest.approx(1.0) and np.all(np.diff(mass) <= 1e-15)
+    assert tuple(cells[0]) == (16, 20)
+    # the next cells are the vertical neighbours (m_v +- 1) before the horizontal ones
+    assert {tuple(c) for c in cells[1:3]} == {(16, 19), (16, 21)}
+    with pytest.raises(ValueError, match="sigma_phi_rad"):
+        VsiPosterior.gaussian(0.01, 0.0)
+
+
+def test_empirical_posterior_puts_the_measured_errors_in_their_cells():
+    from ccisac_bs.vsi import VsiPosterior
+
+    level, centre = 4, Beam(4, 8, 8)
+    th, ph = _centre_angles(centre)
+    other = Beam(4, 8, 10)
+    th2, ph2 = _centre_angles(other)
+    post = VsiPosterior.empirical([[0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [th2 - th, ph2 - ph]])
+    cells, mass = post.cell_masses(th, ph, level)
+    assert [tuple(c) for c in cells] == [(8, 8), (8, 10)]
+    np.testing.assert_allclose(mass, [0.75, 0.25])
+    back = VsiPosterior.from_dict(post.to_dict())
+    np.testing.assert_allclose(back.cell_masses(th, ph, level)[1], mass)
+
+
+def test_posterior_scan_stops_at_the_first_hit():
+    cells = [(8, 8), (8, 9), (9, 8), (8, 7)]
+    lit = []
+
+    def illuminate(beam):
+        lit.append(beam)
+        return (beam.m_h, beam.m_v) == (9, 8)
+
+    res = scanning.posterior_scan(cells, [0.5, 0.2, 0.2, 0.1], 4, illuminate, mass_bound=0.99)
+    assert res.found and res.beam == Beam(4, 9, 8) and res.beams_scanned == 3 and tuple(lit) == res.illuminated
+    assert res.stage == ScanStage.I2 and res.hierarchical_beams == 0  # (9, 8) is in I2 around (8, 8)
+
+
+@pytest.mark.parametrize("bound, tried", [(0.5, 1), (0.7, 2), (0.85, 3), (1.0, 4)])
+def test_posterior_scan_falls_back_once_the_mass_tried_passes_the_bound(bound, tried):
+    truth = Beam(4, 2, 14)  # far from every posterior cell
+    psi = truth.center_psi
+    ill = geometric_illuminator(*psi)
+    cells, masses = [(8, 8), (8, 9), (9, 8), (8, 7)], [0.5, 0.2, 0.15, 0.15]
+    res = scanning.posterior_scan(cells, masses, 4, ill, mass_bound=bound)
+    h_beam, h_ill, _ = scanning.hierarchical_search(4, ill)
+    assert res.found and res.beam == truth == h_beam and res.stage == ScanStage.HIERARCHICAL
+    assert res.sets_scanned == tried and res.beams_scanned == tried + len(h_ill)
+    capped = scanning.posterior_scan(cells, masses, 4, ill, mass_bound=1.0, max_beams=2)
+    assert capped.sets_scanned == 2
+    miss = scanning.posterior_scan(cells, masses, 4, ill, mass_bound=bound, hierarchical=False)
+    assert not miss.found and miss.stage == ScanStage.NONE and miss.beams_scanned == tried
+    with pytest.raises(ValueError, match="mass_bound"):
+        scanning.posterior_scan(cells, masses, 4, ill, mass_bound=0.0)

@@ -98,7 +98,14 @@ def test_writes_every_key_the_report_and_the_figures(evaluated):
         assert set(m["rmse_deg"][method]) >= {"az", "el"}
     for key in ("steering_overhead",):
         assert list(m[key]) == LEVEL_KEYS
-        assert all(set(v) == {"hierarchical", "v2eda"} for v in m[key].values())
+        # the paper's keys, plus the posterior-ordered scan and the VSI validity rule (docs/models.md)
+        assert all(set(v) == {"hierarchical", "v2eda", "v2eda_posterior", "v2eda_rule"} for v in m[key].values())
+    for method in evaluate.TRACKERS:  # the contract's methods and the KF with the authors' settings
+        assert set(m["rmse_deg"][method]) >= {"az", "el"}
+    t = m["vsi_tail"]
+    assert t["n"] == m["rmse_deg"]["vsi-recorded"]["n"] and list(k for k in t if k.startswith("s")) == LEVEL_KEYS
+    assert all(set(t[k]) >= {"beyond_1_cell", "beyond_2_cells", "beyond_4_cells"} for k in LEVEL_KEYS)
+    assert set(m["vsi_calibration"]) >= {"cover_1sigma", "cover_2sigma"}
     assert list(m["v2eda_paper_eq"]) == LEVEL_KEYS and list(m["v2eda_authors_eq"]) == LEVEL_KEYS
     for method in evaluate.METHODS:
         assert list(m["tracking_overhead"][method]) == LEVEL_KEYS
@@ -115,7 +122,10 @@ def test_writes_every_key_the_report_and_the_figures(evaluated):
 def test_a_perfect_vsi_steers_with_one_beam_and_hits_i1_at_every_level(evaluated):
     _, m = evaluated
     for s, key in zip(range(2, 7), LEVEL_KEYS):
-        assert m["steering_overhead"][key] == {"hierarchical": 2.5 * s, "v2eda": 1.0}
+        so = m["steering_overhead"][key]
+        assert so["hierarchical"] == 2.5 * s and so["v2eda"] == 1.0
+        assert m["vsi_tail"][key]["beyond_1_cell"] == 0.0  # a perfect VSI has no tail
+        assert 1.0 <= so["v2eda_posterior"] <= 2.0  # the most probable cell, or (a biased posterior) the next
         assert m["v2eda_paper_eq"][key] == 1.0 and m["v2eda_authors_eq"][key] == 1.0
         assert m["hit_rates"][key] == {"I1": 1.0, "I2": 0.0, "I3": 0.0, "I4": 0.0, "miss": 0.0}
     assert m["rmse_deg"]["vision-only"]["az"] == pytest.approx(0.0, abs=1e-4)  # float32 model units

@@ -126,3 +126,26 @@ def test_window_rejects_bad_shapes():
 def test_predictor_needs_its_models():
     with pytest.raises(ValueError, match="echo-only"):
         Predictor(Method.KF, {})
+
+
+def test_kf_settings_tuned_authors_and_a_folder_without_kf_json(models, tmp_path):
+    from ccisac_bs.models.baselines import KFSettings
+    from ccisac_bs.models.weights import SOURCE_WEIGHTS_DIR, load_kf_settings, save_weights
+
+    w = _window(8, seed=3)
+    authors = Predictor(Method.KF, models)  # the default: the authors' Q = 1e-4 I, R = 1e-2
+    assert authors.kf_settings == KFSettings.authors()
+    tuned_settings = KFSettings(((1e-8, 1e-9), (1e-8, 1e-9)), (1e-6, 1e-6))
+    tuned = Predictor(Method.KF, models, kf=tuned_settings)
+    assert not np.allclose(tuned.predict(w).theta_rad, authors.predict(w).theta_rad)
+    shipped = load_kf_settings()
+    assert shipped == KFSettings.load(SOURCE_WEIGHTS_DIR / "kf.json")
+    assert Predictor.from_weights(Method.KF).kf_settings == shipped
+    assert Predictor.from_weights(Method.KF, kf_settings="authors").kf_settings == KFSettings.authors()
+    # a folder of retrained models without kf.json keeps the shipped tuning; one with its own uses that
+    save_weights(models["echo-only"], "echo-only", tmp_path)
+    assert Predictor.from_weights(Method.KF, tmp_path).kf_settings == shipped
+    tuned_settings.save(tmp_path)
+    assert Predictor.from_weights(Method.KF, tmp_path).kf_settings.measurement_noise == (1e-6, 1e-6)
+    with pytest.raises(ValueError, match="kf_settings"):
+        Predictor.from_weights(Method.KF, kf_settings="best")

@@ -24,6 +24,10 @@ Overhead accountings of one slot, side by side (:func:`overheads`):
 (c) ``authors``: 1, 3.5, 7.5, 17.5 for I1..I4 and 2.5 s on a miss (docs/reference.md section 2;
     untruncated sets, (n + 1)/2 for the expected position, no charge for the 25 beams).
 
+Beyond the paper, :func:`posterior_scan` illuminates beams in the order of a VSI posterior's mass per
+cell (``vsi.VsiPosterior``), stops at the first hit and falls back to the hierarchical search once the
+mass tried passes a bound; the I1 -> I4 diffusion stays the default everywhere.
+
 The mean of (b) over slots is eq. (over)'s ``sum p_i q_i``. A perfect VSI costs exactly one
 beam in every accounting.
 """
@@ -176,6 +180,75 @@ def scan(center: Beam, illuminate: Callable, hierarchical: bool = True) -> ScanR
     illuminated += h_ill
     stage = types.ScanStage.HIERARCHICAL if beam is not None else types.ScanStage.NONE
     return ScanResult(center.level, beam is not None, beam, stage, tuple(illuminated), sizes, 4, len(h_ill), payload)
+
+
+#: Default bound of :func:`posterior_scan`: the posterior mass tried before the hierarchical fallback
+#: (documented choice; ``ccisac-paper`` chooses it per level on the validation flights, docs/models.md
+#: "Posterior-ordered scanning").
+DEFAULT_POSTERIOR_MASS_BOUND = 0.9
+
+
+def posterior_scan(cells, masses, level: int, illuminate: Callable, mass_bound: float = DEFAULT_POSTERIOR_MASS_BOUND,
+                   hierarchical: bool = True, max_beams: int | None = None) -> ScanResult:
+    """Posterior-ordered scan (beyond the paper; docs/models.md "Posterior-ordered scanning"): illuminate the beams
+    of ``cells`` ((K, 2) indices (m_h, m_v) at ``level``, most probable first, e.g. ``vsi.VsiPosterior.cell_masses``)
+    one by one and stop at the first hit; once the mass ``masses`` (K,) of the beams tried reaches ``mass_bound``
+    (or ``max_beams`` were tried, or the cells run out) without a hit, fall back to the hierarchical search.
+
+    The result's ``stage`` is the eq. (13) set of the hit beam around the first (most probable) cell, ``I4`` for
+    a posterior hit outside those sets, ``HIERARCHICAL`` for the fallback's; ``set_sizes`` are eq. (13)'s around
+    that cell, ``sets_scanned`` the posterior beams tried. Only the simulation accounting (beams illuminated)
+    applies to it."""
+    if not 0.0 < mass_bound <= 1.0:
+        raise ValueError(f"mass_bound: expected a value in (0, 1], got {mass_bound}")
+    cells = [(int(h), int(v)) for h, v in cells]
+    masses = [float(m) for m in masses]
+    if len(cells) != len(masses) or not cells:
+        raise ValueError(f"posterior_scan: expected one mass per cell and at least one cell, got {len(cells)} cells "
+                         f"and {len(masses)} masses")
+    first = Beam(level, *cells[0])
+    sets = diffusive_sets(first)
+    sizes = tuple(len(x) for x in sets)
+    stage_of = {(b.m_h, b.m_v): types.ScanStage(i + 1) for i, cand in enumerate(sets) for b in cand}
+    illuminated: list[Beam] = []
+    tried = 0.0
+    for (m_h, m_v), p in zip(cells, masses):
+        beam = Beam(level, m_h, m_v)
+        illuminated.append(beam)
+        res = illuminate(beam)
+        if _is_hit(res):
+            return ScanResult(level, True, beam, stage_of.get((m_h, m_v), types.ScanStage.I4), tuple(illuminated),
+                              sizes, len(illuminated), 0, res)
+        tried += p
+        if tried >= mass_bound or (max_beams is not None and len(illuminated) >= max_beams):
+            break
+    n_post = len(illuminated)
+    if not hierarchical:
+        return ScanResult(level, False, None, types.ScanStage.NONE, tuple(illuminated), sizes, n_post)
+    beam, h_ill, payload = hierarchical_search(level, illuminate)
+    illuminated += h_ill
+    stage = types.ScanStage.HIERARCHICAL if beam is not None else types.ScanStage.NONE
+    return ScanResult(level, beam is not None, beam, stage, tuple(illuminated), sizes, n_post, len(h_ill), payload)
+
+
+def geometric_posterior_scans(pred_theta, pred_phi, true_theta, true_phi, level: int, posterior, mass_bound: float,
+                              max_beams: int | None = None) -> list[ScanResult]:
+    """One :func:`posterior_scan` per sample with the geometric hit (the truth's cell): the cells of ``posterior``
+    (``vsi.VsiPosterior``) around the predicted ``(theta, phi)``. Angles [rad], (N,) each."""
+    import numpy as np
+
+    from ccisac_msgs_py import frames
+
+    pt, pp, tt, tp = (np.asarray(a, dtype=float).reshape(-1) for a in (pred_theta, pred_phi, true_theta, true_phi))
+    if not len(pt) == len(pp) == len(tt) == len(tp):
+        raise ValueError(f"angles: expected four arrays of one length, got {len(pt)}, {len(pp)}, {len(tt)}, {len(tp)}")
+    psi_h, psi_v = frames.spatial_frequencies(tt, tp)
+    out = []
+    for a, b, h, v in zip(pt, pp, psi_h, psi_v):
+        cells, mass = posterior.cell_masses(float(a), float(b), level)
+        out.append(posterior_scan(cells, mass, level, geometric_illuminator(float(h), float(v)), mass_bound,
+                                  max_beams=max_beams))
+    return out
 
 
 def scan_around_angles(theta_rad: float, phi_rad: float, level: int, illuminate: Callable,

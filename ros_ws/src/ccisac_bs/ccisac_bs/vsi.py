@@ -8,12 +8,17 @@ offline closed-loop engine's.
   come within ``crop_wait_s``, counted ``crop_missing``);
 * detected -> V2EDA on the eq. (9) box [x_c, y_c, w, h] and the eq. (10) 64x64 crop -> VSI(valid, theta, phi,
   score of the detection) (eqs. (26)-(27)).
+
+:class:`VsiPosterior`: where the UAV is given a VSI (a Gaussian of per-axis sigma, or the errors measured on
+validation flights), and the probability mass of every codebook cell around a VSI: the order in which
+``scanning.posterior_scan`` illuminates beams (docs/models.md "Posterior-ordered scanning").
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from ccisac_msgs_py import frames
 from ccisac_msgs_py.types import VSI, Crop, Detection
 
 
@@ -42,3 +47,81 @@ class VsiEstimator:
         image = crop.image[None] if (self.uses_crop and crop is not None) else None
         theta, phi = self.model.predict_angles(np.array([det.box_xywh]), image)
         return VSI(det.stamp_ns, True, float(theta[0]), float(phi[0]), det.score)
+
+
+# --- the VSI's posterior (docs/models.md "Posterior-ordered scanning") ------------------------------------------
+
+#: Gauss-Hermite nodes per axis of :meth:`VsiPosterior.gaussian` (documented choice: 24 x 24 = 576 weighted
+#: points put the mass per cell within ~1e-3 of the exact integral for cells down to a quarter sigma).
+GAUSS_HERMITE_NODES = 24
+
+
+class VsiPosterior:
+    """Where the UAV is, given a VSI: a weighted point set of offsets ``truth - VSI`` in (theta, phi) [rad].
+
+    ``offsets`` (M, 2) [rad], ``weights`` (M,) >= 0 (normalised to sum 1). :meth:`gaussian`: independent Gaussians
+    per axis (Gauss-Hermite quadrature, deterministic); :meth:`empirical`: the errors measured on validation
+    flights, each of weight 1 / M. :meth:`cell_masses` gives the probability mass of every codebook cell of a
+    level around one VSI (eq. (12) map), most probable first: the order of ``scanning.posterior_scan``."""
+
+    def __init__(self, offsets, weights=None, kind: str = "points", info: dict | None = None):
+        off = np.asarray(offsets, dtype=float)
+        if off.ndim != 2 or off.shape[1] != 2 or len(off) == 0 or not np.all(np.isfinite(off)):
+            raise ValueError(f"VsiPosterior.offsets: expected finite (M >= 1, 2) [rad], got shape {off.shape}")
+        w = np.full(len(off), 1.0 / len(off)) if weights is None else np.asarray(weights, dtype=float)
+        if w.shape != (len(off),) or np.any(w < 0) or not np.isfinite(w).all() or w.sum() <= 0:
+            raise ValueError(f"VsiPosterior.weights: expected ({len(off)},) non-negative, got shape {w.shape}")
+        self.offsets, self.weights, self.kind, self.info = off, w / w.sum(), kind, dict(info or {})
+
+    @classmethod
+    def gaussian(cls, sigma_theta_rad: float, sigma_phi_rad: float, nodes: int = GAUSS_HERMITE_NODES,
+                 info: dict | None = None) -> VsiPosterior:
+        """Independent zero-mean Gaussians of ``sigma_theta_rad``, ``sigma_phi_rad`` [rad] per axis."""
+        for name, v in (("sigma_theta_rad", sigma_theta_rad), ("sigma_phi_rad", sigma_phi_rad)):
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"VsiPosterior.gaussian: {name} expected > 0, got {v}")
+        x, w = np.polynomial.hermite_e.hermegauss(int(nodes))  # probabilists': weight exp(-x^2 / 2)
+        gx, gy = np.meshgrid(x, x, indexing="ij")
+        off = np.stack([gx.ravel() * sigma_theta_rad, gy.ravel() * sigma_phi_rad], -1)
+        return cls(off, np.outer(w, w).ravel(), "gaussian",
+                   {"sigma_rad": [float(sigma_theta_rad), float(sigma_phi_rad)], **(info or {})})
+
+    @classmethod
+    def empirical(cls, errors_rad, info: dict | None = None) -> VsiPosterior:
+        """The measured errors ``truth - VSI`` (M, 2) [rad] (azimuth wrapped to (-pi, pi]), equally weighted."""
+        e = np.asarray(errors_rad, dtype=float).copy()
+        if e.ndim == 2 and e.shape[1] == 2:
+            e[:, 0] = np.angle(np.exp(1j * e[:, 0]))
+        return cls(e, None, "empirical", info)
+
+    def cell_masses(self, theta_rad: float, phi_rad: float, level: int) -> tuple[np.ndarray, np.ndarray]:
+        """Cells of ``level`` with mass > 0 around the VSI ``(theta, phi)`` [rad]: ``(cells (K, 2) int (m_h, m_v),
+        mass (K,))``, most probable first; ties by distance from the VSI's own cell, then by index
+        (deterministic). Mass beyond the codebook's edge falls into its edge cells (eq. (12)'s clipping)."""
+        from .codebook import beam_index, beams_per_axis
+
+        theta = theta_rad + self.offsets[:, 0]
+        phi = np.clip(phi_rad + self.offsets[:, 1], -np.pi / 2, np.pi / 2)
+        psi_h, psi_v = frames.spatial_frequencies(theta, phi)
+        n = beams_per_axis(level)
+        flat = (beam_index(psi_h, level)[0] - 1) * n + (beam_index(psi_v, level)[0] - 1)
+        mass = np.bincount(flat, weights=self.weights, minlength=n * n)
+        cells = np.flatnonzero(mass > 0)
+        h0, v0 = (int(beam_index(x, level)[0]) - 1 for x in frames.spatial_frequencies(theta_rad, phi_rad))
+        dist = np.maximum(np.abs(cells // n - h0), np.abs(cells % n - v0))
+        order = np.lexsort((cells, dist, -mass[cells]))
+        cells = cells[order]
+        return np.stack([cells // n + 1, cells % n + 1], -1), mass[cells]
+
+    def to_dict(self) -> dict:
+        if self.kind == "gaussian":
+            return {"kind": "gaussian", "sigma_rad": self.info["sigma_rad"], "info": self.info}
+        return {"kind": self.kind, "offsets_rad": np.round(self.offsets, 6).tolist(),
+                "weights": None if np.allclose(self.weights, self.weights[0]) else self.weights.tolist(),
+                "info": self.info}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> VsiPosterior:
+        if d.get("kind") == "gaussian":
+            return cls.gaussian(*d["sigma_rad"], info=d.get("info"))
+        return cls(d["offsets_rad"], d.get("weights"), d.get("kind", "points"), d.get("info"))

@@ -48,7 +48,6 @@ are ordered by flight and case, never by completion).
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import hashlib
 import io
@@ -84,6 +83,7 @@ from .report import (
     hit_rate_section,
     steering_section,
     tracking_section,
+    vsi_tail_section,
 )
 
 CONFIG_NODE = "ccisac_paper"
@@ -214,13 +214,15 @@ def _init_worker() -> None:
 
 
 def _camera_part(flight: int, frame_stride: int, scene_seed: int, base_snr_db: float, path: Path) -> tuple:
-    """The flight's camera table (cached at ``path``) and the camera-side truth (truth_box, in_view)."""
+    """The flight's camera table (cached at ``path``) and the camera-side truth (truth_box, in_view, and
+    visible_fraction: None from a cache written without it)."""
     from ccisac_bs.training.datasets import FrameTable
 
     names = [f.name for f in fields(FrameTable)]
     if path.is_file():
         with np.load(path) as z:
-            return FrameTable(**{k: z[k] for k in names}), z["truth_box"], z["in_view"], True
+            vis = z["visible_fraction"] if "visible_fraction" in z else None
+            return FrameTable(**{k: z[k] for k in names}), z["truth_box"], z["in_view"], True, vis
     from ccisac_camera.scene import Scene, SceneConfig
 
     from .simulate import simulate_table
@@ -230,11 +232,13 @@ def _camera_part(flight: int, frame_stride: int, scene_seed: int, base_snr_db: f
     truth = [scene.truth(flight * scene.frames_per_flight + int(j) * frame_stride) for j in table.frame_index]
     truth_box = np.array([u.box_xywh if u.in_view else (0.0, 0.0, 0.0, 0.0) for u in truth], dtype=float)
     in_view = np.array([bool(u.in_view) for u in truth])
+    vis = np.array([float(u.visible_fraction) for u in truth])
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, truth_box=truth_box, in_view=in_view, **{k: getattr(table, k) for k in names})
+    np.savez_compressed(tmp, truth_box=truth_box, in_view=in_view, visible_fraction=vis,
+                        **{k: getattr(table, k) for k in names})
     tmp.replace(path)
-    return table, truth_box, in_view, False
+    return table, truth_box, in_view, False, vis
 
 
 def simulate_flight(job: dict) -> dict:
@@ -243,8 +247,8 @@ def simulate_flight(job: dict) -> dict:
     return the scene's truth of every sample, :func:`flight_truths`, for the closed loop)."""
     from .simulate import resimulate_echo
 
-    table, truth_box, in_view, cached = _camera_part(job["flight"], job["frame_stride"], job["scene_seed"],
-                                                     job["base_snr_db"], Path(job["cache_path"]))
+    table, truth_box, in_view, cached, vis = _camera_part(job["flight"], job["frame_stride"], job["scene_seed"],
+                                                          job["base_snr_db"], Path(job["cache_path"]))
     echoes = {}
     for snr_db, mode in job["echo_keys"]:
         off = None if mode == "none" else row_offsets_s(mode, len(table), job["max_offset_s"], job["seed"],
@@ -254,7 +258,7 @@ def simulate_flight(job: dict) -> dict:
     truths = (flight_truths(job["flight"], table.frame_index, job["scene_seed"], job["frame_stride"], table.stamp_ns)
               if job.get("truths") else None)
     return {"flight": job["flight"], "table": table, "truth_box": truth_box, "in_view": in_view,
-            "echoes": echoes, "cached": cached, "truths": truths}
+            "visible_fraction": vis, "echoes": echoes, "cached": cached, "truths": truths}
 
 
 def evaluate_case(job: dict) -> tuple[str, dict, dict]:
@@ -551,6 +555,8 @@ def run_study(out: Path, *, quick: bool = False, flights: list[int] | None = Non
         camera = datasets.FrameTable.concatenate([r["table"] for r in per_flight])
         truth_box = np.concatenate([r["truth_box"] for r in per_flight])
         in_view = np.concatenate([r["in_view"] for r in per_flight])
+        vis = (None if any(r.get("visible_fraction") is None for r in per_flight)
+               else np.concatenate([r["visible_fraction"] for r in per_flight]))  # the VSI tail's occlusion test
         add_vsi(camera, load_weights("v2eda")[0])
         tables = {}
         for k in echo_keys:
@@ -570,7 +576,8 @@ def run_study(out: Path, *, quick: bool = False, flights: list[int] | None = Non
                 # ccisac-train eval's seeds: few -> seed, many -> seed + 1
                 loss_seed = int(cfg["seed"]) + (0 if case.name == "few_lost" else 1)
                 win["window"] = drop_echoes(win["window"], case.echo_loss, loss_seed)
-            data = {"table": table, "truth_box": truth_box, "in_view": in_view, "beams": [], "snr_db": []}
+            data = {"table": table, "truth_box": truth_box, "in_view": in_view, "visible_fraction": vis,
+                    "beams": [], "snr_db": []}
             eval_jobs.append({"case": case, "data": data, "windows": win, "levels": levels,
                               "max_offset_s": max_offset_s})
         cl_jobs = closed_loop_jobs(the_cases, levels, per_flight, camera, cfg, max_offset_s,
@@ -631,7 +638,7 @@ def write_rmse_figure(paper: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .recording import METHODS
+    from .recording import TRACKERS as METHODS  # the KF with the authors' settings too
 
     cases = list(paper)
     fig, ax = plt.subplots(2, 1, figsize=(11, 7), sharex=True)
@@ -843,6 +850,7 @@ def write_report(paper: dict, comp: dict, run: dict, out: Path) -> None:
           f"The VSI does not depend on the echo, so steering is the same in every case (from `{base_name}`).", ""]
     L += steering_section(base, "### Table 2: mean beams scanned") + [""]
     L += hit_rate_section(base, "### Fig. 10: hit rates of the VSI") + ["", steering_text(base), ""]
+    L += vsi_tail_section(base, "### Where the VSI tail comes from") + [""]
     v = {k: base["rmse_deg"].get(k, {}) for k in V2EDA_NAMES}
     best = min((k for k in v if v[k].get("az") is not None), key=lambda k: v[k]["az"] + v[k]["el"], default=None)
     L += ["### V2EDA and its ablations (Fig. 7)", "", "| model | n | az RMSE [deg] | el RMSE [deg] |",
@@ -853,7 +861,7 @@ def write_report(paper: dict, comp: dict, run: dict, out: Path) -> None:
 
     L += ["## B. Tracking accuracy (Task C, Fig. 8-9)", "",
           "| method | " + " | ".join(f"{c} az / el" for c in cases) + " |", "|---|" + "---|" * len(cases)]
-    for name in ev.METHODS:
+    for name in ev.TRACKERS:  # the contract's methods, then the KF with the authors' settings
         cells = []
         for c in cases:
             r = paper[c]["rmse_deg"].get(name, {})
@@ -934,18 +942,21 @@ def closed_loop_cases_text(paper: dict) -> str:
 # --- CLI ----------------------------------------------------------------------------------------------
 
 def main(argv: list[str] | None = None) -> int:
+    from ccisac_msgs_py import cli  # one-line errors, exit 2
+
     cfg = load_config()
-    ap = argparse.ArgumentParser(prog="ccisac-paper", description=__doc__.split("\n")[0])
-    ap.add_argument("--out", type=Path, required=True, help="output directory (created; DIR/cache is reused)")
+    ap = cli.ArgumentParser(prog="ccisac-paper", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=cli.output_dir, required=True, help="output directory (created; DIR/cache is reused)")
     ap.add_argument("--quick", action="store_true", help=f"the first {cfg['quick_flights']} held-out flights only")
-    ap.add_argument("--flights", type=int, nargs="+", default=None, help="these flight ids instead (any flights)")
+    ap.add_argument("--flights", type=cli.number(0, integer=True), nargs="+", default=None,
+                    help="these flight ids instead (any flights)")
     ap.add_argument("--cases", nargs="+", default=None, choices=ALL_CASES, help="a subset of the cases")
-    ap.add_argument("--workers", type=int, default=int(cfg["workers"]))
-    ap.add_argument("--complexity-runs", type=int, default=None)
+    ap.add_argument("--workers", type=cli.number(1, integer=True), default=int(cfg["workers"]))
+    ap.add_argument("--complexity-runs", type=cli.number(1, integer=True), default=None)
     ap.add_argument("--quiet", action="store_true", help="no progress bars")
     ap.add_argument("--no-closed-loop", action="store_true",
                     help="the paper's protocol only (no closed-loop runs, no paper.json closed_loop keys)")
-    ap.add_argument("--closed-loop-flights", type=int, default=None,
+    ap.add_argument("--closed-loop-flights", type=cli.number(1, integer=True), default=None,
                     help=f"the closed loop on the first N flights (default: {cfg['quick_closed_loop_flights']} with "
                     f"--quick, else {cfg['closed_loop_flights']}; config/study.yaml)")
     args = ap.parse_args(argv)

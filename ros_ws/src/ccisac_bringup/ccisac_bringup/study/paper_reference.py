@@ -40,6 +40,10 @@ PAPER_TABLE3 = {
     "many_lost": {"echo-only": {2: 1.1336, 3: 1.1761, 4: 1.4590, 5: 2.0383, 6: 3.3848},
                   "mmfe": {2: 1.1144, 3: 1.1460, 4: 1.3914, 5: 1.9520, 6: 3.1761}},
 }
+#: The paper's KF has the authors' settings: its rows stand beside ``kf-authors`` too (ours tuned is ``kf``).
+for _case in PAPER_TABLE3.values():
+    if "kf" in _case:
+        _case["kf-authors"] = _case["kf"]
 #: Table 3 at transmit SNR 0 dB: what ``ccisac-eval`` compares a recording with.
 PAPER_TRACKING = PAPER_TABLE3["snr0"]
 #: Sec. VI-C / Table 3: MMFE's tracking-overhead reduction [%] over Echo-only and over KF, all cases (min, max).
@@ -64,6 +68,10 @@ PAPER_RMSE = {
     "few_lost": {"mmfe": (0.3806, 0.7496), "echo-only": (0.5336, 0.7948), "vision-only": _VISION},
     "many_lost": {"mmfe": (0.3806, 0.7496), "echo-only": (0.5436, 0.8048), "vision-only": _VISION},
 }
+for _case in PAPER_RMSE.values():
+    if "kf" in _case:
+        _case["kf-authors"] = _case["kf"]
+del _case
 #: The SNR 0 dB row of PAPER_RMSE: what ``ccisac-eval`` compares a recording with.
 PAPER_RMSE_SNR0 = PAPER_RMSE["snr0"]
 #: Sec. VI-B: largest RMSE increase [deg] (az, el) of the VSI/ESI offset cases over SNR 0.

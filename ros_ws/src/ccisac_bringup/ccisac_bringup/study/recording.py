@@ -6,7 +6,8 @@ What it does
       non-strict and damage-tolerant, ``pair_frames``), plus the beam decisions
       (latency, live beam counts) and the camera truth box (detection quality). Flight ids of the
       k-th file are offset by ``k * FLIGHT_ID_STRIDE`` so flights of different files never merge.
-    * Re-runs, on the recorded inputs: every tracking estimator (``Predictor.from_weights``) on the
+    * Re-runs, on the recorded inputs: every tracking estimator (``Predictor.from_weights``; the KF tuned,
+      ``kf``, and with the authors' settings, ``kf-authors``) on the
       recorded VSI/ESI windows (``mmfe_windows(complete=False)``: the robustness paths included);
       V2EDA and its ablations on the recorded (detection box, crop); the geometric scan of every
       method's prediction and of the recorded VSI at each codebook level (``evaluation``).
@@ -49,6 +50,7 @@ from .report import (
     rmse_section,
     steering_section,
     tracking_section,
+    vsi_tail_section,
 )
 
 #: Offset between the flight ids of successive input files.
@@ -63,6 +65,11 @@ METHODS = tuple(m.cli_name for m in (Method.VISION_ONLY, Method.ECHO_ONLY, Metho
                                      Method.MMFE_NOFUSE))
 if set(METHODS) != {m.cli_name for m in Method}:  # pragma: no cover - a Method added without a table row
     raise ImportError(f"recording.METHODS {METHODS} must list every ccisac_msgs_py.types.Method")
+#: The KF with the authors' settings (Q = 1e-4 I, R = 1e-2; docs/reference.md section 2) beside the tuned ``kf``
+#: (docs/models.md "Fair baselines"): a tracker of the tables, not a ``Method`` of the contract.
+KF_AUTHORS = "kf-authors"
+#: Every tracker of the tables: :data:`METHODS`, then the KF with the authors' settings.
+TRACKERS = (*METHODS, KF_AUTHORS)
 DEFAULT_LEVELS = (2, 3, 4, 5, 6)
 
 
@@ -98,7 +105,8 @@ def read_recording(path: Path, allow_partial: bool, flight_offset: int = 0) -> d
         raise EvalInputError(str(exc)) from None
     table, extra = pair_frames(by_topic, flight_offset)
     slots, bad = slot_records(by_topic, flight_offset)
-    return {"table": table, "truth_box": extra["truth_box"], "in_view": extra["in_view"], "beams": beams,
+    return {"table": table, "truth_box": extra["truth_box"], "in_view": extra["in_view"],
+            "visible_fraction": extra["visible_fraction"], "beams": beams,
             "snr_db": snr_db, "partial": report.partial, "error": report.error, "rejected": rejected + bad,
             "frames": len(table), "run": run_of(slots)}
 
@@ -179,6 +187,7 @@ def read_all(paths: list[Path], allow_partial: bool) -> dict:
         "table": table,
         "truth_box": np.concatenate([p["truth_box"] for p in parts]),
         "in_view": np.concatenate([p["in_view"] for p in parts]),
+        "visible_fraction": np.concatenate([p["visible_fraction"] for p in parts]),
         "beams": [b for p in parts for b in p["beams"]],
         "snr_db": [x for p in parts for x in p["snr_db"]],
         "partial": any(p["partial"] for p in parts),
@@ -233,11 +242,14 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
     win = mmfe_windows(table, complete=False) if windows is None else windows
     now = win["rows"][:, -1] if len(win["rows"]) else np.zeros(0, np.int64)
     preds = {}
-    for name in METHODS:
+    for name in TRACKERS:
         if not len(now):
             preds[name] = (np.zeros(0), np.zeros(0), np.zeros(0, bool))
             continue
-        p = Predictor.from_weights(Method.from_cli_name(name)).predict(win["window"])
+        if name == KF_AUTHORS:
+            p = Predictor.from_weights(Method.KF, kf_settings="authors").predict(win["window"])
+        else:
+            p = Predictor.from_weights(Method.from_cli_name(name)).predict(win["window"])
         preds[name] = (p.theta_rad, p.phi_rad, p.valid)
         m["tracking_fallback_fraction"][name] = float(np.mean(p.fallback)) if len(p.fallback) else None
     for name, (th, ph, ok) in preds.items():
@@ -266,6 +278,7 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
 
     # steering (recorded VSI) and tracking scans per level
     sv = np.flatnonzero(table.vsi_valid)
+    posterior = shipped_vsi_posterior()
     m.update({"steering_overhead": {}, "v2eda_paper_eq": {}, "v2eda_authors_eq": {}, "hit_rates": {}, "top_k": {},
               "comm_time_ms": {}})
     for s in levels:
@@ -276,6 +289,15 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
             st = metrics.scan_statistics(res)
             m["steering_overhead"][key] = {"hierarchical": st["hierarchical_baseline"],
                                            "v2eda": st["overhead"]["simulation"]}
+            if posterior is not None and key in posterior["mass_bound"]:
+                # beyond the paper: posterior-ordered scanning (docs/models.md), simulation accounting
+                pres = metrics.posterior_scans(table.vsi[sv, 0], table.vsi[sv, 1], tt[sv], tp[sv], s,
+                                               posterior["posterior"], posterior["mass_bound"][key])
+                m["steering_overhead"][key]["v2eda_posterior"] = float(np.mean([r.beams_scanned for r in pres]))
+                m.setdefault("steering_posterior", {})[key] = {
+                    "kind": posterior["posterior"].kind, "mass_bound": posterior["mass_bound"][key],
+                    "hierarchical_fraction": float(np.mean([r.hierarchical_beams > 0 for r in pres])),
+                    "first_beam_hit": float(np.mean([r.beams_scanned == 1 for r in pres]))}
             m["v2eda_paper_eq"][key] = st["overhead"]["paper_eq"]
             m["v2eda_authors_eq"][key] = st["overhead"]["authors_eq"]
             m["hit_rates"][key], m["top_k"][key] = st["hit_rates"], st["top_k"]
@@ -294,6 +316,15 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
             if name == "mmfe":
                 comm["tracking_mmfe"] = metrics.comm_time_ms([x.beams_scanned for x in res])
         m["comm_time_ms"][key] = comm
+
+    # where the VSI's large errors come from (metrics.vsi_tail; docs/models.md "The VSI tail")
+    m["vsi_tail"] = vsi_tail_of(data, levels)
+    # the VSI's predicted uncertainty: coverage and the validity rule (docs/models.md "VSI uncertainty")
+    unc = shipped_vsi_uncertainty()
+    if unc is not None and len(sv):
+        m.update(vsi_uncertainty_metrics(unc, table, sv, levels))
+        for key, r in m["vsi_rule"].items():
+            m["steering_overhead"][key]["v2eda_rule"] = r["beams"]
 
     # live beams, latency, detection quality
     beams = data["beams"]
@@ -318,6 +349,73 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
     m["source"] = "deepsense" if stamps_ok else "synthetic"
     m["fov_fraction"] = float(np.mean(frames.FOV_WINDOW.contains(tt, tp))) if len(table) else None
     return m, raw
+
+
+def shipped_vsi_posterior() -> dict | None:
+    """The shipped VSI posterior and its mass bounds (``ccisac_bs.training.vsi_posterior.load_posterior`` of
+    ``weights/vsi_posterior.json``), None when no such file is shipped (then no ``v2eda_posterior``)."""
+    from ccisac_bs.models.weights import default_weights_dir
+    from ccisac_bs.training.vsi_posterior import POSTERIOR_NAME, load_posterior
+
+    try:
+        return load_posterior(default_weights_dir(POSTERIOR_NAME) / f"{POSTERIOR_NAME}.json")
+    except FileNotFoundError:
+        return None
+
+
+def shipped_vsi_uncertainty():
+    """The shipped VSI uncertainty head (``ccisac_bs.models.vsi_uncertainty``; ``weights/vsi_uncertainty.json``),
+    None when none is shipped."""
+    from ccisac_bs.models.vsi_uncertainty import UNCERTAINTY_NAME, VsiUncertainty
+    from ccisac_bs.models.weights import default_weights_dir
+
+    try:
+        return VsiUncertainty.load(default_weights_dir(UNCERTAINTY_NAME) / f"{UNCERTAINTY_NAME}.json")
+    except FileNotFoundError:
+        return None
+
+
+def vsi_uncertainty_metrics(unc, table, rows: np.ndarray, levels) -> dict:
+    """``vsi_calibration`` (the coverage of the predicted 1- and 2-sigma intervals on ``rows``, frames with a VSI)
+    and ``vsi_rule`` per level (the validity rule chosen on the validation flights: ``max_sigma_cells`` (None: keep
+    all), ``rejected_fraction`` and ``beams``: the mean steering beams, I1 -> I4, a rejected VSI costing the
+    hierarchical search, over every frame of ``rows``)."""
+    from ccisac_bs.models.vsi_uncertainty import coverage
+    from ccisac_bs.training.vsi_calibration import normalised_errors, rule_beams, sigma_cells, table_features
+
+    sig = unc.sigma(table_features(table, rows))
+    vsi, truth = table.vsi[rows], table.truth[rows, :2]
+    out = {"vsi_calibration": coverage(sig, normalised_errors(table, rows)), "vsi_rule": {}}
+    rule = unc.info.get("rule_max_sigma_cells", {})
+    for s in levels:
+        key = f"s{s}"
+        t = rule.get(key)
+        thr = float("inf") if t is None else float(t)
+        cells = sigma_cells(sig, vsi[:, 0], vsi[:, 1], s)
+        b = rule_beams(vsi, truth, {key: cells}, (s,), (thr,))
+        out["vsi_rule"][key] = {"max_sigma_cells": t, "rejected_fraction": float(b[f"{key}_rejected"][0]),
+                                "beams": float(b[key][0])}
+    return out
+
+
+def vsi_tail_of(data: dict, levels) -> dict:
+    """``metrics.vsi_tail`` of every frame of ``data["table"]`` with a VSI, its causes from the camera truth of
+    ``data`` (``in_view``, ``truth_box``, and ``visible_fraction`` where the data has it)."""
+    from . import metrics
+
+    table = data["table"]
+    sv = np.flatnonzero(table.vsi_valid)
+    in_view = np.asarray(data["in_view"], bool)[sv]
+    tbox = np.asarray(data["truth_box"], float)[sv]
+    det = table.det_valid[sv] & in_view
+    iou = np.zeros(len(sv))
+    if det.any():
+        iou[det] = box_iou(table.box[sv][det], tbox[det])
+    vis = data.get("visible_fraction")
+    prev = metrics.previous_flight_truth(table.flight_id, table.truth)[sv]
+    cause = metrics.vsi_causes(table.vsi[sv], table.truth[sv], table.flight_id[sv], table.frame_index[sv], in_view,
+                               iou, tbox, None if vis is None else np.asarray(vis, float)[sv], prev)
+    return metrics.vsi_tail(table.vsi[sv], table.truth[sv], cause, levels, occlusion_known=vis is not None)
 
 
 def clean(x):
@@ -350,7 +448,8 @@ def write_report(m: dict, out: Path, inputs: list[Path], partial: bool, errors: 
     L += [f"Recorded ESI detection SNR (CFAR peak, after the processing gain) [dB]: median "
           f"{fmt(snr['median'], 1)} (p10 {fmt(snr['p10'], 1)}, p90 {fmt(snr['p90'], 1)})."
           " The paper's 0 dB is the transmit SNR p/sigma^2, another quantity.", ""]
-    L += steering_section(m) + [""] + hit_rate_section(m) + [""] + tracking_section(m) + [""] + rmse_section(m)
+    L += steering_section(m) + [""] + hit_rate_section(m) + [""] + vsi_tail_section(m) + [""] + tracking_section(m)
+    L += [""] + rmse_section(m)
     d, lat = m["detection"], m["latency_ms"]
     L += ["", "## Detection, latency, T_comm", "",
           f"Detection vs the truth box: recall@IoU0.5 {fmt(d['recall_iou50'], 3)}, precision@IoU0.5 "
@@ -491,9 +590,11 @@ def parse_levels(text: str) -> tuple[int, ...]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="ccisac-eval", description=__doc__.split("\n")[0])
+    from ccisac_msgs_py import cli  # one-line errors, exit 2
+
+    ap = cli.ArgumentParser(prog="ccisac-eval", description=__doc__.split("\n")[0])
     ap.add_argument("inputs", nargs="+", type=Path, help="MCAP recordings of the contract topics")
-    ap.add_argument("--out", type=Path, required=True, help="output directory")
+    ap.add_argument("--out", type=cli.output_dir, required=True, help="output directory")
     ap.add_argument("--allow-partial", action="store_true", help="evaluate the readable part of damaged files")
     ap.add_argument("--levels", type=parse_levels, default=DEFAULT_LEVELS, help="codebook levels, e.g. 2,3,4,5,6")
     args = ap.parse_args(argv)
@@ -535,5 +636,6 @@ if __name__ == "__main__":  # pragma: no cover
     sys.exit(main())
 
 
-__all__ = ["main", "evaluate", "read_recording", "read_all", "box_iou", "clean", "slot_records", "run_of",
+__all__ = ["main", "evaluate", "METHODS", "TRACKERS", "KF_AUTHORS",
+           "read_recording", "read_all", "box_iou", "clean", "slot_records", "run_of",
            "closed_loop_of_runs"]

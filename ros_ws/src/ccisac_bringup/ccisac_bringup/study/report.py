@@ -38,14 +38,24 @@ def delta(ours, paper) -> str:
 
 def steering_section(m: dict, title: str = "## Beam steering (Table 2): mean beams scanned") -> list[str]:
     levels = list(m["steering_overhead"])
+    post = any("v2eda_posterior" in m["steering_overhead"][k] for k in levels)
     L = [title, "",
-         "| s | hierarchical | paper V2EDA | ours (simulation) | delta | ours eq.(over) | ours authors' eq. |",
-         "|---|---|---|---|---|---|---|"]
+         "| s | hierarchical | paper V2EDA | ours (simulation) | delta | ours eq.(over) | ours authors' eq. |"
+         + (" posterior-ordered (simulation; bound, fallback share) |" if post else ""),
+         "|---|---|---|---|---|---|---|" + ("---|" if post else "")]
     for k in levels:
         s, so = int(k[1:]), m["steering_overhead"][k]
+        sp = m.get("steering_posterior", {}).get(k, {})
         L.append(f"| {s} | {so['hierarchical']:.1f} | {fmt(PAPER_STEERING.get(s))} | {fmt(so['v2eda'])} | "
                  f"{delta(so['v2eda'], PAPER_STEERING.get(s))} | {fmt(m['v2eda_paper_eq'][k])} | "
-                 f"{fmt(m['v2eda_authors_eq'][k])} |")
+                 f"{fmt(m['v2eda_authors_eq'][k])} |"
+                 + (f" {fmt(so.get('v2eda_posterior'))} ({fmt(sp.get('mass_bound'), 2)}, "
+                    f"{fmt(sp.get('hierarchical_fraction'), 3)}) |" if post else ""))
+    if post:
+        L += ["", "Posterior-ordered scanning (beyond the paper; docs/models.md): beams in the order of the VSI "
+              "posterior's mass per cell, the first hit ends the scan, the hierarchical search once the mass tried "
+              "passes the bound (chosen per level on the validation flights); the I1 -> I4 columns are the paper's "
+              "scan, the default."]
     return L
 
 
@@ -90,6 +100,59 @@ def rmse_section(m: dict, title: str = "## Angle RMSE [deg] (paper: authors' log
         p = paper.get(name, (None, None))
         L.append(f"| {name} | {r.get('n', 0)} | {fmt(r['az'])} | {fmt(p[0])} | {delta(r['az'], p[0])} | "
                  f"{fmt(r['el'])} | {fmt(p[1])} | {delta(r['el'], p[1])} |")
+    return L
+
+
+#: Short column names of the tail's causes (``metrics.TAIL_CAUSES``).
+_CAUSE_LABEL = {"truth_outside_window": "outside window", "false_detection": "false det.",
+                "mixed_up_flight": "mixed-up flight", "truncated_box": "truncated box", "occlusion": "occlusion",
+                "regression": "regression"}
+
+
+def vsi_tail_section(m: dict, title: str = "## Where the VSI tail comes from") -> list[str]:
+    """The VSI error quantiles, the share of frames beyond 1 / 2 / 4 cells per level and the causes of those beyond
+    1 cell (``metrics.vsi_tail``: ``m["vsi_tail"]``); nothing when the metrics lack it."""
+    t = m.get("vsi_tail")
+    if not t or not t.get("n"):
+        return []
+    e = t["error_deg"]
+    causes = list(t["causes"])
+    L = [title, "",
+         f"{t['n']} frames with a VSI; |error| az p50 / p90 / p99 / max {fmt(e['az']['p50'], 2)} / "
+         f"{fmt(e['az']['p90'], 2)} / {fmt(e['az']['p99'], 2)} / {fmt(e['az']['max'], 1)} deg, el "
+         f"{fmt(e['el']['p50'], 2)} / {fmt(e['el']['p90'], 2)} / {fmt(e['el']['p99'], 2)} / {fmt(e['el']['max'], 1)} "
+         "deg. Cause of each frame: the first that applies (docs/models.md \"The VSI tail\")"
+         + ("" if t.get("occlusion_known", True) else "; the visible fraction is unknown here, so no frame is "
+            "called occluded") + ".", "",
+         "| s | beyond 1 / 2 / 4 cells | beyond 1 cell, by cause: " + " / ".join(_CAUSE_LABEL.get(c, c) for c in causes)
+         + " |", "|---|---|---|",
+         "| all frames | - | " + " / ".join(str(t["causes"][c]) for c in causes) + " |"]
+    for k, v in t.items():
+        if not (k.startswith("s") and k[1:].isdigit()):
+            continue
+        by = v["causes_beyond_1_cell"]
+        L.append(f"| {k[1:]} | {fmt(v['beyond_1_cell'], 3)} / {fmt(v['beyond_2_cells'], 3)} / "
+                 f"{fmt(v['beyond_4_cells'], 3)} | " + " / ".join(str(by[c]) for c in causes) + " |")
+    return L + vsi_uncertainty_lines(m)
+
+
+def vsi_uncertainty_lines(m: dict) -> list[str]:
+    """The predicted uncertainty's coverage (``vsi_calibration``) and the validity rule per level (``vsi_rule``,
+    beside the I1 -> I4 steering without it); nothing when the metrics lack them."""
+    c, rule = m.get("vsi_calibration"), m.get("vsi_rule")
+    if not c or not c.get("n"):
+        return []
+    L = ["", f"Predicted VSI uncertainty (docs/models.md \"VSI uncertainty\"), {c['n']} frames: |error| within "
+         f"1 sigma {fmt(c['cover_1sigma'], 3)} (az {fmt(c['cover_1sigma_az'], 3)}, el {fmt(c['cover_1sigma_el'], 3)}; "
+         f"nominal 0.683), within 2 sigma {fmt(c['cover_2sigma'], 3)} (az {fmt(c['cover_2sigma_az'], 3)}, el "
+         f"{fmt(c['cover_2sigma_el'], 3)}; nominal 0.954)."]
+    if rule:
+        L += ["", "| s | rule: reject if sigma > [cells] | rejected | beams with the rule (rejected: hierarchical) | "
+              "beams without |", "|---|---|---|---|---|"]
+        for k, r in rule.items():
+            so = m.get("steering_overhead", {}).get(k, {})
+            L.append(f"| {k[1:]} | {fmt(r['max_sigma_cells'], 2) if r['max_sigma_cells'] is not None else 'none'} | "
+                     f"{fmt(r['rejected_fraction'], 3)} | {fmt(r['beams'])} | {fmt(so.get('v2eda'))} |")
     return L
 
 
@@ -200,4 +263,4 @@ def closed_loop_text(m: dict, cl: dict, protocol_windows: str = "the complete wi
 
 
 __all__ = ["MISSING", "fmt", "delta", "steering_section", "hit_rate_section", "tracking_section", "rmse_section",
-           "comm_section", "HIERARCHICAL_ONLY", "closed_loop_section", "closed_loop_text"]
+           "vsi_tail_section", "comm_section", "HIERARCHICAL_ONLY", "closed_loop_section", "closed_loop_text"]

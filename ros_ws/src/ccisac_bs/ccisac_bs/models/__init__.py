@@ -2,7 +2,9 @@
 
 * :mod:`.v2eda`: V2EDA (Sec. IV, Alg. 1) and its ablations (box only, concatenation, single-token CA).
 * :mod:`.mmfe`: MMFE with GRIF fusion (Sec. V, Alg. 2-3).
-* :mod:`.baselines`: Echo-only, MMFE w/o Fuse, the constant-velocity KF (Sec. VI-B).
+* :mod:`.baselines`: Echo-only, MMFE w/o Fuse, the constant-velocity KF (Sec. VI-B; tuned ``kf.json`` or the
+  authors' settings).
+* :mod:`.vsi_uncertainty`: the predicted standard deviation of the VSI's error (beyond the paper).
 * :mod:`.robust`: the :class:`~.robust.Predictor` the BS node and the offline tools call, with the
   inference robustness of Sec. V-B (echo imputation, Echo-only fallback).
 * :mod:`.weights`: shipped weights (state dict + metadata JSON), loaded without network access.

@@ -14,7 +14,6 @@ The shipped weights are used where they exist (latency and FLOPs do not depend o
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
@@ -22,6 +21,8 @@ import time
 import numpy as np
 import torch
 from torch.utils.flop_counter import FlopCounterMode
+
+from ccisac_msgs_py import cli
 
 from . import MODEL_NAMES, build_model, example_inputs
 from .inference import freeze_for_inference
@@ -83,7 +84,7 @@ def measure(name: str, runs: int = DEFAULT_RUNS, eager: bool = False) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="ccisac-complexity", description=__doc__.split("\n\n")[0])
+    ap = cli.ArgumentParser(prog="ccisac-complexity", description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="print model name -> figures as JSON")
     ap.add_argument("--runs", type=int, default=DEFAULT_RUNS, help=f"timed calls per model (>= {MIN_RUNS})")
     ap.add_argument("--eager", action="store_true", help="time the eager module instead of the frozen form")

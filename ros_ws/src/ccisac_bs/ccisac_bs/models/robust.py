@@ -31,10 +31,10 @@ import torch
 from ccisac_msgs_py import frames
 from ccisac_msgs_py.types import ESI, VSI, Method
 
-from .baselines import ConstantVelocityKF
+from .baselines import KFSettings
 from .inference import freeze_for_inference
 from .mmfe import HISTORY_P, esi_features, vsi_features
-from .weights import load_weights
+from .weights import load_kf_settings, load_weights
 
 #: Detection score below which the current VSI is "unreliable" (a documented choice: half of the
 #: detector's [0, 1] score range).
@@ -43,6 +43,8 @@ DEFAULT_MIN_VISION_SCORE = 0.5
 #: 2 deg, about the azimuth error of V2EDA at the window's edge).
 DEFAULT_FOV_MARGIN_RAD = float(np.radians(2.0))
 
+#: The KF settings of :meth:`Predictor.from_weights`: the tuned ``kf.json`` (``kf``) or the authors' (``kf-authors``).
+KF_SETTINGS_CHOICES = ("tuned", "authors")
 #: Registry names of the learned predictors.
 _MODEL_OF = {Method.MMFE: "mmfe", Method.MMFE_NOFUSE: "mmfe-nofuse", Method.ECHO_ONLY: "echo-only"}
 
@@ -141,14 +143,15 @@ class Predictor:
     """The angle predictor of the tracking phase for one ``method`` (a :class:`Method`).
 
     ``models``: registry name -> eager model; the learned methods need theirs and ``"echo-only"``
-    (the fallback); KF and Vision-only need only ``"echo-only"`` for their fallback. Use
-    :meth:`from_weights` for the shipped weights. ``predict(window)`` -> :class:`Predictions`;
+    (the fallback); KF and Vision-only need only ``"echo-only"`` for their fallback. ``kf``: the
+    :class:`~.baselines.KFSettings` of the KF method (default: the authors'). Use
+    :meth:`from_weights` for the shipped weights (and the tuned KF). ``predict(window)`` -> :class:`Predictions`;
     ``predict_one(vsi_hist, esi_hist, vsi_now)`` -> ``(theta, phi, method, fallback, valid)``.
     """
 
     def __init__(self, method: Method, models: dict, *, min_vision_score: float = DEFAULT_MIN_VISION_SCORE,
                  fov_margin_rad: float = DEFAULT_FOV_MARGIN_RAD, history: int = HISTORY_P,
-                 window: frames.AngleWindow = frames.FOV_WINDOW):
+                 window: frames.AngleWindow = frames.FOV_WINDOW, kf: KFSettings | None = None):
         self.method = Method(method)
         needed = {"echo-only"} | ({_MODEL_OF[self.method]} if self.method in _MODEL_OF else set())
         missing = needed - set(models)
@@ -158,17 +161,24 @@ class Predictor:
             raise ValueError(f"min_vision_score: expected a value in [0, 1], got {min_vision_score}")
         self.models = {k: models[k].eval() for k in needed}
         self._fast: dict = {}
-        self.kf = ConstantVelocityKF()
+        self.kf_settings = kf or KFSettings.authors()
+        self.kf = self.kf_settings.filter()
         self.min_vision_score = float(min_vision_score)
         self.fov_margin_rad = float(fov_margin_rad)
         self.history = int(history)
         self.angle_window = window
 
     @classmethod
-    def from_weights(cls, method: Method, directory=None, **kw) -> Predictor:
-        """A predictor on the shipped weights (local files only, see :mod:`.weights`)."""
+    def from_weights(cls, method: Method, directory=None, *, kf_settings: str = "tuned", **kw) -> Predictor:
+        """A predictor on the shipped weights (local files only, see :mod:`.weights`). ``kf_settings`` (KF only):
+        ``"tuned"`` (``kf.json``, :func:`.weights.load_kf_settings`; reported as ``kf``) or ``"authors"``
+        (docs/reference.md section 2; ``kf-authors``)."""
         method = Method(method)
+        if kf_settings not in KF_SETTINGS_CHOICES:
+            raise ValueError(f"kf_settings: expected one of {KF_SETTINGS_CHOICES}, got {kf_settings!r}")
         names = {"echo-only"} | ({_MODEL_OF[method]} if method in _MODEL_OF else set())
+        if method is Method.KF and "kf" not in kw:
+            kw["kf"] = load_kf_settings(directory) if kf_settings == "tuned" else KFSettings.authors()
         return cls(method, {n: load_weights(n, directory)[0] for n in names}, **kw)
 
     # --- model calls ------------------------------------------------------------------------

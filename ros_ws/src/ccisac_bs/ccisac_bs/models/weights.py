@@ -98,3 +98,18 @@ def load_weights(name: str, directory: str | Path | None = None) -> tuple[torch.
     model = build_model(name, meta.get("config"))
     model.load_state_dict(torch.load(pt, map_location="cpu", weights_only=True))
     return model.eval(), meta
+
+
+def load_kf_settings(directory: str | Path | None = None):
+    """The tuned KF settings (``baselines.KFSettings``) of ``<directory>/kf.json``; a ``directory`` without that
+    file (a folder of retrained models) falls back to the shipped ``kf.json``: the KF learns nothing from the
+    models. ``FileNotFoundError`` when neither exists (tune with ``python -m ccisac_bs.training.kf_tuning``)."""
+    from .baselines import KF_SETTINGS_NAME, KFSettings
+
+    if directory and (Path(directory) / f"{KF_SETTINGS_NAME}.json").is_file():
+        return KFSettings.load(Path(directory) / f"{KF_SETTINGS_NAME}.json")
+    try:
+        return KFSettings.load(default_weights_dir(KF_SETTINGS_NAME) / f"{KF_SETTINGS_NAME}.json")
+    except FileNotFoundError as exc:
+        raise FileNotFoundError(f"tuned KF settings: {exc} (tune with `python -m ccisac_bs.training.kf_tuning`)"
+                                ) from None

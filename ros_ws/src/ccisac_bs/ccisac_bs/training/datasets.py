@@ -144,7 +144,8 @@ def pair_frames(by_topic: dict[str, dict[int, object]], flight_offset: int = 0) 
 
     A frame without a DETECTION / CROP / VSI / ESI message gets that part marked invalid. Returns the
     table (sorted by flight, frame) and, in the same row order, the camera-side truth the table does not
-    keep: ``truth_box`` (N, 4) normalised and ``in_view`` (N,). ``flight_offset`` is added to the flight
+    keep: ``truth_box`` (N, 4) normalised, ``in_view`` (N,) and ``visible_fraction`` (N,) in [0, 1] (1 = unoccluded
+    and fully inside the image). ``flight_offset`` is added to the flight
     ids (several recordings in one table).
     """
     from ccisac_msgs_py import topics
@@ -158,7 +159,7 @@ def pair_frames(by_topic: dict[str, dict[int, object]], flight_offset: int = 0) 
         crop=np.zeros((n, CROP_SIZE_PX, CROP_SIZE_PX, 3), np.uint8), crop_valid=np.zeros(n, bool),
         vsi=np.zeros((n, 2)), vsi_valid=np.zeros(n, bool), esi=np.zeros((n, 4)), esi_valid=np.zeros(n, bool),
     )
-    truth_box, in_view = np.zeros((n, 4)), np.zeros(n, bool)
+    truth_box, in_view, visible = np.zeros((n, 4)), np.zeros(n, bool), np.zeros(n)
     dets, crops = by_topic[topics.DETECTION.name], by_topic[topics.CROP.name]
     vsis, esis = by_topic[topics.VSI.name], by_topic[topics.ESI.name]
     for i, s in enumerate(stamps):
@@ -166,6 +167,7 @@ def pair_frames(by_topic: dict[str, dict[int, object]], flight_offset: int = 0) 
         arr["flight_id"][i], arr["frame_index"][i] = int(c["flight_id"]) + flight_offset, int(c["frame_index"])
         arr["truth"][i] = (u.theta_rad, u.phi_rad, u.range_m)
         in_view[i], truth_box[i] = bool(c["in_view"] > 0.5), (c["x_c"], c["y_c"], c["w"], c["h"])
+        visible[i] = float(c.get("visible_fraction", 0.0))
         if s in dets and dets[s].detected:
             arr["det_valid"][i], arr["box"][i], arr["score"][i] = True, dets[s].box_xywh, dets[s].score
         if s in crops:
@@ -177,7 +179,7 @@ def pair_frames(by_topic: dict[str, dict[int, object]], flight_offset: int = 0) 
             arr["esi_valid"][i], arr["esi"][i] = True, (e.theta_rad, e.phi_rad, e.radial_velocity_mps, e.range_m)
     order = np.lexsort((arr["frame_index"], arr["flight_id"]))  # FrameTable's order, applied to the extras too
     table = FrameTable(**{k: v[order] for k, v in arr.items()})
-    return table, {"truth_box": truth_box[order], "in_view": in_view[order]}
+    return table, {"truth_box": truth_box[order], "in_view": in_view[order], "visible_fraction": visible[order]}
 
 
 def table_from_mcap(path: str | Path) -> FrameTable:

@@ -1,0 +1,69 @@
+"""The heteroscedastic VSI head (models.vsi_uncertainty): shapes, NLL fit recovers a known sigma, calibration."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ccisac_bs.models.vsi_uncertainty import (
+    N_FEATURES,
+    VsiUncertainty,
+    calibrate_scale,
+    coverage,
+    uncertainty_features,
+)
+from ccisac_msgs_py import frames
+
+
+def _synthetic(n: int, seed: int):
+    """Features of random boxes; the true sigma grows with the box's log width (az) and the VSI's b (el)."""
+    rng = np.random.default_rng(seed)
+    box = np.stack([rng.uniform(0.1, 0.9, n), rng.uniform(0.1, 0.9, n), rng.uniform(0.01, 0.1, n),
+                    rng.uniform(0.01, 0.1, n)], -1)
+    th, ph = frames.denormalise_angles(rng.uniform(0.05, 0.95, n), rng.uniform(0.05, 0.95, n))
+    x = uncertainty_features(box, rng.uniform(0.5, 1.0, n), th, ph)
+    sigma = np.stack([0.002 * np.exp(-(x[:, 2] + 3.0)), 0.004 + 0.02 * x[:, 7]], -1)
+    return x, sigma, rng.normal(0, 1, (n, 2)) * sigma
+
+
+def test_features_and_output_shapes():
+    x, _, _ = _synthetic(16, 0)
+    assert x.shape == (16, N_FEATURES) and x.dtype == np.float32
+    edge = uncertainty_features([[0.02, 0.5, 0.06, 0.02]], [0.9], [2.3], [0.5])[0, 4]
+    assert edge == pytest.approx(-0.01)  # the box sticks out of the left edge by 0.01
+    m = VsiUncertainty()
+    assert m.sigma(x).shape == (16, 2) and np.all(m.sigma(x) > 0)
+    with pytest.raises(ValueError, match="features"):
+        m.sigma(np.zeros((3, 5)))
+
+
+def test_nll_fit_recovers_a_known_heteroscedastic_sigma_and_calibrates(tmp_path):
+    x, sigma, e = _synthetic(2000, 1)
+    m = VsiUncertainty()
+    curve = m.fit(x, e, epochs=250, seed=0)
+    assert curve[-1] < curve[0]
+    xt, st, et = _synthetic(3000, 2)
+    pred = m.sigma(xt)
+    ratio = pred / st
+    assert np.median(np.abs(np.log(ratio)), axis=0).max() < 0.25  # within ~25 % of the true sigma
+    assert np.corrcoef(np.log(pred[:, 1]), np.log(st[:, 1]))[0, 1] > 0.9
+    scale = calibrate_scale(m.sigma(x), e)
+    assert np.all(np.abs(np.log(scale)) < 0.3)  # a good fit needs little calibration
+    m.scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
+    cov = coverage(m.sigma(xt), et)
+    assert abs(cov["cover_1sigma"] - 0.6827) < 0.05 and abs(cov["cover_2sigma"] - 0.9545) < 0.03
+    back = VsiUncertainty.load(m.save(tmp_path))
+    np.testing.assert_allclose(back.sigma(xt), m.sigma(xt), rtol=1e-6)
+
+
+def test_calibration_fixes_a_sigma_that_is_too_small():
+    rng = np.random.default_rng(3)
+    e = rng.normal(0, 1, (5000, 2)) * np.array([0.01, 0.03])
+    too_small = np.full((5000, 2), 1.0) * np.array([0.005, 0.01])
+    assert coverage(too_small, e)["cover_1sigma"] < 0.5
+    scale = calibrate_scale(too_small, e)
+    np.testing.assert_allclose(scale, [2.0, 3.0], rtol=0.06)
+    cov = coverage(too_small * scale, e)
+    assert abs(cov["cover_1sigma"] - 0.6827) < 0.03 and abs(cov["joint_2sigma"] - 0.865) < 0.03
+    assert coverage(np.zeros((0, 2)), np.zeros((0, 2)))["cover_1sigma"] is None
