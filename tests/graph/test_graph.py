@@ -1,4 +1,9 @@
-"""The whole graph as processes in an isolated domain, checked from its MCAP read by rosbags."""
+"""The whole graph as processes in an isolated domain, checked from its MCAP read by rosbags.
+
+The run is ``--clock lockstep`` (docs/graph.md, "Clocks"): every frame is decided before the next one is
+captured, so the counts below are exact whatever the host's load (in wall mode a loaded host drops camera
+frames, counted, and the test's verdict depended on how many: it failed once under load on that bound).
+Wall-clock behaviour of the whole graph is exercised by tests/reliability/test_fault_recovery.py."""
 
 from __future__ import annotations
 
@@ -22,7 +27,8 @@ FPS = 10.0
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("graph") / "run"
-    args = ["--duration", str(DURATION_S), "--fps", str(FPS), "--seed", "11", "--level", "4", "--out", str(out)]
+    args = ["--clock", "lockstep", "--duration", str(DURATION_S), "--fps", str(FPS), "--seed", "11", "--level", "4",
+            "--out", str(out)]
     r = subprocess.run([sys.executable, "-m", "ccisac_bringup.launcher", *args], capture_output=True, text=True,
                        timeout=240)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
@@ -43,18 +49,17 @@ def test_every_topic_is_recorded_and_counts_match_the_frames(run):
     expected = {t.name for t in topics.ALL_TOPICS} - {topics.IMAGE.name}  # the default publishes JPEG frames
     assert expected <= set(msgs), f"missing: {expected - set(msgs)}"
     frames = len(msgs[topics.TRUTH.name])
-    assert frames >= 0.9 * DURATION_S * FPS
+    assert frames == round(DURATION_S * FPS)  # the whole flight
     assert len(msgs[topics.TRUTH_CAMERA.name]) == frames
-    # the camera drops a frame older than max_frame_age_s (to stay real time; load-dependent, counted):
-    # every frame is detected or counted as dropped, none lost silently; the VSI follows the detections
-    too_old = last_counter(msgs, "camera_node", "dropped_frames")
-    assert too_old <= 0.2 * frames, too_old
-    for name in (topics.DETECTION.name, topics.VSI.name):
-        assert frames - 3 <= len(msgs[name]) + too_old <= frames, (name, too_old)  # the last may be in flight
-    for name in (topics.BEAM.name, topics.ESI.name, topics.MSI.name, topics.RESOURCES.name):
-        assert frames - 3 <= len(msgs[name]) <= frames, name  # a slot per frame, with or without its VSI
+    # lockstep: a frame's age at the camera is 0, nothing is dropped, and the clock advances only once the
+    # frame's decision is out: every frame has its detection, VSI and slot records
+    assert last_counter(msgs, "camera_node", "dropped_frames") == 0
+    assert last_counter(msgs, "scene_node", "lockstep_timeouts") == 0
+    for name in (topics.DETECTION.name, topics.VSI.name, topics.BEAM.name, topics.ESI.name, topics.MSI.name,
+                 topics.RESOURCES.name):
+        assert len(msgs[name]) == frames, name
     summary = json.loads((run / "summary.json").read_text())
-    assert summary["frames"] == frames and summary["dropped_frames"] <= 3
+    assert summary["frames"] == frames and summary["dropped_frames"] == 0
     codes, unclean = summary["node_exit_codes"], summary["unclean_stops"]
     # every node stopped with 0; a teardown hang after the run is reported (never the recorder's), not failed
     assert {n: c for n, c in codes.items() if n not in unclean} == {n: 0 for n in codes if n not in unclean}
@@ -77,7 +82,10 @@ def test_stamps_are_monotonic_per_topic(run):
     for name, lst in msgs.items():
         if name == topics.DIAGNOSTICS_TOPIC.name:
             continue
-        stamps = [m.header.stamp.sec * 10**9 + m.header.stamp.nanosec for m in lst]
+        # a MarkerArray has no header of its own: its markers' (one stamp per array) stand for it
+        heads = [m.header if hasattr(m, "header") else m.markers[0].header for m in lst
+                 if hasattr(m, "header") or getattr(m, "markers", None)]
+        stamps = [h.stamp.sec * 10**9 + h.stamp.nanosec for h in heads]
         assert stamps == sorted(stamps), name
 
 

@@ -114,8 +114,13 @@ def test_bs_node_tracks_a_uav_given_truth_and_vsi(ros_context, spin, processes):
     pub_v = src.create_publisher(topics.VSI.msg_class, topics.VSI.name, topics.VSI.qos.to_rclpy())
     beams, esis = Collector(src, topics.BEAM), Collector(src, topics.ESI)
     spin(src)
-    proc = processes.start(exe("ccisac_bs", "bs_node"), "--ros-args", "-p", "codebook.level:=4")
+    # Each frame's VSI is sent before its truth, and the next frame only once this one's beam is out, with the
+    # longest VSI wait: every slot runs with its own VSI whatever the host's load (a VSI that came after its
+    # slot's vsi_wait_s, 0.1 s by default, turned the first slot IDLE on a loaded host).
+    proc = processes.start(exe("ccisac_bs", "bs_node"), "--ros-args", "-p", "codebook.level:=4",
+                           "-p", "vsi_wait_s:=1.0")
     assert wait_for_subscribers(pub_v, timeout_s=30.0), processes.output(proc)
+    assert wait_for_subscribers(pub_t, timeout_s=30.0), processes.output(proc)
     theta, phi, d = math.radians(128.0), math.radians(42.0), 100.0
     bad = convert.vsi_to_msg(VSI(5, True, theta, phi, 0.9))
     bad.position[1] = float("nan")
@@ -125,9 +130,9 @@ def test_bs_node_tracks_a_uav_given_truth_and_vsi(ros_context, spin, processes):
         th = theta + 0.002 * k
         pos = frames.bs_polar_to_enu(th, phi, d)
         truth = UAVTruth(stamp, tuple(pos), (3.0, -2.0, 0.0))
-        pub_t.publish(convert.truth_to_msgs(truth)[0])
         pub_v.publish(convert.vsi_to_msg(VSI(stamp, True, th + 0.01, phi - 0.01, 0.9)))
-        time.sleep(0.034)
+        pub_t.publish(convert.truth_to_msgs(truth)[0])
+        assert len(beams.wait(k + 1, timeout_s=30.0)) == k + 1, processes.output(proc)
     got = [convert.beam_from_msg(m) for m in beams.wait(15, timeout_s=30.0)]
     assert len(got) == 15, processes.output(proc)
     assert got[0].phase.name == "SEARCH" and got[0].hit

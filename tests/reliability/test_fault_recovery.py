@@ -1,9 +1,13 @@
 """The real graph under injected faults (ccisac-launch --fault): the BS keeps its track or re-acquires it.
 
 One launcher run carries every fault at a separate time (10 fps, seed 0: one flight, the UAV in the
-camera's view throughout), then ``ccisac_bringup.study.recovery`` measures the recording. The bounds
-(docs/reliability.md) are slot counts with a wide margin over the measured values, so a slower
-machine or other echo physics do not break them; no wall-clock timing is asserted.
+camera's view throughout), then ``ccisac_bringup.study.recovery`` measures the recording. The run is
+``--clock lockstep`` (docs/graph.md, "Clocks"): every slot gets its frame's VSI and no camera frame is
+dropped whatever the host's load; in wall mode a loaded host delivered VSIs after their slot, and the
+respawned bs_node (no history) stayed IDLE for 13 slots, past the bound, in a run beside a CPU hog. While
+bs_node is down the clock gives each frame up after the watchdog (10 s of host time), so the kill costs
+frames, not re-acquisition. The bounds (docs/reliability.md) are slot counts with a wide margin over the
+measured values, so other echo physics do not break them; no wall-clock timing is asserted.
 """
 
 from __future__ import annotations
@@ -25,12 +29,8 @@ DURATION_S = 30.0
 #: Transmit SNR of the run [dB]: well above the echo detection threshold of any link-gain calibration
 #: (docs/physics.md), so the faults, not the physics, decide what is lost.
 SNR_DB = 20.0
-#: bs_node waits this long for a frame's VSI [s] (default 0.1): on a loaded 2-core machine the camera +
-#: V2EDA latency exceeds 0.1 s, and a respawned bs_node (no history to track from) would stay IDLE.
-VSI_WAIT_S = 0.4
-#: Fault schedule [s of flight time]: each fault clears >= 1.5 s before the next one starts; the
-#: kill comes last, with >= 18 s left for the respawned bs_node to start (5-10 s on a loaded machine,
-#: 13.5 s measured once with a profiling job beside the suite).
+#: Fault schedule [s of flight time, simulated under lockstep]: each fault clears >= 1.5 s before the next
+#: one starts; the kill comes last, with 18.5 s of flight left after it.
 BLACKOUT = (1.5, 3.0)
 ECHO_BURST = (4.5, 5.5)
 SNR_LOW = (7.0, 8.0)
@@ -49,8 +49,6 @@ MIN_CONTINUITY_ECHO_BURST = 0.8
 def faulted_run(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("faults")
     out = tmp / "run"
-    cfg = tmp / "faults.yaml"
-    cfg.write_text(f"bs_node:\n  ros__parameters:\n    vsi_wait_s: {VSI_WAIT_S}\n")
     base, low = SNR_DB, SNR_DB - SNR_DROP_DB
     faults = [
         f"camera-blackout={BLACKOUT[0]}:{BLACKOUT[1]}",
@@ -59,11 +57,11 @@ def faulted_run(tmp_path_factory):
         f"occlusion={OCCLUSION[0]}:{OCCLUSION[1]}",
         f"kill=bs_node@{KILL_AT_S}",
     ]
-    args = [*LAUNCH, "--duration", str(DURATION_S), "--fps", str(FPS), "--seed", "0", "--snr-db", str(SNR_DB),
-            "--config", str(cfg), "--respawn", "--out", str(out)]
+    args = [*LAUNCH, "--clock", "lockstep", "--duration", str(DURATION_S), "--fps", str(FPS), "--seed", "0",
+            "--snr-db", str(SNR_DB), "--respawn", "--out", str(out)]
     for f in faults:
         args += ["--fault", f]
-    r = subprocess.run(args, capture_output=True, text=True, timeout=240)
+    r = subprocess.run(args, capture_output=True, text=True, timeout=600)  # ~100 s beside a CPU hog
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     slots, windows = recovery.read_recording(out / "graph.mcap")
     metrics = recovery.recovery_metrics(slots, windows)

@@ -73,10 +73,18 @@ def test_a_node_writes_its_stacks_on_the_dump_signal_and_keeps_running(processes
     # scene_node waiting for 5 subscribers that never come: spinning, nothing else to do
     proc = processes.start(LIB / "ccisac_camera" / "scene_node", "--ros-args", "-p", "wait_for_subscribers:=5")
     assert wait_for(lambda: "scene seed" in processes.output(proc), 30.0), processes.output(proc)
-    proc.send_signal(node_runtime.STACK_DUMP_SIGNAL)
-    assert wait_for(lambda: "most recent call first" in processes.output(proc), 5.0), processes.output(proc)
-    log = processes.output(proc)
-    assert "in spin" in log and "run_node" in log, log
+    # "scene seed" is logged in the constructor: on a loaded host the first dump can still show __init__, so ask
+    # again, one dump at a time (each one awaited), until the node is in its spin (a hang fails at the bound)
+    dumps, last = 0, ""
+    while dumps < 30 and not ("in spin" in last and "run_node" in last):
+        text = processes.output(proc)
+        before, seen = len(text), text.count("most recent call first")  # a line per thread in each dump
+        proc.send_signal(node_runtime.STACK_DUMP_SIGNAL)
+        dumps += 1
+        assert wait_for(lambda seen=seen: processes.output(proc).count("most recent call first") > seen, 10.0), \
+            processes.output(proc)
+        last = processes.output(proc)[before:]
+    assert "in spin" in last and "run_node" in last, processes.output(proc)
     assert proc.poll() is None  # still running
     assert processes.stop(proc) == 0, processes.output(proc)
 

@@ -34,6 +34,7 @@ setup(
             "ccisac-recorder = ccisac_msgs_py.recorder_node:main",
             "ccisac-replay = ccisac_msgs_py.replay:main",
             "ccisac-topics = ccisac_msgs_py.topics:main",
+            "ccisac-mcap-recover = ccisac_msgs_py.mcap_recover:main",
         ],
     },
 )

@@ -15,6 +15,7 @@ not write ``offered_qos_profiles`` (docs/reference.md section 6).
 from __future__ import annotations
 
 import os
+import struct
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -208,7 +209,7 @@ def read_messages(
                         log_time_ns=record.log_time,
                         publish_time_ns=record.publish_time,
                     )
-        except (McapError, EOFError, ValueError, OSError) as exc:
+        except (McapError, EOFError, ValueError, OSError, struct.error) as exc:  # struct: a record cut short
             if isinstance(exc, McapReadError):
                 err = exc
             else:

@@ -5,7 +5,9 @@
   :func:`declare_parameters` declares them with ROS descriptors (so ranges show in
   ``ros2 param describe``) and validates the values actually given (YAML, ``--ros-args
   -p``); a bad value raises :class:`ParameterError` naming the parameter and the
-  allowed range, and :func:`run_node` turns that into a clear message and exit code 2.
+  allowed range, and :func:`run_node` turns that into a clear message and exit code 2. A parameter
+  is ``read_only`` unless its :class:`Param` is ``dynamic`` (``ccisac_msgs_py.params``); the dynamic ones
+  go through :class:`DynamicParameters`, validated, and the node applies them at its next slot or frame.
   ``use_sim_time`` is not among them: rclpy declares it on every node (its time source, from the
   ``--params-file`` / ``-p`` overrides at construction) and :func:`declare_parameters` leaves it alone
   (:data:`USE_SIM_TIME`; in one process it is a ``parameter_overrides`` entry of the node's constructor).
@@ -27,22 +29,29 @@
   asked where it is (ccisac-launch does so before it escalates), and a teardown that hangs ends
   after ``TEARDOWN_TIMEOUT_S`` with the stacks and exit code 1;
   :func:`node_main`: the whole ``main()`` of a node without flags of its own.
+* Stopping with the supervisor (docs/reliability.md, "Ways a run ends"): a node started by ccisac-launch
+  gets the read end of a pipe whose only write end the launcher holds (``SUPERVISOR_FD_ENV``) and the
+  launcher's pid (``SUPERVISOR_PID_ENV``); :func:`watch_supervisor` stops the node as on SIGTERM when the
+  pipe reaches end-of-file (the launcher is gone, however it died: any POSIX system) or, on Linux, when
+  ``PR_SET_PDEATHSIG`` delivers SIGTERM.
 """
 
 from __future__ import annotations
 
 import faulthandler
 import math
+import os
 import signal
 import sys
+import threading
 import time
 from collections import defaultdict, deque
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 from . import topics
 from .config import ParameterFileError, read_parameters
+from .params import Param, ParameterChanges, ParameterError, read_only_reason  # noqa: F401 - re-exported
 from .paths import config_file
 from .timing import seconds_to_ns
 
@@ -63,10 +72,13 @@ MIN_TIMER_S = 0.0005
 IDLE_TIMER_S = 1.0
 #: rclpy's own parameter that switches a node's ROS clock to ``/clock`` (declared by rclpy, never by us).
 USE_SIM_TIME = "use_sim_time"
-
-
-class ParameterError(ValueError):
-    """An invalid node parameter (name, value and the allowed range in the message)."""
+#: Environment variable with the number of an inherited file descriptor: the read end of a pipe whose
+#: write end only the supervisor (ccisac-launch) holds. End-of-file on it means the supervisor is gone.
+SUPERVISOR_FD_ENV = "CCISAC_SUPERVISOR_FD"
+#: Environment variable with the supervisor's pid: the parent whose death ``PR_SET_PDEATHSIG`` reports (Linux).
+SUPERVISOR_PID_ENV = "CCISAC_SUPERVISOR_PID"
+#: ``prctl`` option that makes the kernel send a signal when the parent dies (linux/prctl.h).
+PR_SET_PDEATHSIG = 1
 
 
 def load_defaults(path: str | Path, node_name: str) -> dict:
@@ -83,34 +95,6 @@ def node_defaults(package: str, node_name: str) -> dict:
     return load_defaults(config_file(package, node_name), node_name)
 
 
-@dataclass(frozen=True)
-class Param:
-    """One node parameter: allowed ``[lo, hi]`` for numbers, ``choices`` for strings."""
-
-    name: str
-    description: str
-    lo: float | None = None
-    hi: float | None = None
-    choices: tuple[str, ...] | None = None
-
-    def check(self, value):
-        if self.choices is not None:
-            if value not in self.choices:
-                raise ParameterError(f"parameter '{self.name}': expected one of {list(self.choices)}, got {value!r}")
-            return value
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            if self.lo is None and self.hi is None:
-                return value
-            raise ParameterError(f"parameter '{self.name}': expected a number in [{self.lo}, {self.hi}], got {value!r}")
-        if (
-            not math.isfinite(value)
-            or (self.lo is not None and value < self.lo)
-            or (self.hi is not None and value > self.hi)
-        ):
-            raise ParameterError(f"parameter '{self.name}': expected a value in [{self.lo}, {self.hi}], got {value!r}")
-        return value
-
-
 def declare_parameters(node, specs: Sequence[Param], defaults: dict) -> dict:
     """Declare ``specs`` on an rclpy node with ``defaults``; return the validated values by name."""
     from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -122,12 +106,10 @@ def declare_parameters(node, specs: Sequence[Param], defaults: dict) -> dict:
         if spec.name not in defaults:
             raise ParameterError(f"parameter '{spec.name}': no default in the node's YAML file")
         default = defaults[spec.name]
-        desc = ParameterDescriptor(description=spec.description)
-        if spec.choices is not None:
-            desc.additional_constraints = f"one of {list(spec.choices)}"
-        elif isinstance(default, float) and spec.lo is not None and spec.hi is not None:
-            desc.additional_constraints = f"[{spec.lo}, {spec.hi}]"
-        elif isinstance(default, int) and not isinstance(default, bool) and spec.lo is not None and spec.hi is not None:
+        # not dynamic: read_only, so rclpy refuses a set with a reason (DynamicParameters: the dynamic ones)
+        desc = ParameterDescriptor(description=spec.description, read_only=not spec.dynamic,
+                                   additional_constraints=spec.constraints())
+        if isinstance(default, int) and not isinstance(default, bool) and spec.lo is not None and spec.hi is not None:
             desc.integer_range = [IntegerRange(from_value=int(spec.lo), to_value=int(spec.hi), step=0)]
         if isinstance(default, float) and spec.lo is not None and spec.hi is not None:
             desc.floating_point_range = [FloatingPointRange(from_value=float(spec.lo), to_value=float(spec.hi))]
@@ -137,6 +119,36 @@ def declare_parameters(node, specs: Sequence[Param], defaults: dict) -> dict:
             raise ParameterError(f"parameter '{spec.name}': {exc}") from None
         values[spec.name] = spec.check(node.get_parameter(spec.name).value)
     return values
+
+
+class DynamicParameters:
+    """The set-parameters callback of a node whose ``specs`` include dynamic ones (docs/graph.md, "Run-time
+    parameters"): a request is validated by :class:`ccisac_msgs_py.params.ParameterChanges` (each value
+    against its :class:`Param`, then the whole set through ``validate``) and accepted or refused as a whole
+    with the reason; the node applies :meth:`take` at its next slot or frame. Create it after
+    :func:`declare_parameters` (rclpy calls the callbacks at declaration too)."""
+
+    def __init__(self, node, specs: Sequence[Param], values: dict,
+                 validate: Callable[[dict, frozenset], None] | None = None):
+        self.changes = ParameterChanges(specs, values, validate)
+        self._logger = node.get_logger()
+        node.add_on_set_parameters_callback(self._on_set)
+
+    def _on_set(self, parameters):
+        from rcl_interfaces.msg import SetParametersResult
+
+        reason = self.changes.propose({p.name: p.value for p in parameters})
+        if reason is not None:
+            self._logger.warning(f"set_parameters refused: {reason}")
+            return SetParametersResult(successful=False, reason=reason)
+        names = [p.name for p in parameters if p.name in self.changes.specs]
+        if names:
+            self._logger.info(f"set_parameters: {', '.join(names)} from the next slot/frame")
+        return SetParametersResult(successful=True)
+
+    def take(self) -> dict:
+        """The accepted changes since the last call (name -> value)."""
+        return self.changes.take()
 
 
 def deadline_period_ns(deadline_ns: int | None, now_ns: int) -> int:
@@ -299,13 +311,81 @@ class Diagnostics:
         self._pub.publish(arr)
 
 
+def _set_parent_death_signal(sig: int) -> bool:
+    """Linux: ask the kernel for ``sig`` when this process's parent exits (``prctl(PR_SET_PDEATHSIG)``);
+    False where that is not available (then the pipe of :func:`watch_supervisor` alone tells)."""
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def watch_supervisor(on_gone: Callable[[str], None], environ=None) -> threading.Thread | None:
+    """Call ``on_gone(reason)`` once the supervisor that started this process is gone.
+
+    Enabled by the supervisor through the environment (ccisac-launch sets both): ``SUPERVISOR_FD_ENV``, the
+    read end of a pipe only the supervisor can write to; a daemon thread blocks reading it and calls
+    ``on_gone`` at end-of-file, which the kernel delivers when the supervisor's last descriptor closes, i.e.
+    when it exits for any reason, SIGKILL included (any POSIX system). ``SUPERVISOR_PID_ENV``: on Linux
+    ``PR_SET_PDEATHSIG`` with SIGTERM as well (the caller's SIGTERM handler stops the node); it is set here,
+    after the fork, so a parent that died before is caught by comparing ``os.getppid()`` with that pid.
+    Returns the watching thread (None without ``SUPERVISOR_FD_ENV``). Both variables are removed from
+    ``environ`` (default ``os.environ``), so a process this one starts does not inherit them.
+    """
+    env = os.environ if environ is None else environ
+    fd_text, pid_text = env.pop(SUPERVISOR_FD_ENV, None), env.pop(SUPERVISOR_PID_ENV, None)
+    if pid_text:
+        try:
+            pid = int(pid_text)
+        except ValueError:
+            pid = None
+        if pid is not None and _set_parent_death_signal(signal.SIGTERM) and os.getppid() != pid:
+            on_gone(f"supervisor (pid {pid}) exited before this node was up")
+    if not fd_text:
+        return None
+    try:
+        fd = int(fd_text)
+        os.fstat(fd)
+    except (ValueError, OSError) as exc:
+        print(f"{SUPERVISOR_FD_ENV}={fd_text!r}: expected an open file descriptor ({exc}); not watched",
+              file=sys.stderr)
+        return None
+
+    def watch() -> None:
+        try:
+            while os.read(fd, 4096):  # nothing is ever written: only end-of-file (or an error) returns
+                pass
+        except OSError:
+            pass
+        on_gone("supervisor gone (its pipe closed)")
+
+    thread = threading.Thread(target=watch, name="supervisor-watch", daemon=True)
+    thread.start()
+    return thread
+
+
+def _stopper(stop_requested: threading.Event, spun_out: threading.Event) -> None:
+    """The one thread that shuts rclpy down on a stop request (SIGTERM, the supervisor gone), while spinning."""
+    import rclpy
+
+    stop_requested.wait()
+    if not spun_out.is_set():
+        rclpy.try_shutdown()
+
+
 def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, *, name: str = "node") -> int:
     """Init rclpy, build the node with ``factory(args)``, spin until SIGINT/SIGTERM, shut down cleanly.
 
     ``factory`` receives the command line without ROS arguments. A :class:`ParameterError`
     during construction prints ``<name>: <error>`` and returns 2. Stopping (docs/reliability.md,
     "Stopping"): final diagnostics, the node's ``close()``, then teardown bounded by
-    ``TEARDOWN_TIMEOUT_S``; ``STACK_DUMP_SIGNAL`` dumps the stacks at any time.
+    ``TEARDOWN_TIMEOUT_S``; ``STACK_DUMP_SIGNAL`` dumps the stacks at any time. Started by a supervisor
+    (:func:`watch_supervisor`), the node stops the same way when the supervisor dies.
     """
     import rclpy
     from rclpy.executors import ExternalShutdownException
@@ -317,13 +397,25 @@ def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, 
     faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True)
     rclpy.init(args=argv)
     node = None
+    stop_requested, spun_out = threading.Event(), threading.Event()
     try:
         try:
             node = factory(rclpy.utilities.remove_ros_args(argv)[1:])
         except ParameterError as exc:
             print(f"{name}: invalid configuration: {exc}", file=sys.stderr)
             return 2
-        signal.signal(signal.SIGTERM, lambda *_: rclpy.try_shutdown())
+        # SIGTERM and the supervisor's death only ask for the stop; one thread performs it. rclpy.try_shutdown
+        # takes a plain lock: called from a Python signal handler it deadlocked the main thread when the signal
+        # landed while that thread held the lock (a second shutdown request during the first: camera_node hung,
+        # stacks in docs/reliability.md, "Ways a run ends").
+        signal.signal(signal.SIGTERM, lambda *_: stop_requested.set())
+
+        def supervisor_gone(reason: str) -> None:
+            print(f"{name}: {reason}; stopping as on SIGTERM", file=sys.stderr, flush=True)
+            stop_requested.set()
+
+        threading.Thread(target=_stopper, args=(stop_requested, spun_out), name="stopper", daemon=True).start()
+        watch_supervisor(supervisor_gone)
         try:
             rclpy.spin(node)
         except (KeyboardInterrupt, ExternalShutdownException):
@@ -335,6 +427,8 @@ def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, 
                 raise
         return 0
     finally:
+        spun_out.set()  # the stopper thread ends without a shutdown of its own: the one below follows
+        stop_requested.set()
         if node is not None:
             diag = getattr(node, "diag", None)
             if isinstance(diag, Diagnostics):  # the final counters, so a recording has them all
@@ -357,12 +451,12 @@ def node_main(node_class, name: str, description: str, argv: Sequence[str] | Non
 
     A node that ends its own run raises ``SystemExit(code)`` from a callback; that code is returned.
     """
-    import argparse
-
     from rclpy.utilities import remove_ros_args
 
+    from .cli import ArgumentParser  # one-line errors, exit 2
+
     argv = list(sys.argv if argv is None else argv)
-    argparse.ArgumentParser(
+    ArgumentParser(
         prog=name,
         description=f"{description} Parameters: share/<package>/config/{name}.yaml, overridden with "
         "--ros-args -p name:=value or --params-file FILE.",

@@ -15,21 +15,23 @@ Losing nothing:
   under simulated time too) and whenever it exceeds
   ``chunk_size_bytes``, so SIGKILL loses at most that much and the file stays readable
   up to its last chunk;
-* SIGINT/SIGTERM finish the file (summary, index): a complete MCAP;
+* SIGINT/SIGTERM finish the file (summary, index): a complete MCAP; so does the death of the launcher
+  that started it, SIGKILL included (``node_runtime.watch_supervisor``);
+* a file left unfinished (the recorder itself killed) is rewritten into a complete one by
+  ``ccisac-mcap-recover`` (``ccisac_msgs_py.mcap_recover``; ccisac-launch runs it by itself);
 * a write error (disk full) is logged once with the file and the OS error, recording
   stops, the node exits non-zero, and what was flushed before stays readable.
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
 
 from rclpy.node import Node
 
-from . import topics
+from . import cli, topics
 from .mcap_io import McapWriter
 from .node_runtime import (
     Diagnostics,
@@ -126,7 +128,7 @@ NODE_CLASS = RecorderNode
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv if argv is None else argv)
-    parser = argparse.ArgumentParser(
+    parser = cli.ArgumentParser(
         prog="ccisac-recorder",
         description="Record every ccisac topic to a rosbag2-compatible MCAP file "
         "(ROS parameters: output, topics, chunk_size_bytes, flush_period_s, compression).",

@@ -4,7 +4,12 @@ kill=``), stop them in order with escalating signals, and judge the run (:func:`
 Stopping (docs/reliability.md, "Stopping"): every node but the recorder gets SIGINT at once; one
 still running after ``SIGINT_GRACE_S`` is asked for its threads' stacks (``STACK_DUMP_SIGNAL``, into
 its log), then gets SIGTERM, and SIGKILL after ``SIGTERM_GRACE_S``; the recorder follows, after
-``RECORDER_DRAIN_S``, the same way.
+``RECORDER_DRAIN_S``, the same way. SIGTERM and SIGHUP of the launcher stop the run the same way as
+Ctrl-C (SIGINT); if the launcher itself dies (SIGKILL), every node stops on its own (its lifeline pipe,
+``ccisac_msgs_py.node_runtime.watch_supervisor``). A recorder that did not finish its file (killed, crashed)
+has it rewritten into a complete one (``ccisac_msgs_py.mcap_recover``: ``graph.recovered.mcap``), said in
+launch.log and ``RunResult.recovery``. A node that dies while the graph starts has the tail of its log
+(``LOG_TAIL_LINES``) printed to stderr.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ccisac_msgs_py.node_runtime import STACK_DUMP_SIGNAL
+from ccisac_msgs_py.node_runtime import STACK_DUMP_SIGNAL, SUPERVISOR_FD_ENV, SUPERVISOR_PID_ENV
 
 from .fault_flags import KillFault
 from .graph import FAULT_NODES, FLIGHT_NODE, GRAPH, RECORDER_NODE, T0_PARAM, NodeSpec, sim_time_overrides
@@ -44,6 +49,10 @@ FLIGHT_START_MARGIN_S = 15.0
 #: Each node is one process on a small machine: numeric libraries get one thread each, so
 #: five processes do not oversubscribe the cores (threaded BLAS stalls tiny products badly).
 NODE_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+#: Lines of a failed node's log printed to stderr when it dies while the graph starts.
+LOG_TAIL_LINES = 20
+#: Signals of the launcher that stop the run as Ctrl-C does (a terminal closed, ``kill``, a service manager).
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
 
 
 @dataclass
@@ -196,7 +205,13 @@ class Launcher:
         self.dead_at_stop: dict[str, int] = {}
         #: Nodes that needed more than SIGINT to stop: the last signal sent.
         self.escalated: dict[str, str] = {}
+        #: The node whose death failed the run, and its exit code (None while none did).
+        self.failure: tuple[str, int] | None = None
         (out_dir / "logs").mkdir(parents=True, exist_ok=True)
+        #: The nodes' lifeline (node_runtime.watch_supervisor): every node inherits the read end; the write
+        #: end stays in this process alone (not inheritable), so its exit, SIGKILL included, closes it and
+        #: every node reads end-of-file and stops as on SIGTERM.
+        self._lifeline_r, self._lifeline_w = os.pipe()
 
     def _spawn(self, spec: NodeSpec, extra_params: dict | None = None) -> subprocess.Popen:
         if not os.access(spec.executable, os.X_OK):
@@ -206,11 +221,16 @@ class Launcher:
         args = [str(spec.executable), "--ros-args", "--params-file", str(self.params_file)]
         for k, v in (extra_params or {}).items():
             args += ["-p", f"{k}:={v}"]
-        env = {**os.environ, **{k: v for k, v in NODE_ENV.items() if k not in os.environ}}
-        return subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env)
+        env = {**os.environ, **{k: v for k, v in NODE_ENV.items() if k not in os.environ},
+               SUPERVISOR_FD_ENV: str(self._lifeline_r), SUPERVISOR_PID_ENV: str(os.getpid())}
+        return subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env,
+                                pass_fds=(self._lifeline_r,))
 
-    def start(self) -> None:
+    def start(self, names=None) -> None:
+        """Start the graph's nodes named in ``names`` (default: every one not running yet), in graph order."""
         for spec in self.graph:
+            if spec.name in self.running or (names is not None and spec.name not in names):
+                continue
             proc = self._spawn(spec)
             self.running[spec.name] = Running(spec, proc, self.out_dir / "logs" / f"{spec.name}.log")
             self.log(f"started {spec.package}/{spec.name} (pid {proc.pid})")
@@ -227,7 +247,9 @@ class Launcher:
                 return "flight_over"
             r.exit_codes.append(code)
             self.log(f"{name} exited with code {code}; see {r.log}")
-            if self.respawn and name in self.no_respawn:
+            if self.respawn and name == RECORDER_NODE:  # a new recorder would open graph.mcap anew: the run's lost
+                self.log(f"{name} is not respawned (a new one would overwrite the recording); the run fails")
+            elif self.respawn and name in self.no_respawn:
                 self.log(f"{name} is not respawned (it owns the lockstep clock); the run fails")
             elif self.respawn and r.respawns < MAX_RESPAWNS:
                 r.respawns += 1
@@ -237,6 +259,7 @@ class Launcher:
                 if self.supervisor is not None:
                     self.supervisor.respawned(name)
                 continue
+            self.failure = (name, code)
             return "failed"
         return None
 
@@ -263,7 +286,14 @@ class Launcher:
         if RECORDER_NODE in self.running:
             time.sleep(RECORDER_DRAIN_S)
             self._stop_group([RECORDER_NODE])
+        self._close_lifeline()  # every node has exited
         return {n: r.proc.returncode for n, r in self.running.items()}
+
+    def _close_lifeline(self) -> None:
+        for fd in (self._lifeline_w, self._lifeline_r):
+            if fd >= 0:
+                os.close(fd)
+        self._lifeline_w = self._lifeline_r = -1
 
     def _stop_group(self, names: list[str]) -> None:
         procs = [self.running[n].proc for n in names]
@@ -289,6 +319,42 @@ class Launcher:
                     self.escalated[n] = sig.name
         for p in procs:
             p.wait()
+
+
+def wait_until_spinning(node_names: list[str], timeout_s: float, alive=lambda: True) -> bool:
+    """Wait until every node in ``node_names`` has published its ``/diagnostics``: its first status comes from
+    its executor (``node_runtime.Diagnostics``' timer), so the node's constructor is done, every subscription
+    of it exists and it takes messages. A node is on the graph (:func:`wait_for_discovery`) long before that
+    while it loads its weights."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+
+    from ccisac_msgs_py import topics
+
+    ctx = rclpy.context.Context()
+    rclpy.init(context=ctx)
+    probe = Node("ccisac_launch_ready", context=ctx)
+    seen: set[str] = set()
+
+    def on_diag(msg) -> None:
+        seen.update(st.name.rsplit("/", 1)[-1] for st in msg.status)
+
+    probe.create_subscription(topics.DIAGNOSTICS_TOPIC.msg_class, topics.DIAGNOSTICS_TOPIC.name, on_diag,
+                              topics.DIAGNOSTICS.to_rclpy())
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(probe)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and alive():
+            if set(node_names) <= seen:
+                return True
+            ex.spin_once(timeout_sec=0.1)
+        return set(node_names) <= seen
+    finally:
+        ex.shutdown()
+        probe.destroy_node()
+        ctx.try_shutdown()
 
 
 def wait_for_discovery(node_names: list[str], timeout_s: float, alive=lambda: True) -> bool:
@@ -396,6 +462,77 @@ class RunResult:
     escalated: dict[str, str] = field(default_factory=dict)
     kills: list[dict] = field(default_factory=list)  # FaultSupervisor.events
     t0_ns: int | None = None
+    #: The recording's recovery (``mcap_recover.RecoveryReport.to_dict``) when the recorder left it unfinished.
+    recovery: dict | None = None
+
+
+def log_tail(path: Path, lines: int = LOG_TAIL_LINES) -> list[str]:
+    """The last ``lines`` lines of a node's log ([] if it cannot be read)."""
+    try:
+        return path.read_text(errors="replace").splitlines()[-lines:]
+    except OSError:
+        return []
+
+
+def report_failed_node(launcher: Launcher, at_start: bool, log=print) -> None:
+    """The node whose death failed the run, named on stderr with the tail of its log (and in launch.log)."""
+    if launcher.failure is None:
+        return
+    name, code = launcher.failure
+    path = launcher.running[name].log
+    when = "while the graph started" if at_start else "during the run"
+    tail = log_tail(path)
+    print(f"ccisac-launch: {name} died {when} (exit code {code}); the last {len(tail)} lines of {path}:",
+          file=sys.stderr)
+    for line in tail:
+        print(f"  | {line}", file=sys.stderr)
+    sys.stderr.flush()
+    log(f"{name} died {when} (exit code {code}); its log's tail went to stderr")
+
+
+def recover_recording(mcap: Path, log=print) -> dict | None:
+    """Rewrite the recording into ``<name>.recovered.mcap`` when the recorder left it unfinished (no footer or
+    summary); the report as a dict (None when the file is complete or missing). Said in launch.log."""
+    from ccisac_msgs_py import mcap_recover
+
+    if not mcap.is_file() or mcap_recover.is_complete(mcap):
+        return None
+    out = mcap_recover.default_output(mcap)
+    try:
+        rep = mcap_recover.recover(mcap, out, force=True)
+    except (mcap_recover.RecoverError, OSError) as exc:
+        log(f"recording {mcap} is incomplete and could not be recovered: {exc}")
+        return {"input": str(mcap), "output": None, "error": str(exc)}
+    lost = ", ".join(f"{t} {n}" for t, n in rep.lost_messages.items()) or "none counted"
+    log(f"recording {mcap} was not finished by the recorder: recovered into {out} (ccisac-mcap-recover): "
+        f"{rep.total_messages} messages, {rep.lost_bytes} bytes lost, messages lost: {lost}")
+    return rep.to_dict()
+
+
+class _StopSignals:
+    """While active (main thread only), ``STOP_SIGNALS`` raise KeyboardInterrupt once: the run stops as on Ctrl-C."""
+
+    def __init__(self):
+        self._old: dict = {}
+        #: Set once the stop has begun: a stop signal then changes nothing (the stop is under way).
+        self.stopping = False
+
+    def _raise(self, signum, _frame):
+        if self.stopping:
+            return
+        for sig in STOP_SIGNALS:  # once: a second one must not cut the orderly stop short
+            signal.signal(sig, signal.SIG_IGN)
+        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in STOP_SIGNALS:
+                self._old[sig] = signal.signal(sig, self._raise)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
 
 
 def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...], kills: list[KillFault], *,
@@ -414,8 +551,13 @@ def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...],
                         no_respawn=no_respawn)
     if supervisor is not None:
         supervisor.start()  # subscribed before the flight starts: it sees frame 0
+    names = [s.name for s in launcher.graph]
+    # the flight's source last, once every other node spins: scene_node starts the flight as soon as the truth's
+    # consumers subscribe, while a node further down the chain (v2eda_node, loading its weights) may not take
+    # messages yet; it missed frame 0's detection, and under lockstep the clock then waited a whole watchdog
+    first = [n for n in names if n != FLIGHT_NODE] if FLIGHT_NODE in names else names
     try:
-        launcher.start()
+        launcher.start(first)
     except FileNotFoundError:
         launcher.stop()
         if supervisor is not None:
@@ -423,22 +565,37 @@ def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...],
         raise
     progress = Progress(sys.stdout.isatty())
     failed = False
-    try:
-        names = [s.name for s in launcher.graph]
-        if not wait_for_discovery(names, DISCOVERY_TIMEOUT_S, alive=lambda: launcher.poll() is None):
-            log(f"discovery failed: not every node of {names} appeared within {DISCOVERY_TIMEOUT_S} s")
-            failed = True
-        else:
-            log("graph up: every node discovered")
-            progress.start()
-            failed = _watch(launcher, duration_s if flight_bound_s is None else flight_bound_s)
-    except KeyboardInterrupt:
-        log("interrupted")
-    finally:
-        progress.stop()
-        if supervisor is not None:
-            supervisor.stop()
-        codes = launcher.stop()
+    up = False
+    with _StopSignals() as stop_signals:
+        try:
+            alive = lambda: launcher.poll() is None  # noqa: E731
+            if first != names:
+                if wait_until_spinning(first, DISCOVERY_TIMEOUT_S, alive=alive):
+                    log(f"{', '.join(first)} spinning; starting {FLIGHT_NODE}")
+                    launcher.start([FLIGHT_NODE])
+                elif launcher.failure is None:
+                    log(f"not every node of {first} spun within {DISCOVERY_TIMEOUT_S} s; starting {FLIGHT_NODE}")
+                    launcher.start([FLIGHT_NODE])  # discovery below decides; the flight may then miss frames
+            if launcher.failure is not None or not wait_for_discovery(names, DISCOVERY_TIMEOUT_S, alive=alive):
+                if launcher.failure is None:
+                    log(f"discovery failed: not every node of {names} appeared within {DISCOVERY_TIMEOUT_S} s")
+                failed = True
+            else:
+                up = True
+                log("graph up: every node discovered")
+                progress.start()
+                failed = _watch(launcher, duration_s if flight_bound_s is None else flight_bound_s)
+        except KeyboardInterrupt as exc:
+            log(f"interrupted ({exc})" if str(exc) else "interrupted")
+        finally:
+            stop_signals.stopping = True
+            progress.stop()
+            if supervisor is not None:
+                supervisor.stop()
+            codes = launcher.stop()
+    if failed:
+        report_failed_node(launcher, at_start=not up, log=log)
+    recovery = recover_recording(out_dir / "graph.mcap", log=log) if RECORDER_NODE in launcher.running else None
     if not respawn:  # the first death is the run's exit code (not the SIGINT exit of the stop)
         for name, r in launcher.running.items():
             if r.exit_codes:
@@ -453,6 +610,7 @@ def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...],
         escalated=launcher.escalated,
         kills=supervisor.events if supervisor is not None else [],
         t0_ns=supervisor.t0_ns if supervisor is not None else None,
+        recovery=recovery,
     )
 
 
