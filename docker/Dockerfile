@@ -10,7 +10,7 @@ ENV DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PIP_BREAK_SYSTEM_PACKAGES=
 # versions come from requirements.lock (the project's one pin file); the ROS pins in it
 # (ros-jazzy-* wheels) and the venv's build tools are replaced here by the image's own
 # ROS install, colcon and rosdep.
-ARG PIP_RUNTIME="numpy scipy torch opencv-python-headless matplotlib mcap rosbags tqdm zstandard lz4 filterpy onnx"
+ARG PIP_RUNTIME="numpy scipy torch opencv-python-headless matplotlib mcap rosbags tqdm zstandard lz4 filterpy onnx dask distributed bokeh foxglove-sdk"
 
 RUN apt-get update \
  && apt-get install -y --no-install-recommends python3-pip \
@@ -26,11 +26,12 @@ RUN for p in ${PIP_RUNTIME}; do grep -i "^${p}==" requirements.lock || { echo "$
  && python3 -m pip install --ignore-installed -r /tmp/runtime.txt -c /tmp/constraints.txt
 
 COPY ros_ws/src /ws/src
-# rosdep resolves the ROS keys of the package.xml files; the Python keys that pip already
-# satisfied from the pins are skipped so that one version of each library is installed.
+# rosdep resolves the ROS keys of the package.xml files (launch, launch_ros, ros2launch, the message
+# packages, ...); the Python keys that pip already satisfied from the pins are skipped so that one version
+# of each library is installed, and so are the test-only keys (the image runs the graph, not the tests).
 RUN source /opt/ros/jazzy/setup.bash \
  && apt-get update \
- && rosdep install --from-paths src --ignore-src -y --skip-keys "python3-pytest python3-numpy python3-scipy python3-opencv python3-matplotlib python3-tqdm python3-torch" \
+ && rosdep install --from-paths src --ignore-src -y --skip-keys "python3-pytest python3-numpy python3-scipy python3-opencv python3-matplotlib python3-tqdm python3-torch python3-hypothesis python3-rosbags-pip python3-filterpy-pip python3-websockets" \
  && rm -rf /var/lib/apt/lists/* \
  && colcon build --base-paths src
 

@@ -47,6 +47,22 @@ def sample_messages():
         topics.BEAM.name: convert.beam_to_msg(BeamDecision(STAMP, 4, 3, 9, 2, Phase.TRACK, True, 2)),
         topics.RESOURCES.name: convert.resources_to_msg(SlotResources(STAMP, 2, 0.53, 4.47, 0.04, 4.96, 1)),
         topics.DIAGNOSTICS_TOPIC.name: diag,
+        **spatial_samples(),
+    }
+
+
+def spatial_samples():
+    from ccisac_msgs_py import spatial
+
+    k = [[800.0, 0.0, 480.0], [0.0, 800.0, 270.0], [0.0, 0.0, 1.0]]
+    cell = (1.0, 1.2, 1.4, 1.6)
+    return {
+        topics.TF_CAMERA.name: spatial.camera_transform(STAMP, (70.7, -70.7, 0.0), np.eye(3)),
+        topics.TF_UAV.name: spatial.uav_transform(STAMP, (80.0, -60.0, 120.0), (0.0, 0.0, 0.0, 1.0)),
+        topics.CAMERA_INFO.name: spatial.camera_info(STAMP, 960, 540, k),
+        topics.CAMERA_FRUSTUM.name: spatial.frustum_markers(STAMP, 960, 540, k),
+        topics.DETECTION_BOX.name: spatial.detection_box_marker(STAMP, True, (0.5, 0.4, 0.02, 0.01), (960, 540)),
+        topics.BS_MARKERS.name: spatial.slot_markers(STAMP, [cell], cell, True, vsi=(2.3, 0.6), label="track"),
     }
 
 
@@ -75,6 +91,10 @@ def test_rosbags_decodes_cdr_with_our_schema(topic):
     store.register(get_types_from_msg(schemas.schema_text(type_name), type_name))
     msg = sample_messages()[topic.name]
     decoded = store.deserialize_cdr(serialize_message(msg), type_name)
+    if type_name == "visualization_msgs/msg/MarkerArray":  # no header of its own: each marker has one
+        assert [m.ns for m in decoded.markers] == [m.ns for m in msg.markers]
+        assert len(decoded.markers[0].points) == len(msg.markers[0].points) > 0
+        decoded, msg = decoded.markers[0], msg.markers[0]
     assert decoded.header.stamp.sec == msg.header.stamp.sec
     if type_name == "sensor_msgs/msg/JointState":
         assert list(decoded.name) == list(msg.name)

@@ -25,7 +25,8 @@ def test_qos_policy():
 
 
 def test_every_data_topic_has_a_decoder():
-    assert set(convert.DECODERS) == {t.name for t in topics.ALL_TOPICS} - {topics.DIAGNOSTICS_TOPIC.name}
+    views = {t.name for t in topics.SPATIAL_TOPICS}  # transforms, camera model, markers: for viewers, no record
+    assert set(convert.DECODERS) == {t.name for t in topics.ALL_TOPICS} - {topics.DIAGNOSTICS_TOPIC.name} - views
 
 
 def test_unknown_topic_is_named():

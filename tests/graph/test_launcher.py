@@ -53,16 +53,18 @@ def test_subset_run_writes_mcap_summary_and_log(tmp_path):
 
 @pytest.mark.reliability
 def test_a_failing_node_fails_the_run_and_is_reported(tmp_path):
+    # a weights folder without the weights: valid as a parameter (the launcher checks it before the run), fatal
+    # when bs_node loads its predictor at start-up
+    (tmp_path / "no_weights").mkdir()
     cfg = tmp_path / "bad.yaml"
-    cfg.write_text("topic_echo_node:\n  ros__parameters:\n    max_messages: -3\n")
+    cfg.write_text(f"bs_node:\n  ros__parameters:\n    weights_dir: {tmp_path / 'no_weights'}\n")
     out = tmp_path / "run"
-    r = run_launch("--nodes", "recorder_node,topic_echo_node", "--duration", "20", "--config", str(cfg),
-                   "--out", str(out))
+    r = run_launch("--nodes", "recorder_node,bs_node", "--duration", "20", "--config", str(cfg), "--out", str(out))
     assert r.returncode == 1
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["node_exit_codes"]["topic_echo_node"] == 2
+    assert summary["node_exit_codes"]["bs_node"] == 2
     assert summary["node_exit_codes"]["recorder_node"] == 0  # the recorder still finished its file
-    assert "max_messages" in (out / "logs" / "topic_echo_node.log").read_text()
+    assert "weights_dir" in (out / "logs" / "bs_node.log").read_text()
 
 
 @pytest.mark.reliability

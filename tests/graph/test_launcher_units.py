@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -234,7 +233,7 @@ def test_bad_flags_exit_2_before_anything_runs(tmp_path, capsys):
     assert "ccisac-launch: --fault nope=1: expected KIND=VALUE" in capsys.readouterr().err
     assert cli.main(["--fault", "kill=bs_node@2", "--out", str(out)]) == 2
     assert "needs --respawn" in capsys.readouterr().err
-    assert not (out / "params.yaml").exists() and (out / "launch.log").is_file()
+    assert not out.exists()  # nothing is written before the arguments are valid
 
 
 # --- where the executables are ----------------------------------------------------------------------------------
@@ -255,13 +254,15 @@ def test_executables_are_found_through_the_ament_index(tmp_path, monkeypatch):
     monkeypatch.setenv("AMENT_PREFIX_PATH", f"{a}:{b}")
     assert graph.executable("ccisac_bs", "bs_node") == a / "lib" / "ccisac_bs" / "bs_node"  # the first prefix wins
     assert graph.NODES["scene_node"].executable == b / "lib" / "ccisac_camera" / "scene_node"
-    # a package the index does not know: this interpreter's prefix
-    assert graph.executable("ccisac_msgs_py", "recorder_node") == Path(sys.prefix) / "lib/ccisac_msgs_py/recorder_node"
+    # a package the index does not know: an error naming it and the index, not a guess at this interpreter's prefix
+    with pytest.raises(graph.ExecutableNotFound, match=r"ccisac_msgs_py/recorder_node: not in the ament index"):
+        graph.executable("ccisac_msgs_py", "recorder_node")
 
 
-def test_without_an_index_the_interpreter_prefix_is_used(monkeypatch):
+def test_without_an_index_the_error_says_so(monkeypatch):
     monkeypatch.delenv("AMENT_PREFIX_PATH", raising=False)
-    assert graph.executable("ccisac_bs", "bs_node") == Path(sys.prefix) / "lib" / "ccisac_bs" / "bs_node"
+    with pytest.raises(graph.ExecutableNotFound, match="AMENT_PREFIX_PATH is not set.*source the install space"):
+        graph.executable("ccisac_bs", "bs_node")
 
 
 def test_a_node_not_installed_is_named_by_its_path(tmp_path, monkeypatch):

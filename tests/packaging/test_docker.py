@@ -34,19 +34,9 @@ def test_every_third_party_import_of_the_packages_is_installed_by_the_image():
     import sys
 
     runtime = {r.lower() for r in re.search(r'^ARG PIP_RUNTIME="([^"]+)"', DOCKERFILE, re.M).group(1).split()}
-    import_names = {"cv2": "opencv-python-headless", "yaml": "pyyaml", "mcap": "mcap", "rosbags": "rosbags"}
-    ros = {
-        "rclpy",
-        "ament_index_python",
-        "builtin_interfaces",
-        "std_msgs",
-        "sensor_msgs",
-        "nav_msgs",
-        "geometry_msgs",
-        "diagnostic_msgs",
-        "visualization_msgs",
-        "rcl_interfaces",
-    }
+    import_names = {"cv2": "opencv-python-headless", "yaml": "pyyaml", "mcap": "mcap", "rosbags": "rosbags",
+                    "foxglove": "foxglove-sdk", "mpl_toolkits": "matplotlib"}
+    ros = ros_keys()  # rosdep installs them from the package.xml files
     ours = {p.name for p in (REPO / "ros_ws" / "src").iterdir()}
     apt_provided = {"yaml", "setuptools"}  # python3-yaml via rosdep key in package.xml; setuptools in the base image
     for py in (REPO / "ros_ws" / "src").rglob("*.py"):
@@ -54,6 +44,23 @@ def test_every_third_party_import_of_the_packages_is_installed_by_the_image():
             if mod in sys.stdlib_module_names or mod in ros or mod in ours or mod in apt_provided:
                 continue
             assert import_names.get(mod, mod).lower() in runtime, f"{py}: imports {mod}, not installed by the image"
+
+
+def ros_keys() -> set[str]:
+    """The ROS 2 packages the package.xml files depend on (not ours, not a python3-* rosdep key)."""
+    import xml.etree.ElementTree as ET
+
+    src = REPO / "ros_ws" / "src"
+    ours = {p.name for p in src.iterdir()}
+    keys = {el.text.strip() for xml in src.glob("*/package.xml") for el in ET.parse(xml).getroot()
+            if el.tag.endswith("depend") and el.text}
+    return {k for k in keys if k not in ours and not k.startswith("python3-")}
+
+
+def test_rosdep_skips_only_python_keys_the_image_pip_installs_or_tests_use():
+    skipped = set(re.search(r'--skip-keys "([^"]+)"', DOCKERFILE).group(1).split())
+    assert all(k.startswith("python3-") for k in skipped)
+    assert "python3-yaml" not in skipped  # from rosdep (apt), not pip
 
 
 def top_level_imports(path: Path) -> set[str]:

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from ccisac_bringup.launcher.graph import GRAPH
 
 REPO = Path(__file__).resolve().parents[2]
 SRC = REPO / "ros_ws" / "src"
@@ -104,3 +107,17 @@ def test_colcon_build_gives_the_same_contract(tmp_path):
     r = subprocess.run(["bash", "-c", " && ".join(checks)], capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stderr[-3000:]
     assert str(install) in r.stdout, "after sourcing, the colcon-built package must shadow the venv's"
+    # ccisac-launch of the install space finds each node through the ament index (the install shadows the venv),
+    # and runs it from there; the launch file is installed beside the config
+    assert (install / "ccisac_bringup" / "share" / "ccisac_bringup" / "launch" / "ccisac.launch.py").is_file()
+    resolve = ("python -c 'from ccisac_bringup.launcher.graph import GRAPH, check_executable; "
+               "[print(check_executable(s.package, s.name)) for s in GRAPH]'")
+    launcher = install / "ccisac_bringup" / "lib" / "ccisac_bringup" / "ccisac-launch"
+    run = f"{launcher} --nodes recorder_node --duration 1 --out {tmp_path / 'run'}"
+    r = subprocess.run(["bash", "-c", " && ".join([*checks[:2], resolve, run])], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    found = [Path(line) for line in r.stdout.splitlines() if line.startswith("/")]
+    assert found == [install / s.package / "lib" / s.package / s.name for s in GRAPH], found
+    summary = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert summary["node_exit_codes"] == {"recorder_node": 0}

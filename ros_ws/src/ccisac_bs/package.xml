@@ -7,21 +7,19 @@
   <maintainer email="dev@ccisac.invalid">ccisac developers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every key is a ROS 2 package or a rosdep key of rosdistro (rosdep/python.yaml); tests/packaging/test_package_xml.py
+       checks them against the imports. The message packages and YAML come with ccisac_msgs_py. No camera code, no
+       matplotlib, no OpenCV: a BS-only host installs msgs_py + bs. -->
   <exec_depend>ccisac_msgs_py</exec_depend>
   <exec_depend>rclpy</exec_depend>
-  <exec_depend>ament_index_python</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
-  <exec_depend>sensor_msgs</exec_depend>
-  <exec_depend>nav_msgs</exec_depend>
-  <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
-  <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-torch</exec_depend>
-  <!-- pinned in requirements.lock; no rosdep key for mcap (python3-mcap-pip is not in rosdistro) -->
 
   <test_depend>python3-pytest</test_depend>
+  <!-- the reference Kalman filter the KF baseline is tested against (filterpy, pip through rosdep) -->
+  <test_depend>python3-filterpy-pip</test_depend>
 
   <export>
     <build_type>ament_python</build_type>

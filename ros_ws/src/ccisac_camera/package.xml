@@ -7,20 +7,17 @@
   <maintainer email="dev@ccisac.invalid">ccisac developers</maintainer>
   <license>Apache-2.0</license>
 
+  <!-- Every key is a ROS 2 package or a rosdep key of rosdistro (rosdep/python.yaml); tests/packaging/test_package_xml.py
+       checks them against the imports. The other message packages and YAML come with ccisac_msgs_py. -->
   <exec_depend>ccisac_msgs_py</exec_depend>
   <exec_depend>rclpy</exec_depend>
-  <exec_depend>ament_index_python</exec_depend>
-  <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
-  <exec_depend>nav_msgs</exec_depend>
-  <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
-  <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-torch</exec_depend>
-  <!-- pinned in requirements.lock -->
+  <!-- pip-only (no rosdep key; pinned in requirements.lock): onnx -->
 
   <test_depend>python3-pytest</test_depend>
 

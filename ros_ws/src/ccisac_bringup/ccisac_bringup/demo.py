@@ -6,7 +6,6 @@ missing and exits 1, so `make demo` never pretends to have run a graph it does n
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import subprocess
@@ -14,6 +13,7 @@ import sys
 from pathlib import Path
 
 from ccisac_bs.scanning import HIERARCHICAL_SCANS_PER_LEVEL
+from ccisac_msgs_py import cli
 
 from .launcher.graph import GRAPH, executable
 
@@ -29,14 +29,17 @@ def needed() -> list[tuple[str, str]]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    missing = [f"{pkg}/{exe}" for pkg, exe in needed() if not os.access(executable(pkg, exe), os.X_OK)]
+    try:
+        missing = [f"{pkg}/{exe}" for pkg, exe in needed() if not os.access(executable(pkg, exe), os.X_OK)]
+    except FileNotFoundError as exc:  # no ament index knows the package (graph.ExecutableNotFound says why)
+        return cli.fail("ccisac-demo", exc)
     if missing:
         print("make demo: the CC-ISAC graph is not complete yet; missing executables:")
         for m in missing:
             print(f"  - {m}")
         print("What exists today: `make test`, `ccisac-topics` (the contract), `ccisac-topic-echo` (watch topics).")
         return 1
-    parser = argparse.ArgumentParser(
+    parser = cli.ArgumentParser(
         prog="ccisac-demo",
         description="Run the default CC-ISAC graph with ccisac-launch, print its summary and the offline "
         "re-run of every tracker (ccisac-eval).",

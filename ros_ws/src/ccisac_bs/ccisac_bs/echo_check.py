@@ -10,31 +10,38 @@ quality gate; ``inf`` = none), for the measurement of docs/physics.md section 6,
 
 from __future__ import annotations
 
-import argparse
 import json
+
+from ccisac_msgs_py import cli
 
 from .physics_config import load_physics_config, replace
 from .radar import echo_check
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="ccisac-echo-check", description="Seeded Monte-Carlo of dwells on and off target.")
-    p.add_argument("--snr-db", type=float, default=None, help="transmit SNR label [dB] (default: echo.snr_db)")
-    p.add_argument("--range-m", type=float, default=300.0, help="UAV range [m]")
-    p.add_argument("--trials", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--config", default=None, help="bs_node.yaml (default: the installed one)")
+    p = cli.ArgumentParser(prog="ccisac-echo-check", description="Seeded Monte-Carlo of dwells on and off target.")
+    p.add_argument("--snr-db", type=cli.number(), default=None, help="transmit SNR label [dB] (default: echo.snr_db)")
+    p.add_argument("--range-m", type=cli.number(0.0, lo_open=True), default=300.0, help="UAV range [m]")
+    p.add_argument("--trials", type=cli.number(1, integer=True), default=200)
+    p.add_argument("--seed", type=cli.number(0, integer=True), default=0)
+    p.add_argument("--config", type=cli.input_file, default=None, help="bs_node.yaml (default: the installed one)")
     p.add_argument("--gate-sigma", type=float, default=None,
                    help="ESI quality gate music.max_focus_disagreement_sigma (inf = none; default: the config's)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
-    cfg = load_physics_config(args.config)
+    try:
+        cfg = load_physics_config(args.config)
+    except (ValueError, TypeError, OSError) as exc:  # not a bs_node parameter file, or a value it refuses
+        p.error(f"--config {args.config or '(installed)'}: {exc}")
     if args.gate_sigma is not None:
         try:
             cfg = replace(cfg, music={"max_focus_disagreement_sigma": args.gate_sigma})
         except ValueError as exc:
             p.error(str(exc))
-    out = echo_check(cfg, args.snr_db, args.range_m, args.trials, args.seed)
+    try:
+        out = echo_check(cfg, args.snr_db, args.range_m, args.trials, args.seed)
+    except ValueError as exc:  # a value the Monte-Carlo refuses (it names it)
+        p.error(str(exc))
     if args.json:
         print(json.dumps(out))
     else:

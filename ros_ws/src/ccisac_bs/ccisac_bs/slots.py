@@ -23,6 +23,7 @@ says when :meth:`poll` must be called next (the node's ``DeadlineTimer``).
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from collections.abc import Callable, MutableMapping
 from dataclasses import dataclass
@@ -84,6 +85,20 @@ class SlotScheduler:
             (TRUTH, VISION), config.truth_buffer, clock, wait_s=config.vsi_wait_s, deadline_parts=(TRUTH,),
             on_overflow=self._on_overflow,
         )
+
+    def retune(self, vsi_wait_s: float | None = None, late_vsi_max_age_s: float | None = None) -> None:
+        """New waits [s] (None: unchanged), between two slots (run-time parameters of bs_node): they hold for
+        every slot that runs from now on, the deadlines of the slots already waiting included
+        (``ccisac_msgs_py.timing.StampJoin.set_wait_s``). ``ValueError`` for a negative wait, nothing changed."""
+        config = dataclasses.replace(
+            self.config,
+            vsi_wait_s=self.config.vsi_wait_s if vsi_wait_s is None else float(vsi_wait_s),
+            late_vsi_max_age_s=self.config.late_vsi_max_age_s if late_vsi_max_age_s is None
+            else float(late_vsi_max_age_s),
+        )
+        self._join.set_wait_s(config.vsi_wait_s)
+        self.config = config
+        self.late_vsi_max_age_ns = seconds_to_ns(config.late_vsi_max_age_s)
 
     @property
     def last_slot_ns(self) -> int | None:

@@ -13,6 +13,8 @@ with the same stamp:
 A detection or crop at or before the newest published stamp, or a second detection of a waiting frame,
 is counted (``stale_or_duplicate``); at most ``buffer_frames`` detections and crops wait (the oldest
 dropped first, ``buffer_overflow``). ``v2eda-nocrop`` pairs nothing: each detection is its frame.
+``crop_wait_s`` may be set while the node runs (docs/graph.md, "Run-time parameters"): it holds from the
+next input on, for the frames already waiting too; the other parameters are read-only.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from ccisac_msgs_py import convert, topics
 from ccisac_msgs_py.node_runtime import (
     DeadlineTimer,
     Diagnostics,
+    DynamicParameters,
     InputGuard,
     Param,
     ParameterError,
@@ -42,7 +45,7 @@ from .vsi import VsiEstimator
 PARAMS = (
     Param("model", "V2EDA variant to run", choices=V2EDA_NAMES),
     Param("weights_dir", "directory of the model weights ('' = the shipped ones)"),
-    Param("crop_wait_s", "bounded wait for the crop of a detected frame [s]", lo=0.0, hi=1.0),
+    Param("crop_wait_s", "bounded wait for the crop of a detected frame [s]", lo=0.0, hi=1.0, dynamic=True),
     Param("buffer_frames", "frames kept while pairing detections and crops", lo=2, hi=10_000),
 )
 #: Parts of a frame in the stamp join.
@@ -55,6 +58,7 @@ class V2edaNode(Node):
     def __init__(self, overrides: dict | None = None, **node_kwargs):
         super().__init__("v2eda_node", **node_kwargs)
         p = declare_parameters(self, PARAMS, {**node_defaults("ccisac_bs", "v2eda_node"), **(overrides or {})})
+        self.params = DynamicParameters(self, PARAMS, p)  # crop_wait_s: from the next input (_retune)
         import torch
 
         from .models.inference import FrozenV2EDA
@@ -85,7 +89,17 @@ class V2edaNode(Node):
         # (idle v2eda_node) in wake-ups (docs/perf.md)
         self.expire_timer = DeadlineTimer(self, self._on_expire_timer)
 
+    def _retune(self) -> None:
+        """Apply the accepted run-time parameter changes before the next input is handled: a new
+        ``crop_wait_s`` holds for the frames waiting too (``StampJoin.set_wait_s``)."""
+        changes = self.params.take()
+        if "crop_wait_s" in changes:
+            self.frames.set_wait_s(float(changes["crop_wait_s"]))
+        if changes:
+            self.diag.count("parameter_changes", len(changes))
+
     def _on_detection(self, msg) -> None:
+        self._retune()
         det = self.guard.decode(topics.DETECTION, msg)
         if det is None:
             return
@@ -98,6 +112,7 @@ class V2edaNode(Node):
         self._paired(self.frames.add(DETECTION, det.stamp_ns, det))
 
     def _on_crop(self, msg) -> None:
+        self._retune()
         crop = self.guard.decode(topics.CROP, msg)
         if crop is None:
             return
@@ -118,6 +133,7 @@ class V2edaNode(Node):
         self.expire_timer.arm(self.frames.next_deadline(), self.clock.now_ns())
 
     def _on_expire_timer(self) -> None:
+        self._retune()
         for stamp, _parts in self.frames.expired():
             self.diag.count("crop_missing")
             self._publish(VSI(stamp, False))

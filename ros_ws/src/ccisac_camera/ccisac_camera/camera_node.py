@@ -12,10 +12,25 @@ stamped with that capture time:
 * ``/ccisac/camera/detection``: eq. (9) box and score, or the explicit "no detection";
 * ``/ccisac/camera/crop``: the 64x64 crop (eq. (10)), when detected;
 * ``/ccisac/camera/image[/compressed]``: the full frame, every ``image_every_n``-th frame,
-  as ``publish_image`` says (``compressed`` = JPEG keeps MCAP logs usable).
+  as ``publish_image`` says (``compressed`` = JPEG keeps MCAP logs usable), each followed by its
+  ``/ccisac/camera/camera_info`` (the pinhole model; same stamp and frame_id) and ``/ccisac/camera/detection_box``
+  (the detection's box on it, an ImageMarker);
+* once at start (transient local): ``/ccisac/tf_static/camera`` (``bs_enu -> camera_optical``, and ``/tf_static``
+  where tf2_msgs is installed) and ``/ccisac/camera/frustum`` (docs/graph.md, "Spatial topics").
 
 The sky, occluders and birds of a flight come from the scenario of ``seed`` (``scene_node.yaml`` for
 the other scenario parameters), so ``seed`` must match scene_node's (the launcher sets both).
+
+Real frames (``source``: folder | video | mcap, :mod:`ccisac_camera.sources`; docs/camera.md, "Frame
+sources"): no truth is subscribed; the frames of ``source.path`` are paced on the node's clock at the file's
+rate (:class:`ccisac_camera.sources.SourcePlayer`, a deadline timer), each stamped with its capture time,
+detected and published as above (no occlusion fault: it needs the truth's box). A frame that cannot be read
+is counted (``source_unreadable``) and named in the log; ``source_frames`` counts the others, ``source_end``
+is 1 once the source is exhausted (the node stays up).
+
+Run-time parameters (docs/graph.md, "Run-time parameters"): the detector's ``score_threshold`` and
+``top_k``, ``max_frame_age_s``, ``image_every_n``, ``jpeg_quality`` and the ``fault.*`` windows and rates may
+be set while the node runs; they hold from the next frame on. The rest is read-only.
 """
 
 from __future__ import annotations
@@ -23,9 +38,11 @@ from __future__ import annotations
 import cv2
 from rclpy.node import Node
 
-from ccisac_msgs_py import convert, topics
+from ccisac_msgs_py import convert, spatial, topics
 from ccisac_msgs_py.node_runtime import (
+    DeadlineTimer,
     Diagnostics,
+    DynamicParameters,
     Param,
     ParameterError,
     RateLimitedLog,
@@ -37,6 +54,7 @@ from ccisac_msgs_py.node_runtime import (
 from ccisac_msgs_py.types import ContractError
 
 from . import frame_pipeline as fp
+from .sources import SOURCES, STAMPS, SourcePlayer, open_source
 
 #: OpenCV worker threads of the camera process. One: the per-frame operations (blend, noise, resize, JPEG)
 #: are a few milliseconds each, and on the two-core host a second OpenCV thread only competes with the
@@ -46,10 +64,17 @@ CV2_THREADS = 1
 occlude = fp.occlude
 
 NODE_PARAMS = (
-    Param("source", "where frames come from (render: the synthetic camera)", choices=("render",)),
+    Param("source", "where frames come from: render (the synthetic camera, one frame per truth instant), folder "
+          "(images sorted by name), video (a file or /dev/videoN), mcap (an image topic); docs/camera.md",
+          choices=SOURCES),
+    Param("source.path", "folder, video file or device, or MCAP file of the source ('' with render)"),
+    Param("source.fps", "frame rate of a folder, and of a video that gives none [1/s]", lo=1e-3, hi=1000.0),
+    Param("source.topic", "image topic of an MCAP source (CompressedImage or Image)"),
+    Param("source.stamp", "stamp of a source frame: clock (its due time on the node's clock) or file (the "
+          "file's own capture time where it has one: MCAP header stamps)", choices=STAMPS),
     Param("seed", "scenario seed of the world to render (= scene_node's seed)", lo=0, hi=2**31 - 1),
-    Param("score_threshold", "detections below this score are 'no detection'", lo=0.0, hi=1.0),
-    Param("top_k", "stage-1 cells refined per frame", lo=1, hi=64),
+    Param("score_threshold", "detections below this score are 'no detection'", lo=0.0, hi=1.0, dynamic=True),
+    Param("top_k", "stage-1 cells refined per frame", lo=1, hi=64, dynamic=True),
     Param("flips", "true: the re-centred stage-2 pass averages the patch and its 3 flips (box and score); "
           "false: one patch, first-pass score (cheaper)"),
     Param("weights", "detector weights file ('' = the shipped ones)"),
@@ -65,19 +90,20 @@ NODE_PARAMS = (
     Param("track.passes", "stage-2 passes of a tracked frame", lo=1, hi=4),
     Param("track.max_gap_s", "a track older than this is not followed [s]", lo=1e-3, hi=10.0),
     Param("publish_image", "full frames on the graph", choices=("none", "compressed", "raw")),
-    Param("image_every_n", "publish every n-th full frame", lo=1, hi=10_000),
-    Param("jpeg_quality", "JPEG quality of compressed frames", lo=1, hi=100),
-    Param(
-        "max_frame_age_s", "drop a truth instant older than this when its turn comes [s] (0 = never)", lo=0.0, hi=60.0
-    ),
+    Param("image_every_n", "publish every n-th full frame", lo=1, hi=10_000, dynamic=True),
+    Param("jpeg_quality", "JPEG quality of compressed frames", lo=1, hi=100, dynamic=True),
+    Param("max_frame_age_s", "drop a frame older than this when its turn comes [s] (0 = never)", lo=0.0, hi=60.0,
+          dynamic=True),
     # fault injection (docs/reliability.md)
     Param("fault.t0_ns", "stamp of the flight's frame 0 for fault windows [ns] (0 = first truth seen)", lo=0,
           hi=2**63 - 1),
-    Param("fault.camera_blackout", "blackout windows 'START:END,...' [s of flight time] ('' = none)"),
-    Param("fault.camera_blackout_period_s", "periodic blackout: every period [s] (0 = off)", lo=0.0, hi=3600.0),
-    Param("fault.camera_blackout_duration_s", "periodic blackout: for this long [s]", lo=0.0, hi=3600.0),
-    Param("fault.occlusion", "occlusion bursts 'START:END,...' [s of flight time] ('' = none)"),
-    Param("fault.detector_miss_rate", "probability that a detection is dropped", lo=0.0, hi=1.0),
+    Param("fault.camera_blackout", "blackout windows 'START:END,...' [s of flight time] ('' = none)", dynamic=True),
+    Param("fault.camera_blackout_period_s", "periodic blackout: every period [s] (0 = off)", lo=0.0, hi=3600.0,
+          dynamic=True),
+    Param("fault.camera_blackout_duration_s", "periodic blackout: for this long [s]", lo=0.0, hi=3600.0,
+          dynamic=True),
+    Param("fault.occlusion", "occlusion bursts 'START:END,...' [s of flight time] ('' = none)", dynamic=True),
+    Param("fault.detector_miss_rate", "probability that a detection is dropped", lo=0.0, hi=1.0, dynamic=True),
 )
 
 
@@ -96,13 +122,17 @@ class CameraNode(Node):
         from .render import Renderer
         from .scene import Scene, SceneConfig
 
+        self.rendered = p["source"] == "render"
         try:
+            source = None if self.rendered else open_source(p["source"], p["source.path"], float(p["source.fps"]),
+                                                            p["source.topic"])
             self.detector = fp.build_detector(p)
-            self.scene = Scene(SceneConfig.from_yaml(seed=int(p["seed"])))
+            self.scene = Scene(SceneConfig.from_yaml(seed=int(p["seed"]))) if self.rendered else None
         except (ValueError, FileNotFoundError) as exc:
             raise ParameterError(str(exc)) from None
-        self.renderer = Renderer(self.scene)
-        self.renderer.prepare(0)  # the first flight's sky, before the first frame arrives
+        self.renderer = Renderer(self.scene) if self.rendered else None
+        if self.renderer is not None:
+            self.renderer.prepare(0)  # the first flight's sky, before the first frame arrives
         self.publish_image = p["publish_image"]
         self.image_every_n = int(p["image_every_n"])
         self.jpeg_quality = int(p["jpeg_quality"])
@@ -124,10 +154,57 @@ class CameraNode(Node):
         img = topics.IMAGE_COMPRESSED if compressed else topics.IMAGE
         self.pub_img = None if self.publish_image == "none" else self.create_publisher(
             img.msg_class, img.name, img.qos.to_rclpy())
-        self.create_subscription(topics.TRUTH.msg_class, topics.TRUTH.name, self._on_odom, topics.TRUTH.qos.to_rclpy())
-        self.create_subscription(
-            topics.TRUTH_CAMERA.msg_class, topics.TRUTH_CAMERA.name, self._on_cam, topics.TRUTH_CAMERA.qos.to_rclpy()
-        )
+        self._publish_spatial()
+        # run-time parameters: validated on set, applied before the next frame (_retune)
+        self.params = DynamicParameters(self, NODE_PARAMS, p, lambda values, _changed: fp.CameraFaults.check(values))
+        if self.rendered:  # one frame per truth instant
+            self.create_subscription(topics.TRUTH.msg_class, topics.TRUTH.name, self._on_odom,
+                                     topics.TRUTH.qos.to_rclpy())
+            self.create_subscription(topics.TRUTH_CAMERA.msg_class, topics.TRUTH_CAMERA.name, self._on_cam,
+                                     topics.TRUTH_CAMERA.qos.to_rclpy())
+        else:  # frames of a file or device, paced on the node's clock; no truth to pair
+            self.player = SourcePlayer(source, self.clock, p["source.stamp"])
+            self.source_timer = DeadlineTimer(self, self._on_source_timer)
+            self.source_timer.arm(self.player.next_deadline(), self.clock.now_ns())
+            self.get_logger().info(f"camera_node: frames from {source.description}")
+
+    def _retune(self) -> None:
+        """Apply the accepted run-time parameter changes before the next frame."""
+        changes = self.params.take()
+        if not changes:
+            return
+        values = self.params.changes.values
+        try:
+            self.pipeline.retune(changes, values)
+        except Exception as exc:  # noqa: BLE001 - a change that cannot be applied must not stop the camera
+            self.diag.count("parameter_errors")
+            self.rlog.warn("params", f"parameters {sorted(changes)} not applied: {type(exc).__name__}: {exc}")
+            return
+        self.image_every_n = int(values["image_every_n"])
+        self.jpeg_quality = int(values["jpeg_quality"])
+        self.diag.count("parameter_changes", len(changes))
+
+    def _on_source_timer(self) -> None:
+        """The source's next frame, if due: detected and published, or counted and named if unreadable."""
+        try:
+            played = self.player.poll()
+            if played is not None:
+                frame = played.frame
+                if frame.rgb is None:
+                    self.diag.count("source_unreadable")
+                    self.get_logger().warning(f"source: {frame.name}: {frame.error}; skipped")
+                else:
+                    self.diag.count("source_frames")
+                    self._frame_rgb(played.stamp_ns, frame.rgb, played.due_ns)
+            if self.player.ended and not self.diag.counters.get("source_end"):
+                self.diag.count("source_end")
+                self.get_logger().info(f"source: end after {self.diag.counters.get('source_frames', 0)} frames "
+                                       f"({self.diag.counters.get('source_unreadable', 0)} unreadable)")
+        except Exception as exc:  # noqa: BLE001 - one bad frame must not stop the camera
+            self.diag.count("source_errors")
+            self.rlog.warn("source", f"source: {type(exc).__name__}: {exc}")
+        finally:
+            self.source_timer.arm(self.player.next_deadline(), self.clock.now_ns())
 
     def _on_odom(self, msg) -> None:
         self._keep(fp.ODOM, msg)
@@ -149,7 +226,14 @@ class CameraNode(Node):
             self._frame(truth)
 
     def _frame(self, truth) -> None:
-        out = self.pipeline.process(truth)
+        self._retune()
+        self._publish(truth.stamp_ns, self.pipeline.process(truth))
+
+    def _frame_rgb(self, stamp_ns: int, rgb, due_ns: int) -> None:
+        self._retune()
+        self._publish(stamp_ns, self.pipeline.process_frame(rgb, stamp_ns, due_ns))
+
+    def _publish(self, stamp_ns: int, out) -> None:
         if out is None:
             return
         self.pub_det.publish(convert.detection_to_msg(out.detection))
@@ -157,16 +241,49 @@ class CameraNode(Node):
             self.pub_crop.publish(convert.crop_to_msg(out.crop))
         if out.rgb is not None:
             if self.pub_img is not None and self.frames % self.image_every_n == 0:
-                self._publish_image(truth.stamp_ns, out.rgb)
+                self._publish_image(stamp_ns, out.rgb)
+                d = out.detection  # its box on that image, for an image viewer (docs/graph.md, "Spatial topics")
+                self.pub_box.publish(spatial.detection_box_marker(stamp_ns, d.detected, (d.x_c, d.y_c, d.w, d.h),
+                                                                  (out.rgb.shape[1], out.rgb.shape[0])))
             self.frames += 1
         self.diag.count("published")
 
     def _publish_image(self, stamp_ns: int, rgb) -> None:
         """Publish the full frame: raw at once; compressed on the worker thread, after the previous one."""
         if self._images is None:
-            self.pub_img.publish(self._image_msg(stamp_ns, rgb))
+            self._send_image(stamp_ns, rgb)
         else:
-            self._images.submit(lambda: self.pub_img.publish(self._image_msg(stamp_ns, rgb)))
+            self._images.submit(lambda: self._send_image(stamp_ns, rgb))
+
+    def _send_image(self, stamp_ns: int, rgb) -> None:
+        """The full frame, then its CameraInfo (same stamp and frame_id; K scaled to the frame's size)."""
+        self.pub_img.publish(self._image_msg(stamp_ns, rgb))
+        cam = self.camera_model
+        self.pub_info.publish(spatial.camera_info(stamp_ns, cam.width_px, cam.height_px, cam.intrinsics,
+                                                  image_size_px=(rgb.shape[1], rgb.shape[0])))
+
+    def _publish_spatial(self) -> None:
+        """The camera in space (docs/graph.md, "Spatial topics"): its mounting ``bs_enu -> camera_optical`` and
+        frustum, once (transient local: late subscribers get them), from the world model (the rendered scene's
+        camera, else ``world.default_camera``); the CameraInfo publisher of the full frames."""
+        from .world import default_camera
+
+        cam = self.camera_model = self.scene.camera if self.scene is not None else default_camera()
+        stamp = self.clock.now_ns()
+        tf = spatial.camera_transform(stamp, cam.position_enu_m, cam.rotation_cam_from_enu)
+        self.pub_static = {t.name: self.create_publisher(t.msg_class, t.name, t.qos.to_rclpy())
+                           for t in (topics.TF_CAMERA, topics.CAMERA_FRUSTUM)}
+        self.pub_static[topics.TF_CAMERA.name].publish(tf)
+        self.pub_static[topics.CAMERA_FRUSTUM.name].publish(
+            spatial.frustum_markers(stamp, cam.width_px, cam.height_px, cam.intrinsics))
+        tf_class = spatial.tf_message_class()
+        if tf_class is not None:  # /tf_static for rviz and tf2 (where tf2_msgs is installed)
+            self.pub_static[topics.TF_STATIC.name] = self.create_publisher(
+                tf_class, topics.TF_STATIC.name, topics.TF_STATIC.qos.to_rclpy())
+            self.pub_static[topics.TF_STATIC.name].publish(tf_class(transforms=[tf]))
+        self.pub_info, self.pub_box = (None, None) if self.pub_img is None else (
+            self.create_publisher(t.msg_class, t.name, t.qos.to_rclpy()) for t in (topics.CAMERA_INFO,
+                                                                                    topics.DETECTION_BOX))
 
     def _image_failed(self, exc: Exception) -> None:
         self.diag.count("image_errors")
@@ -183,6 +300,8 @@ class CameraNode(Node):
     def destroy_node(self):
         if self._images is not None:
             self._images.close()
+        if not self.rendered:
+            self.player.close()
         return super().destroy_node()
 
 

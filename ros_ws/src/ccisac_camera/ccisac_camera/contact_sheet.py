@@ -8,12 +8,12 @@ flights, plus a few without it.
 
 from __future__ import annotations
 
-import argparse
 from dataclasses import replace
-from pathlib import Path
 
 import cv2
 import numpy as np
+
+from ccisac_msgs_py import cli
 
 from .render import Renderer
 from .scene import Scene, SceneConfig
@@ -98,18 +98,21 @@ def make_sheet(seed: int, n: int, cols: int, weights: str | None = None, score_t
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="ccisac-contact-sheet", description=__doc__.split("\n")[0])
-    ap.add_argument("--out", type=Path, required=True, help="PNG file to write")
-    ap.add_argument("--seed", type=int, default=9000, help="scene seed (default: the first evaluation seed)")
-    ap.add_argument("--frames", type=int, default=12)
-    ap.add_argument("--cols", type=int, default=3)
-    ap.add_argument("--weights", default=None, help="detector weights (default: the shipped ones)")
+    ap = cli.ArgumentParser(prog="ccisac-contact-sheet", description=__doc__.split("\n")[0])
+    ap.add_argument("--out", type=cli.output_file, required=True, help="PNG file to write")
+    ap.add_argument("--seed", type=cli.number(0, integer=True), default=9000,
+                    help="scene seed (default: the first evaluation seed)")
+    ap.add_argument("--frames", type=cli.number(1, integer=True), default=12)
+    ap.add_argument("--cols", type=cli.number(1, integer=True), default=3)
+    ap.add_argument("--weights", type=cli.input_file, default=None, help="detector weights (default: the shipped ones)")
     args = ap.parse_args(argv)
-    if args.frames < 1 or args.cols < 1:
-        raise SystemExit("--frames and --cols: expected >= 1")
-    sheet = make_sheet(args.seed, args.frames, args.cols, args.weights)
+    try:
+        sheet = make_sheet(args.seed, args.frames, args.cols, args.weights)
+    except (FileNotFoundError, ValueError) as exc:  # weights missing or not this detector's
+        ap.error(f"--weights: {exc}")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     if not cv2.imwrite(str(args.out), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)):
-        raise SystemExit(f"could not write {args.out}")
+        ap.error(f"--out {args.out}: could not write a PNG there (expected a .png path)")
     print(f"wrote {args.out} ({sheet.shape[1]}x{sheet.shape[0]})")
     return 0
 

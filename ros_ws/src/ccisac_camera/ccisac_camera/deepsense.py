@@ -22,15 +22,17 @@ What it implements (docs/reference.md section 4; the authors' virtual-BS geometr
       (nanoseconds since 00:00 UTC of the recording day).
 
 Bad rows (missing image, malformed GPS, NaN or missing numbers, bad time stamp) are reported one by one
-with the row number and the reason, counted, and skipped; nothing is dropped silently. ``--strict``
-makes the first bad row fatal.
+with the row number, the row's ``index`` and the reason, counted, and skipped; nothing is dropped silently.
+``--strict`` makes the first bad row fatal (exit 2). The MCAP is written under a hidden temporary name and
+renamed to ``--out`` once complete, so a stopped import leaves no file that looks finished. The CSV may
+start with a UTF-8 byte-order mark.
 """
 
 from __future__ import annotations
 
-import argparse
 import csv
 import math
+import os
 import re
 import sys
 from dataclasses import dataclass
@@ -39,7 +41,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ccisac_msgs_py import frames
+from ccisac_msgs_py import cli, frames
 from ccisac_msgs_py.types import Detection, UAVTruth
 
 #: Unit conversions (exact by definition).
@@ -57,6 +59,9 @@ YAW_FROM_VELOCITY_MIN_MPS = 1.0
 IMAGE_HW = (540, 960)
 
 CSV_NAME = "scenario23.csv"
+#: Encoding of the CSV: UTF-8, with or without a byte-order mark (a BOM would otherwise stick to the first
+#: column's name, ``index``, and every message would lose the row index).
+CSV_ENCODING = "utf-8-sig"
 REQUIRED_COLUMNS = ("unit1_rgb", "unit1_loc", "unit2_loc", "unit2_height", "unit2_x-speed", "unit2_y-speed",
                     "unit2_z-speed", "time_stamp[UTC]")
 
@@ -249,9 +254,17 @@ def parse_row(root: Path, row: dict, bs: VirtualBS | None, labels_dir: Path | No
     return Sample(stamp, image, truth, label), cam
 
 
+def partial_path(out: Path) -> Path:
+    """Where the import writes before it is complete: a hidden name beside ``out`` (same directory, so the
+    final rename is atomic); renamed to ``out`` on success, deleted on failure."""
+    return out.with_name(f".{out.name}.partial")
+
+
 def import_scenario(root: Path, out: Path, labels_dir: Path | None = None, run_detector: bool = False,
                     strict: bool = False, log=None) -> dict:
-    """Convert a scenario directory; returns {'rows', 'written', 'errors': [(row, message)]}."""
+    """Convert a scenario directory; returns {'rows', 'written', 'errors': [(row, message)]}. ``out`` appears
+    only once the import is complete (written to :func:`partial_path` first): a ``strict`` stop, or any other
+    failure, leaves no file there, nor replaces one that was."""
     import cv2
     from sensor_msgs.msg import CompressedImage
 
@@ -264,7 +277,7 @@ def import_scenario(root: Path, out: Path, labels_dir: Path | None = None, run_d
     csv_path = root / CSV_NAME
     if not csv_path.is_file():
         raise FileNotFoundError(f"{csv_path}: no {CSV_NAME} in the scenario directory {root}")
-    with open(csv_path, newline="") as fh:
+    with open(csv_path, newline="", encoding=CSV_ENCODING) as fh:
         reader = csv.DictReader(fh)
         missing = [c for c in REQUIRED_COLUMNS if c not in (reader.fieldnames or [])]
         if missing:
@@ -281,68 +294,77 @@ def import_scenario(root: Path, out: Path, labels_dir: Path | None = None, run_d
     bs: VirtualBS | None = None
     written = 0
     last_stamp = -1
-    with McapWriter(out) as writer:
-        for n, row in enumerate(rows, start=2):  # line 1 is the header
-            try:
-                sample, cam = parse_row(root, row, bs, labels_dir, frame_index=written)
-                if sample.stamp_ns <= last_stamp:
-                    raise RowError(f"time_stamp[UTC]: {row.get('time_stamp[UTC]')!r} is not after the previous row")
-                data = sample.image_path.read_bytes()
-                rgb = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-                if rgb is None:
-                    raise RowError(f"unit1_rgb: {sample.image_path.name} is not a readable image")
-                rgb = cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB)
-            except (RowError, OSError) as exc:
-                errors.append((n, str(exc)))
-                print(f"{csv_path.name} line {n} (index {row.get('index', '?')}): skipped: {exc}", file=log)
-                if strict:
-                    raise RowError(f"{csv_path.name} line {n}: {exc}") from None
-                continue
-            if bs is None:
-                bs = VirtualBS.from_camera(*cam)
-            stamp = sample.stamp_ns
-            last_stamp = stamp
-            odom, cam_rec = convert.truth_to_msgs(sample.truth)
-            writer.write(topics.TRUTH, odom, stamp)
-            writer.write(topics.TRUTH_CAMERA, cam_rec, stamp)
-            if detector is not None:
-                det, crop = detector.detect(rgb, stamp)
-            elif sample.label_box is not None:
-                xc, yc, w, h = sample.label_box
-                det = Detection(stamp_ns=stamp, detected=True, x_c=xc, y_c=yc, w=w, h=h, score=1.0)
-                crop = make_crop(rgb, det)
-            else:
-                det, crop = Detection.none(stamp), None
-            writer.write(topics.DETECTION, convert.detection_to_msg(det), stamp)
-            if crop is not None:
-                writer.write(topics.CROP, convert.crop_to_msg(crop), stamp)
-            img = CompressedImage()
-            img.header.stamp = convert.stamp_to_msg(stamp)
-            img.header.frame_id = frames.CAMERA_FRAME
-            img.format = "jpeg"
-            img.data = data
-            writer.write(topics.IMAGE_COMPRESSED, img, stamp)
-            written += 1
+    partial = partial_path(out)
+    try:
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        writer = McapWriter(partial)
+    except OSError as exc:
+        raise OSError(f"--out {out}: cannot write there ({exc.strerror or exc})") from None
+    try:
+        with writer:
+            for n, row in enumerate(rows, start=2):  # line 1 is the header
+                try:
+                    sample, cam = parse_row(root, row, bs, labels_dir, frame_index=written)
+                    if sample.stamp_ns <= last_stamp:
+                        raise RowError(f"time_stamp[UTC]: {row.get('time_stamp[UTC]')!r} is not after the "
+                                       "previous row")
+                    data = sample.image_path.read_bytes()
+                    rgb = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+                    if rgb is None:
+                        raise RowError(f"unit1_rgb: {sample.image_path.name} is not a readable image")
+                    rgb = cv2.cvtColor(rgb, cv2.COLOR_BGR2RGB)
+                except (RowError, OSError) as exc:
+                    where = f"{csv_path.name} line {n} (index {row.get('index', '?')})"
+                    if strict:
+                        raise RowError(f"{where}: {exc}") from None
+                    errors.append((n, str(exc)))
+                    print(f"{where}: skipped: {exc}", file=log)
+                    continue
+                if bs is None:
+                    bs = VirtualBS.from_camera(*cam)
+                stamp = sample.stamp_ns
+                last_stamp = stamp
+                odom, cam_rec = convert.truth_to_msgs(sample.truth)
+                writer.write(topics.TRUTH, odom, stamp)
+                writer.write(topics.TRUTH_CAMERA, cam_rec, stamp)
+                if detector is not None:
+                    det, crop = detector.detect(rgb, stamp)
+                elif sample.label_box is not None:
+                    xc, yc, w, h = sample.label_box
+                    det = Detection(stamp_ns=stamp, detected=True, x_c=xc, y_c=yc, w=w, h=h, score=1.0)
+                    crop = make_crop(rgb, det)
+                else:
+                    det, crop = Detection.none(stamp), None
+                writer.write(topics.DETECTION, convert.detection_to_msg(det), stamp)
+                if crop is not None:
+                    writer.write(topics.CROP, convert.crop_to_msg(crop), stamp)
+                img = CompressedImage()
+                img.header.stamp = convert.stamp_to_msg(stamp)
+                img.header.frame_id = frames.CAMERA_FRAME
+                img.format = "jpeg"
+                img.data = data
+                writer.write(topics.IMAGE_COMPRESSED, img, stamp)
+                written += 1
+    except BaseException:  # a --strict stop, an interrupt, a crash: no file that looks like a finished import
+        partial.unlink(missing_ok=True)
+        raise
+    os.replace(partial, out)
     return {"rows": len(rows), "written": written, "errors": errors}
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="ccisac-import-deepsense", description=__doc__.split("\n")[0])
-    ap.add_argument("scenario_dir", type=Path, help="directory holding scenario23.csv and unit1/, unit2/")
-    ap.add_argument("--out", type=Path, required=True, help="MCAP file to write")
-    ap.add_argument("--labels", type=Path, default=None,
+    ap = cli.ArgumentParser(prog="ccisac-import-deepsense", description=__doc__.split("\n")[0])
+    ap.add_argument("scenario_dir", type=cli.input_dir, help="directory holding scenario23.csv and unit1/, unit2/")
+    ap.add_argument("--out", type=cli.output_file, required=True, help="MCAP file to write")
+    ap.add_argument("--labels", type=cli.input_dir, default=None,
                     help="directory of YOLO label txt files named like the images (default: SCENARIO_DIR/labels)")
     ap.add_argument("--run-detector", action="store_true", help="detect with our shipped detector, not the labels")
     ap.add_argument("--strict", action="store_true", help="stop at the first bad row")
     args = ap.parse_args(argv)
-    if not args.scenario_dir.is_dir():
-        print(f"ccisac-import-deepsense: {args.scenario_dir} is not a directory", file=sys.stderr)
-        return 2
     try:
         res = import_scenario(args.scenario_dir, args.out, args.labels, args.run_detector, args.strict)
-    except (FileNotFoundError, ValueError) as exc:
-        print(f"ccisac-import-deepsense: {exc}", file=sys.stderr)
-        return 2
+    except (OSError, ValueError) as exc:  # no CSV, missing columns, --strict's first bad row, --out unwritable
+        return cli.fail("ccisac-import-deepsense", exc)
     print(f"{args.out}: {res['written']} of {res['rows']} rows written, {len(res['errors'])} rows skipped"
           + (" (listed above)" if res["errors"] else ""))
     return 0 if res["written"] else 1

@@ -17,7 +17,10 @@ and rendered image (:class:`FrameOutput`), or nothing (the frame is too old):
 * detection is detect-then-track (:class:`ccisac_camera.detector.infer.TrackedDetector`), reset at a new
   flight and after a detector failure (counted ``detect_errors``, the frame gets "no detection").
 
-:class:`InOrderWorker` runs the full frame's encode + publish off the detection's critical path.
+:meth:`FramePipeline.process_frame` does the same for a real frame without truth (``ccisac_camera.sources``:
+no render, no occlusion fault); :meth:`FramePipeline.retune` applies camera_node's run-time parameter changes
+(:data:`DYNAMIC_KEYS`) between two frames. :class:`InOrderWorker` runs the full frame's encode + publish off
+the detection's critical path.
 """
 
 from __future__ import annotations
@@ -51,6 +54,11 @@ UNPAIRED_HORIZON_S = 1.0
 PAIR_CAPACITY = 1024
 #: The halves of a truth instant: ``/ccisac/truth`` (odometry) and ``/ccisac/truth/camera``.
 ODOM, CAM = "odom", "cam"
+#: camera_node parameters :meth:`FramePipeline.retune` applies between two frames.
+DYNAMIC_KEYS = frozenset({
+    "score_threshold", "top_k", "max_frame_age_s", "fault.camera_blackout", "fault.camera_blackout_period_s",
+    "fault.camera_blackout_duration_s", "fault.occlusion", "fault.detector_miss_rate",
+})
 
 
 def occlude(rgb: np.ndarray, box_xywh) -> None:
@@ -110,15 +118,37 @@ class CameraFaults:
     """camera_node's fault plan from its ``fault.*`` parameters and ``seed`` (``ValueError`` naming a bad one)."""
 
     def __init__(self, params: dict):
-        self.plan = faults.FaultPlan(int(params["fault.t0_ns"]))
-        self.plan.add_windows(faults.CAMERA_BLACKOUT, "parameter 'fault.camera_blackout'",
-                              params["fault.camera_blackout"])
-        self.plan.add_windows(faults.OCCLUSION, "parameter 'fault.occlusion'", params["fault.occlusion"])
-        self.plan.add_periodic(faults.CAMERA_BLACKOUT_PERIODIC, params["fault.camera_blackout_period_s"],
-                               params["fault.camera_blackout_duration_s"], "fault.camera_blackout_period_s",
-                               "parameter 'fault.camera_blackout_duration_s'")
-        self.miss_rate = self.plan.add_value(MISS_RATE_KEY, params["fault.detector_miss_rate"])
+        self.plan, self.miss_rate = self._plan(params)
         self.rng = np.random.default_rng([int(params["seed"]), FAULT_RNG_STREAM])
+
+    @staticmethod
+    def _plan(params: dict) -> tuple[faults.FaultPlan, float]:
+        plan = faults.FaultPlan(int(params["fault.t0_ns"]))
+        plan.add_windows(faults.CAMERA_BLACKOUT, "parameter 'fault.camera_blackout'", params["fault.camera_blackout"])
+        plan.add_windows(faults.OCCLUSION, "parameter 'fault.occlusion'", params["fault.occlusion"])
+        plan.add_periodic(faults.CAMERA_BLACKOUT_PERIODIC, params["fault.camera_blackout_period_s"],
+                          params["fault.camera_blackout_duration_s"], "fault.camera_blackout_period_s",
+                          "parameter 'fault.camera_blackout_duration_s'")
+        return plan, plan.add_value(MISS_RATE_KEY, params["fault.detector_miss_rate"])
+
+    @staticmethod
+    def check(params: dict) -> None:
+        """``ValueError`` naming the first bad ``fault.*`` value of ``params`` (nothing changes)."""
+        CameraFaults._plan(params)
+
+    def retune(self, params: dict, counters=None) -> None:
+        """New windows and miss rate from ``params`` (camera_node's values), between two frames (run-time
+        parameters): frame 0 stays the one already known, the generator goes on; the plan's record in
+        ``counters`` is replaced if it was written. ``ValueError`` naming a bad value, nothing changed."""
+        plan, miss_rate = self._plan(params)
+        plan.clock = self.plan.clock
+        if counters is not None and faults.T0_KEY in counters:
+            for key in self.plan.config:
+                counters.pop(key, None)
+            counters.update(plan.config)
+            if not plan.on:
+                counters.pop(faults.T0_KEY, None)
+        self.plan, self.miss_rate = plan, miss_rate
 
     def blackout(self, t_s: float) -> bool:
         """The camera is blind at flight time ``t_s`` [s] (a window or a periodic window)."""
@@ -159,12 +189,32 @@ class FramePipeline:
         self.warn = warn
         self.flight_id = -1
 
+    def retune(self, changes: dict, values: dict) -> None:
+        """Apply run-time parameter changes (accepted and validated: ``ccisac_msgs_py.params``) between two
+        frames; ``values``: camera_node's parameter values after them. :data:`DYNAMIC_KEYS` are the ones the
+        pipeline applies (``score_threshold``, ``top_k``, ``max_frame_age_s``, the ``fault.*`` windows and
+        rates); the others (``image_every_n``, ``jpeg_quality``) are the node's."""
+        if "max_frame_age_s" in changes:
+            self.max_age_ns = seconds_to_ns(float(values["max_frame_age_s"]))
+        inner = getattr(self.detector, "detector", self.detector)  # TrackedDetector -> Detector / OnnxDetector
+        if "score_threshold" in changes:
+            inner.score_threshold = float(values["score_threshold"])
+        if "top_k" in changes and hasattr(inner, "top_k"):
+            inner.top_k = int(values["top_k"])
+        if any(k.startswith("fault.") for k in changes):
+            self.faults.retune(values, self.diag.counters)
+
+    def _too_old(self, due_ns: int) -> bool:
+        if self.max_age_ns and self.clock.now_ns() - due_ns > self.max_age_ns:
+            self.diag.count("dropped_frames")
+            return True
+        return False
+
     def process(self, truth: UAVTruth) -> FrameOutput | None:
         """The frame of ``truth``; None when it is older than ``max_frame_age_s`` (dropped, counted)."""
         stamp = truth.stamp_ns
         t_s = self.faults.plan.flight_time_s(stamp, self.diag.counters)
-        if self.max_age_ns and self.clock.now_ns() - stamp > self.max_age_ns:
-            self.diag.count("dropped_frames")
+        if self._too_old(stamp):
             return None
         if self.faults.blackout(t_s):
             self.diag.count("fault.camera_blackout_frames")
@@ -175,9 +225,27 @@ class FramePipeline:
             occlude(rgb, truth.box_xywh)
             self.diag.count("fault.occluded_frames")
         t1 = time.perf_counter()
-        if truth.flight_id != self.flight_id:  # a new flight: the UAV is elsewhere
+        self.diag.latency("render", t1 - t0)
+        return self._detect(rgb, stamp, truth.flight_id)
+
+    def process_frame(self, rgb: np.ndarray, stamp_ns: int, due_ns: int | None = None) -> FrameOutput | None:
+        """A real frame (``ccisac_camera.sources``: (H, W, 3) uint8 RGB, captured at ``stamp_ns`` [ns]) without
+        truth: the frame-age drop (counted from ``due_ns`` [ns], the instant it was due on the clock; default
+        the stamp), the blackout windows and the miss rate apply; occlusion needs the truth's box: not here.
+        One flight: the track is kept from frame to frame. None when dropped."""
+        t_s = self.faults.plan.flight_time_s(stamp_ns, self.diag.counters)
+        if self._too_old(stamp_ns if due_ns is None else due_ns):
+            return None
+        if self.faults.blackout(t_s):
+            self.diag.count("fault.camera_blackout_frames")
+            return FrameOutput(Detection.none(stamp_ns), None, None)
+        return self._detect(rgb, stamp_ns, 0)
+
+    def _detect(self, rgb: np.ndarray, stamp: int, flight_id: int) -> FrameOutput:
+        t1 = time.perf_counter()
+        if flight_id != self.flight_id:  # a new flight: the UAV is elsewhere
             self.detector.reset()
-            self.flight_id = truth.flight_id
+            self.flight_id = flight_id
         try:
             det, crop = self.detector.detect(rgb, stamp)
         except Exception as exc:  # noqa: BLE001 - one failed frame must not stop the camera
@@ -191,7 +259,6 @@ class FramePipeline:
         t2 = time.perf_counter()
         self.diag.count("detections", int(det.detected))
         self.diag.counters.update({f"detect_{k}": v for k, v in self.detector.counts.items()})
-        self.diag.latency("render", t1 - t0)
         self.diag.latency("detect", t2 - t1)
         return FrameOutput(det, crop, rgb)
 

@@ -4,8 +4,10 @@ Wiring only; the world is :class:`ccisac_camera.scene.Scene` (seeded flights of
 ``config/scene_node.yaml``). It publishes frame k's truth on ``/ccisac/truth`` (Odometry:
 position, attitude, velocity) and ``/ccisac/truth/camera`` (in view, pixel box, visible fraction,
 flight id, frame index), stamped with frame k's capture time: that stamp is the capture time of
-frame k for every node downstream. The BS synthesises its echoes from this truth, the camera
-renders it, the evaluation compares against it. Two clocks (``clock``; docs/graph.md, "Clocks"):
+frame k for every node downstream. The same truth as a transform ``bs_enu -> uav`` goes on ``/ccisac/tf/uav``
+(and ``/tf`` where tf2_msgs is installed; docs/graph.md, "Spatial topics"). The BS synthesises its echoes
+from this truth, the camera renders it, the evaluation compares against it. Two clocks (``clock``;
+docs/graph.md, "Clocks"):
 
 * ``wall``: a timer at ``fps`` on the node's ROS clock; the stamp is that clock's time of the tick
   (system time, or ``/clock`` with ``use_sim_time``: the timer then follows ``/clock`` too).
@@ -34,7 +36,7 @@ import time
 import cv2
 from rclpy.node import Node
 
-from ccisac_msgs_py import convert, topics
+from ccisac_msgs_py import convert, spatial, topics
 from ccisac_msgs_py.node_runtime import (
     USE_SIM_TIME,
     Diagnostics,
@@ -97,6 +99,12 @@ class SceneNode(Node):
         self.pub_cam = self.create_publisher(
             topics.TRUTH_CAMERA.msg_class, topics.TRUTH_CAMERA.name, topics.TRUTH_CAMERA.qos.to_rclpy()
         )
+        # bs_enu -> uav of each frame (docs/graph.md, "Spatial topics"); on /tf too where tf2_msgs is installed
+        self.pub_tf_uav = self.create_publisher(topics.TF_UAV.msg_class, topics.TF_UAV.name,
+                                                topics.TF_UAV.qos.to_rclpy())
+        self.tf_class = spatial.tf_message_class()
+        self.pub_tf = None if self.tf_class is None else self.create_publisher(
+            self.tf_class, topics.TF.name, topics.TF.qos.to_rclpy())
         self.wait_for = int(p["wait_for_subscribers"])
         self.wait_deadline = time.monotonic() + float(p["wait_timeout_s"])  # discovery: host time
         self.fps = float(cfg.fps)
@@ -153,6 +161,10 @@ class SceneNode(Node):
         odom, cam = convert.truth_to_msgs(dataclasses.replace(truth, stamp_ns=stamp_ns))
         self.pub_odom.publish(odom)
         self.pub_cam.publish(cam)
+        tf = spatial.uav_transform(stamp_ns, truth.position_enu_m, truth.attitude_xyzw)
+        self.pub_tf_uav.publish(tf)
+        if self.pub_tf is not None:
+            self.pub_tf.publish(self.tf_class(transforms=[tf]))
         self.k += 1
         self.published += 1
         if self.published == 1:

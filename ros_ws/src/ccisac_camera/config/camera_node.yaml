@@ -1,7 +1,11 @@
 # Camera and detector defaults (ccisac_camera.detector); the offline tools read this file too.
 camera_node:
   ros__parameters:
-    source: render               # where frames come from (render: the synthetic camera)
+    source: render               # render (the synthetic camera, a frame per truth instant) | folder | video | mcap (docs/camera.md, Frame sources)
+    source.path: ""              # the folder of images / the video file or /dev/videoN / the MCAP file ('' with render)
+    source.fps: 30.0             # frame rate of a folder, and of a video file that gives none [1/s] (DeepSense 6G: 30 fps)
+    source.topic: /ccisac/camera/image/compressed  # image topic of an MCAP source (a ccisac-import-deepsense file has it)
+    source.stamp: clock          # clock: a frame's stamp is its due time on the node's clock | file: the file's own capture time (MCAP header stamps)
     seed: 0                      # scenario seed of the world to render (= scene_node's seed)
     score_threshold: 0.5         # below: the explicit "no detection"
     top_k: 6                     # stage-1 cells refined per frame

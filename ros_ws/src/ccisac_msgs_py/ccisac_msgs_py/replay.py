@@ -18,12 +18,11 @@ a recorded truth is as old, by their clock, as it was when it was recorded, not 
 
 from __future__ import annotations
 
-import argparse
 import sys
 import time
 from pathlib import Path
 
-from . import topics
+from . import cli, topics
 from .mcap_io import McapReadError, read_messages
 from .node_runtime import Param, ParameterError, declare_parameters, node_defaults
 
@@ -154,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.node import Node
 
     argv = list(sys.argv if argv is None else argv)
-    parser = argparse.ArgumentParser(prog="ccisac-replay", description="Republish an MCAP recording with its timing.")
+    parser = cli.ArgumentParser(prog="ccisac-replay", description="Republish an MCAP recording with its timing.")
     parser.add_argument("file", type=Path, help="MCAP file (written by recorder_node or ros2 bag record)")
     parser.add_argument("--rate", type=float, default=None, help="speed factor (default 1.0)")
     parser.add_argument("--topics", nargs="+", default=None, help="only these topics")

@@ -160,6 +160,14 @@ class StampJoin:
         self.released_ns: int | None = None
         self._entries: dict[int, _Entry] = {}
 
+    def set_wait_s(self, wait_s: float | None) -> None:
+        """A new ``wait_s`` [s] (None: no deadlines), between two calls of the owner (a run-time parameter,
+        ``ccisac_msgs_py.params``): every deadline from now on, those of the entries waiting included, is
+        their earliest arrival + the new wait."""
+        if wait_s is not None and not wait_s >= 0:
+            raise ValueError(f"StampJoin: expected wait_s >= 0 [s], got {wait_s}")
+        self.wait_ns = None if wait_s is None else seconds_to_ns(wait_s)
+
     # --- input ----------------------------------------------------------------------------------------
     def add(self, part: str, stamp_ns: int, value) -> tuple | None:
         """Store ``value`` as ``part`` of ``stamp_ns``; the completed tuple (order of ``parts``) or None."""

@@ -12,13 +12,12 @@ renamed; the old names go away in the next release.
 
 from __future__ import annotations
 
-import argparse
 import sys
 from collections import defaultdict
 
 from rclpy.node import Node
 
-from . import topics
+from . import cli, topics
 from .convert import DECODERS
 from .node_runtime import Diagnostics, Param, RateLimitedLog, declare_parameters, node_defaults, run_node
 from .types import ContractError
@@ -89,7 +88,7 @@ NODE_CLASS = TopicEchoNode
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv if argv is None else argv)
-    parser = argparse.ArgumentParser(
+    parser = cli.ArgumentParser(
         prog="ccisac-topic-echo",
         description="Watch ccisac topics and validate every message against the contract "
         "(ROS parameters: topics, verbose, max_messages; pass them with --ros-args -p name:=value).",

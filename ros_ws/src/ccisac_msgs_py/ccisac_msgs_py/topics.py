@@ -23,11 +23,12 @@ Run ``ccisac-topics`` to print the table.
 
 from __future__ import annotations
 
-import argparse
 import enum
 import json
 import sys
 from dataclasses import asdict, dataclass
+
+from . import cli
 
 
 class Reliability(enum.Enum):
@@ -73,6 +74,9 @@ SENSOR = QosSpec("sensor", Reliability.BEST_EFFORT, Durability.VOLATILE, 5)
 STATE = QosSpec("state", Reliability.RELIABLE, Durability.VOLATILE, 50)
 DIAGNOSTICS = QosSpec("diagnostics", Reliability.RELIABLE, Durability.VOLATILE, 10)
 CLOCK_QOS = QosSpec("clock", Reliability.BEST_EFFORT, Durability.VOLATILE, 1)
+#: Reliable, keep last 1, transient local: what is published once and holds for the run (the camera's mounting
+#: and frustum; tf2's static-broadcaster QoS), so a viewer or recorder that starts later still gets it.
+LATCHED = QosSpec("latched", Reliability.RELIABLE, Durability.TRANSIENT_LOCAL, 1)
 
 
 @dataclass(frozen=True)
@@ -179,6 +183,57 @@ DIAGNOSTICS_TOPIC = Topic(
     "counters (received, published, rejected, fallbacks) and stage latencies",
 )
 
+# --- spatial truth for viewers (docs/graph.md, "Spatial topics"; messages built by ccisac_msgs_py.spatial) ---
+TF_CAMERA = Topic(
+    "/ccisac/tf_static/camera",
+    "geometry_msgs/msg/TransformStamped",
+    LATCHED,
+    "camera_node",
+    "bs_enu -> camera_optical (REP 103 optical frame) from the world model, published once",
+)
+TF_UAV = Topic(
+    "/ccisac/tf/uav",
+    "geometry_msgs/msg/TransformStamped",
+    STATE,
+    "scene_node",
+    "bs_enu -> uav from the truth of each frame (position [m], attitude), the truth's stamp",
+)
+CAMERA_INFO = Topic(
+    "/ccisac/camera/camera_info",
+    "sensor_msgs/msg/CameraInfo",
+    SENSOR,
+    "camera_node",
+    "pinhole model of the full frames (K [px], no distortion), with each image: same stamp and frame_id",
+)
+CAMERA_FRUSTUM = Topic(
+    "/ccisac/camera/frustum",
+    "visualization_msgs/msg/MarkerArray",
+    LATCHED,
+    "camera_node",
+    "camera frustum (LINE_LIST in camera_optical), published once",
+)
+DETECTION_BOX = Topic(
+    "/ccisac/camera/detection_box",
+    "visualization_msgs/msg/ImageMarker",
+    SENSOR,
+    "camera_node",
+    "the detection's box as a POLYGON [px] on each published image (same stamp; REMOVE when none)",
+)
+BS_MARKERS = Topic(
+    "/ccisac/bs/markers",
+    "visualization_msgs/msg/MarkerArray",
+    STATE,
+    "bs_node",
+    "per slot, in bs_enu: cells of the scanned beams, the chosen beam, VSI / ESI / MSI rays, ESI range, label",
+)
+#: The spatial topics: views of the records above for rviz / Foxglove (no decoder in convert.DECODERS).
+SPATIAL_TOPICS: tuple[Topic, ...] = (TF_CAMERA, TF_UAV, CAMERA_INFO, CAMERA_FRUSTUM, DETECTION_BOX, BS_MARKERS)
+#: The ROS transform topics (``tf2_msgs/msg/TFMessage``), published beside TF_CAMERA / TF_UAV where tf2_msgs is
+#: installed (``spatial.tf_message_class``); not in ALL_TOPICS: this venv has no tf2_msgs to record them with.
+TF = Topic("/tf", "tf2_msgs/msg/TFMessage", STATE, "scene_node", "bs_enu -> uav (where tf2_msgs is installed)")
+TF_STATIC = Topic("/tf_static", "tf2_msgs/msg/TFMessage", LATCHED, "camera_node",
+                  "bs_enu -> camera_optical (where tf2_msgs is installed)")
+
 #: Simulated time (not recorded: module docstring). Under ``--clock lockstep`` scene_node publishes it (frame k's
 #: capture time, once per frame and again while it waits), ``ccisac-replay --clock`` from the log times.
 CLOCK = Topic(
@@ -203,6 +258,7 @@ ALL_TOPICS: tuple[Topic, ...] = (
     BEAM,
     RESOURCES,
     DIAGNOSTICS_TOPIC,
+    *SPATIAL_TOPICS,
 )
 _BY_NAME = {t.name: t for t in ALL_TOPICS}
 
@@ -217,7 +273,7 @@ def by_name(name: str) -> Topic:
 
 def main(argv: list[str] | None = None) -> int:
     """``ccisac-topics``: print the topic contract (names, types, QoS)."""
-    parser = argparse.ArgumentParser(prog="ccisac-topics", description="Print the CC-ISAC topic contract.")
+    parser = cli.ArgumentParser(prog="ccisac-topics", description="Print the CC-ISAC topic contract.")
     parser.add_argument("--json", action="store_true", help="machine-readable output")
     args = parser.parse_args(argv)
     if args.json:

@@ -13,17 +13,21 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from pathlib import Path
 
 import numpy as np
 
+from ccisac_msgs_py import cli
+
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ccisac-coherence", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", required=True, type=Path, help="output directory (created)")
-    p.add_argument("--ranges", type=float, nargs="+", default=[100.0, 200.0], help="UAV ranges d [m]")
-    p.add_argument("--max-dt-ms", type=float, default=300.0, help="largest latency Delta t [ms]")
-    p.add_argument("--max-speed", type=float, default=30.0, help="largest tangential speed v_perp [m/s]")
+    p = cli.ArgumentParser(prog="ccisac-coherence", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, type=cli.output_dir, help="output directory (created)")
+    p.add_argument("--ranges", type=cli.number(0.0, lo_open=True), nargs="+", default=[100.0, 200.0],
+                   help="UAV ranges d [m]")
+    p.add_argument("--max-dt-ms", type=cli.number(0.0, lo_open=True), default=300.0,
+                   help="largest latency Delta t [ms]")
+    p.add_argument("--max-speed", type=cli.number(0.5, lo_open=True), default=30.0,
+                   help="largest tangential speed v_perp [m/s] (the plotted speeds start at 0.5)")
     return p
 
 

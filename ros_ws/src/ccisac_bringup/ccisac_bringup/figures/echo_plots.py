@@ -15,22 +15,26 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from pathlib import Path
 
 import numpy as np
 
+from ccisac_msgs_py import cli
+from ccisac_msgs_py.types import LEVEL_MAX, LEVEL_MIN
+
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="ccisac-echo-plots", description=__doc__.split("\n\n")[0])
-    p.add_argument("--out", required=True, type=Path, help="output directory (created)")
-    p.add_argument("--config", type=Path, default=None, help="bs_node.yaml (default: the installed one)")
-    p.add_argument("--theta-deg", type=float, default=130.0, help="UAV azimuth at the BS [deg]")
-    p.add_argument("--phi-deg", type=float, default=45.0, help="UAV elevation at the BS [deg]")
-    p.add_argument("--range-m", type=float, default=200.0, help="UAV range [m]")
-    p.add_argument("--velocity-mps", type=float, default=6.0, help="UAV radial velocity [m/s], + receding")
-    p.add_argument("--level", type=int, default=None, help="codebook level s (default: codebook.level)")
-    p.add_argument("--snr-db", type=float, default=None, help="transmit SNR label [dB] (default: echo.snr_db)")
-    p.add_argument("--seed", type=int, default=0)
+    p = cli.ArgumentParser(prog="ccisac-echo-plots", description=__doc__.split("\n\n")[0])
+    p.add_argument("--out", required=True, type=cli.output_dir, help="output directory (created)")
+    p.add_argument("--config", type=cli.input_file, default=None, help="bs_node.yaml (default: the installed one)")
+    p.add_argument("--theta-deg", type=cli.number(0.0, 360.0), default=130.0, help="UAV azimuth at the BS [deg]")
+    p.add_argument("--phi-deg", type=cli.number(-90.0, 90.0), default=45.0, help="UAV elevation at the BS [deg]")
+    p.add_argument("--range-m", type=cli.number(0.0, lo_open=True), default=200.0, help="UAV range [m]")
+    p.add_argument("--velocity-mps", type=cli.number(), default=6.0, help="UAV radial velocity [m/s], + receding")
+    p.add_argument("--level", type=cli.number(LEVEL_MIN, LEVEL_MAX, integer=True), default=None,
+                   help="codebook level s (default: codebook.level)")
+    p.add_argument("--snr-db", type=cli.number(), default=None,
+                   help="transmit SNR label [dB] (default: echo.snr_db)")
+    p.add_argument("--seed", type=cli.number(0, integer=True), default=0)
     return p
 
 
@@ -46,9 +50,12 @@ def main(argv: list[str] | None = None) -> int:
     from ccisac_bs.physics_config import load_physics_config, replace
     from ccisac_bs.radar import EchoSimulator, cfar_detect
 
-    cfg = load_physics_config(args.config)
-    if args.snr_db is not None:
-        cfg = replace(cfg, echo={"snr_db": args.snr_db})
+    try:
+        cfg = load_physics_config(args.config)
+        if args.snr_db is not None:
+            cfg = replace(cfg, echo={"snr_db": args.snr_db})
+    except (ValueError, TypeError, OSError) as exc:  # not a bs_node parameter file, or a value it refuses
+        return cli.fail("ccisac-echo-plots", f"--config {args.config or '(installed)'}: {exc}")
     level = args.level if args.level is not None else cfg.codebook.level
     target = EchoTarget.from_angles(math.radians(args.theta_deg), math.radians(args.phi_deg), args.range_m,
                                     args.velocity_mps)

@@ -2,7 +2,7 @@
 
     ccisac-launch [--config FILE] [--duration S] [--seed N] [--snr-db X] [--level S] [--method M]
                   [--fps F] [--latency-ms L] [--clock wall|lockstep] [--out DIR] [--respawn]
-                  [--single-process] [--nodes NODE,...] [--fault KIND=VALUE ...]
+                  [--single-process] [--nodes NODE,...] [--fault KIND=VALUE ...] [--foxglove]
 
 1. Writes ``DIR/params.yaml``: every node's parameter overrides (the ``--config`` file, a
    ROS parameter YAML with sections per node, then the flags and ``--fault``) and starts each node of
@@ -20,7 +20,9 @@
    ``method`` and ``snr_db`` when bs_node ran, and ``faults`` with ``--fault``) and ``DIR/launch.log``,
    and exits 1 if the run failed: a node died during it, or the recorder did not finish its file
    (:func:`.supervisor.run_verdict`). A node that fails only to stop cleanly after a complete run is a
-   warning, not a failure. Bad flags, a bad ``--config`` or a node not installed exit 2 before the run.
+   warning, not a failure. Bad flags, a bad ``--config``, a node parameter the node would refuse
+   (:mod:`.validate`: the node, the parameter and what it allows) or a node not installed exit 2 before
+   anything is written or started.
 
 ``--clock`` (docs/graph.md, "Clocks"): ``wall`` (the default) runs every node on host time; ``lockstep``
 makes scene_node the owner of a simulated ``/clock`` that advances a frame once bs_node's decision of the
@@ -45,7 +47,8 @@ on ``/diagnostics`` (``fault.kill.<node>.<i>.start_s`` / ``.end_s``) and in ``su
 (``faults``).
 
 The launcher's modules: :mod:`.graph` (the nodes, their executables and the flags' parameters),
-:mod:`.fault_flags`, :mod:`.supervisor` (processes, stopping, the verdict), :mod:`.progress`, and
+:mod:`.fault_flags`, :mod:`.validate` (every node's parameters, before the run), :mod:`.supervisor` (processes,
+stopping, the verdict), :mod:`.progress`, and
 this one (the command line and the run's summary).
 """
 
@@ -57,6 +60,7 @@ import sys
 import time
 from pathlib import Path
 
+from ccisac_msgs_py import cli
 from ccisac_msgs_py.summary import json_safe, summarise
 from ccisac_msgs_py.types import LEVEL_MAX, LEVEL_MIN, Method
 
@@ -68,19 +72,23 @@ from .graph import (
     LOCKSTEP_NO_RESPAWN,
     NodeSpec,
     build_params,
+    check_executable,
     is_lockstep,
     lockstep_bound_s,
     select_graph,
     summary_params,
+    with_foxglove,
     write_params_file,
 )
 from .supervisor import RunResult, run_processes, run_single_process, run_verdict
+from .validate import validate_run
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="ccisac-launch", description=__doc__.split("\n\n")[0])
+    parser = cli.ArgumentParser(prog="ccisac-launch", description=__doc__.split("\n\n")[0])
     parser.add_argument("--config", type=Path, help="ROS parameter YAML with per-node overrides")
-    parser.add_argument("--duration", type=float, default=30.0, help="run time [s] (default 30)")
+    parser.add_argument("--duration", type=cli.number(0.0, lo_open=True), default=30.0,
+                        help="run time [s] (default 30)")
     parser.add_argument("--seed", type=int, help="scenario seed")
     parser.add_argument("--fps", type=float, help="camera frame rate [1/s]")
     parser.add_argument("--snr-db", type=float, dest="snr_db", help="transmit SNR p/sigma^2 [dB]")
@@ -95,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--out", type=Path, default=Path("runs/latest"), help="output directory")
     parser.add_argument("--respawn", action="store_true", help="restart nodes that die")
     parser.add_argument("--single-process", action="store_true", help="all nodes in this process")
+    parser.add_argument("--foxglove", action="store_true",
+                        help="also start foxglove_bridge_node: the topics live on ws://127.0.0.1:8765 "
+                             "(layout docs/foxglove/ccisac.json; docs/graph.md, Foxglove)")
     parser.add_argument("--fault", action="append", metavar="KIND=VALUE", help=fault_flags.help_text())
     parser.add_argument(
         "--nodes",
@@ -117,13 +128,19 @@ class RunLog:
 
     def __call__(self, text: str) -> None:
         line = f"[{time.strftime('%H:%M:%S')}] {text}"
-        self._fh.write(line + "\n")
-        self._fh.flush()
+        try:
+            self._fh.write(line + "\n")
+            self._fh.flush()
+        except OSError:  # a full disk must not stop the supervision of the run: the line goes to stderr
+            print(line, file=sys.stderr, flush=True)
         if not sys.stdout.isatty():
             print(line, flush=True)
 
     def close(self) -> None:
-        self._fh.close()
+        try:
+            self._fh.close()
+        except OSError:  # what could not be written was printed
+            pass
 
     def __enter__(self) -> RunLog:
         return self
@@ -140,6 +157,8 @@ def watches_faults(args) -> bool:
 def configure(args) -> tuple[tuple[NodeSpec, ...], dict[str, dict], list[fault_flags.KillFault]]:
     """The run's graph, every node's parameter overrides and the kills; ``ValueError``/``OSError`` on bad input."""
     graph = select_graph(args.nodes)
+    if args.foxglove:
+        graph = with_foxglove(graph)
     faults, kills = fault_flags.parse_faults(args.fault)
     fault_flags.check_kills(kills, graph, respawn=args.respawn, single_process=args.single_process)
     flags = {flag: getattr(args, flag) for flag in FLAG_PARAMS}
@@ -170,6 +189,8 @@ def write_summary(out: Path, result: RunResult, params: dict, faults: list[str] 
                     "mcap": str(mcap), "node_resources": result.resources})
     if faults:
         summary["faults"] = {"flags": list(faults), "kills": result.kills, "t0_ns": result.t0_ns}
+    if result.recovery is not None:  # the recorder left graph.mcap unfinished: the launcher recovered it
+        summary["recovery"] = result.recovery
     summary.update(summary_params(params))
     bad, unclean = run_verdict(result.codes, result.dead_at_stop, result.escalated)
     summary["unclean_stops"] = unclean
@@ -190,26 +211,42 @@ def report(log: RunLog, out: Path, result: RunResult, wall_s: float, bad: dict, 
     return 0
 
 
+def check_run(args, graph: tuple[NodeSpec, ...], params: dict) -> None:
+    """Everything the run needs, before anything is written or spawned: every node's parameters as the node
+    will check them (:func:`.validate.validate_run`), and each node's executable in the ament index (not for
+    ``--single-process``). ``ValueError`` / ``FileNotFoundError`` naming the node and the cause."""
+    validate_run(params, graph)
+    if not args.single_process:
+        for spec in graph:
+            check_executable(spec.package, spec.name)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(sys.argv[1:] if argv is None else argv)
     out: Path = args.out
-    out.mkdir(parents=True, exist_ok=True)
+    try:  # nothing is written before the run's arguments and parameters are valid
+        graph, params, kills = configure(args)
+        check_run(args, graph, params)
+        out.mkdir(parents=True, exist_ok=True)
+    except (ValueError, OSError) as exc:
+        print(f"ccisac-launch: {exc}", file=sys.stderr)
+        return 2
     with RunLog(out / "launch.log") as log:
-        try:
-            graph, params, kills = configure(args)
-        except (ValueError, OSError) as exc:
-            print(f"ccisac-launch: {exc}", file=sys.stderr)
-            return 2
         params_file = out / "params.yaml"
         write_params_file(params, params_file)
         t0 = time.monotonic()
         try:
             result = run_graph(args, graph, params, params_file, kills, log)
-        except FileNotFoundError as exc:  # a node is not installed
+        except FileNotFoundError as exc:  # a node removed since check_run
             print(f"ccisac-launch: {exc}", file=sys.stderr)
             return 2
         wall_s = time.monotonic() - t0
-        bad, unclean = write_summary(out, result, params, args.fault, wall_s)
+        try:
+            bad, unclean = write_summary(out, result, params, args.fault, wall_s)
+        except OSError as exc:  # a full disk (docs/reliability.md, "Ways a run ends")
+            print(f"ccisac-launch: cannot write {out / 'summary.json'}: {exc}; exit codes {result.codes}",
+                  file=sys.stderr)
+            return 1
         return report(log, out, result, wall_s, bad, unclean)
 
 

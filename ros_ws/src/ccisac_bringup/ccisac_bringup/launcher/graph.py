@@ -10,7 +10,7 @@ condition and the respawned node's flight clock (:data:`T0_PARAM`).
 
 from __future__ import annotations
 
-import sys
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,15 +18,33 @@ import yaml
 from ament_index_python.packages import PackageNotFoundError, get_package_prefix
 
 
+class ExecutableNotFound(FileNotFoundError):
+    """A node executable the ament index does not lead to (the package, the path and the fix in the message)."""
+
+
 def executable(package: str, name: str) -> Path:
-    """``<prefix>/lib/<package>/<name>`` (what ``ros2 run <package> <name>`` runs), with the package's
-    prefix from the ament index; this interpreter's prefix (``sys.prefix``) only when the index does
-    not know the package (or no ``AMENT_PREFIX_PATH`` is set)."""
+    """``<prefix>/lib/<package>/<name>`` (what ``ros2 run <package> <name>`` runs), ``<prefix>`` the package's
+    in the ament index (``ament_index_python.get_package_prefix``: the first prefix of ``AMENT_PREFIX_PATH``
+    whose index lists it). :class:`ExecutableNotFound` when no prefix lists the package; whether the file is
+    there is :func:`check_executable`'s."""
     try:
-        prefix = Path(get_package_prefix(package))
-    except (PackageNotFoundError, OSError):
-        prefix = Path(sys.prefix)
-    return prefix / "lib" / package / name
+        return Path(get_package_prefix(package)) / "lib" / package / name
+    except (PackageNotFoundError, OSError):  # OSError: AMENT_PREFIX_PATH not set
+        where = os.environ.get("AMENT_PREFIX_PATH")
+        why = f"not in the ament index of AMENT_PREFIX_PATH={where}" if where else "AMENT_PREFIX_PATH is not set"
+        raise ExecutableNotFound(
+            f"{package}/{name}: {why}; source the install space "
+            f"('source install/setup.bash' after colcon build) or export AMENT_PREFIX_PATH=<the venv> "
+            f"(make setup)") from None
+
+
+def check_executable(package: str, name: str) -> Path:
+    """:func:`executable`, and :class:`ExecutableNotFound` naming the path when it is not an executable file."""
+    path = executable(package, name)
+    if not (path.is_file() and os.access(path, os.X_OK)):
+        raise ExecutableNotFound(f"{package}/{name}: {path} is not an executable file (the package's prefix "
+                                 f"{path.parents[2]} has no such node: rebuild or reinstall {package})")
+    return path
 
 
 @dataclass(frozen=True)
@@ -52,7 +70,12 @@ GRAPH: tuple[NodeSpec, ...] = (
     NodeSpec("scene_node", "ccisac_camera", "ccisac_camera.scene_node"),
 )
 #: Nodes that --nodes may name besides the graph's (a validating watcher of the topics).
-EXTRA_NODES: tuple[NodeSpec, ...] = (NodeSpec("topic_echo_node", "ccisac_msgs_py", "ccisac_msgs_py.topic_echo_node"),)
+EXTRA_NODES: tuple[NodeSpec, ...] = (
+    NodeSpec("topic_echo_node", "ccisac_msgs_py", "ccisac_msgs_py.topic_echo_node"),
+    NodeSpec("foxglove_bridge_node", "ccisac_bringup", "ccisac_bringup.foxglove_bridge_node"),
+)
+#: The live-view bridge that ``--foxglove`` adds to the run (docs/graph.md, "Foxglove").
+FOXGLOVE_NODE = "foxglove_bridge_node"
 #: Every node the launcher can start, by name.
 NODES: dict[str, NodeSpec] = {s.name: s for s in (*GRAPH, *EXTRA_NODES)}
 
@@ -104,6 +127,11 @@ USE_SIM_TIME_PARAM = "use_sim_time"
 LOCKSTEP_NO_RESPAWN = (CLOCK_OWNER,)
 #: scene_node's frame rate and flight length, for the wall-clock bound of a lockstep run.
 FPS_PARAM, DURATION_PARAM = "fps", "duration_s"
+
+
+def with_foxglove(graph: tuple[NodeSpec, ...]) -> tuple[NodeSpec, ...]:
+    """``graph`` with the Foxglove bridge (``--foxglove``), last, unless it is in it already."""
+    return graph if any(s.name == FOXGLOVE_NODE for s in graph) else (*graph, NODES[FOXGLOVE_NODE])
 
 
 def select_graph(nodes: str | None) -> tuple[NodeSpec, ...]:
@@ -173,7 +201,10 @@ def build_params(config: Path | None, flags: dict, out_dir: Path, graph=GRAPH, *
     """
     params: dict[str, dict] = {spec.name: {} for spec in graph}
     if config is not None:
-        doc = yaml.safe_load(config.read_text()) or {}
+        try:
+            doc = yaml.safe_load(config.read_text()) or {}
+        except yaml.YAMLError as exc:
+            raise ValueError(f"{config}: not YAML: {' '.join(str(exc).split())}") from None
         if not isinstance(doc, dict):
             raise ValueError(f"{config}: expected a ROS parameter YAML (node: ros__parameters: ...)")
         for node, section in doc.items():

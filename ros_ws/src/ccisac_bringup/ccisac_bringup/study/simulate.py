@@ -25,8 +25,8 @@ CLI: ``python -m ccisac_bringup.study.simulate --out sim.npz`` (camera + echo), 
 
 from __future__ import annotations
 
-import argparse
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,7 @@ import torch
 from ccisac_bs.models.v2eda import V2EDA
 from ccisac_bs.training.datasets import FrameTable, load_table, save_table
 from ccisac_bs.training.train import load_training_config
+from ccisac_msgs_py import cli
 from ccisac_msgs_py.config import package_parameters
 from ccisac_msgs_py.types import CROP_SIZE_PX
 
@@ -174,27 +175,47 @@ def add_vsi_cross_fitted(table: FrameTable, model: V2EDA, fold_models: list[V2ED
 
 def main(argv: list[str] | None = None) -> int:
     cfg = package_parameters("ccisac_bringup", CONFIG_NODE, "study.yaml")
-    ap = argparse.ArgumentParser(prog="ccisac-simulate-data", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--out", help="write the camera + echo table here (.npz)")
-    ap.add_argument("--add-vsi", metavar="TABLE", help="fill the VSI of TABLE (.npz, in place) with V2EDA")
-    ap.add_argument("--resim-echo", metavar="TABLE", help="write TABLE with its ESI synthesised again at --snr-db "
+    ap = cli.ArgumentParser(prog="ccisac-simulate-data", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--out", type=cli.output_file, help="write the camera + echo table here (.npz)")
+    ap.add_argument("--add-vsi", type=cli.input_file, metavar="TABLE",
+                    help="fill the VSI of TABLE (.npz, in place) with V2EDA")
+    ap.add_argument("--resim-echo", type=cli.input_file, metavar="TABLE",
+                    help="write TABLE with its ESI synthesised again at --snr-db "
                     "to --out (the SNR sweep)")
-    ap.add_argument("--weights", default=None, help="--add-vsi: weights folder (default: the shipped weights)")
-    ap.add_argument("--cross-fit", nargs="+", metavar="DIR", default=None,
+    ap.add_argument("--weights", type=cli.input_dir, default=None,
+                    help="--add-vsi: weights folder (default: the shipped weights)")
+    ap.add_argument("--cross-fit", type=cli.input_dir, nargs="+", metavar="DIR", default=None,
                     help="--add-vsi: folders of the fold models (ccisac-train v2eda --cross-fit-fold K/N, "
                          "in fold order): training flights get the VSI of the model that did not see them")
-    ap.add_argument("--flights", type=int, default=int(cfg["flights"]))
-    ap.add_argument("--first-flight", type=int, default=0)
-    ap.add_argument("--frame-stride", type=int, default=int(cfg["frame_stride"]))
-    ap.add_argument("--seed", type=int, default=int(cfg["seed"]))
-    ap.add_argument("--snr-db", type=float, default=float(cfg["snr_db"]))
+    ap.add_argument("--flights", type=cli.number(1, integer=True), default=int(cfg["flights"]))
+    ap.add_argument("--first-flight", type=cli.number(0, integer=True), default=0)
+    ap.add_argument("--frame-stride", type=cli.number(1, integer=True), default=int(cfg["frame_stride"]))
+    ap.add_argument("--seed", type=cli.number(0, integer=True), default=int(cfg["seed"]))
+    ap.add_argument("--snr-db", type=cli.number(), default=float(cfg["snr_db"]))
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
+
+    def read_table(path):
+        """The frame table at ``path``, or the one-line error (exit 2) naming it."""
+        try:
+            return load_table(path)
+        except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:
+            ap.error(f"{path}: not a frame table (.npz from ccisac-simulate-data --out): {exc}")
+
+    def read_v2eda(folder):
+        """The V2EDA model of ``folder`` (None: the shipped one), or the one-line error (exit 2)."""
+        from ccisac_bs.models.weights import load_weights
+
+        try:
+            return load_weights("v2eda", folder)[0]
+        except (ValueError, OSError) as exc:
+            ap.error(f"{folder or 'the shipped weights'}: no V2EDA weights there: {exc}")
+
     torch.set_num_threads(1)
     if args.resim_echo:
         if not args.out:
             ap.error("--resim-echo needs --out")
-        table = resimulate_echo(load_table(args.resim_echo), args.snr_db, args.frame_stride, args.seed)
+        table = resimulate_echo(read_table(args.resim_echo), args.snr_db, args.frame_stride, args.seed)
         save_table(table, args.out)
         print(f"{args.out}: ESI at SNR {args.snr_db} dB, echoes {table.esi_valid.mean():.1%}")
         return 0
@@ -207,19 +228,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.out}: {len(table)} frames, {args.flights} flights, detections {table.det_valid.mean():.1%}, "
               f"echoes {table.esi_valid.mean():.1%}")
         return 0
-    from ccisac_bs.models.weights import load_weights
-
-    model = load_weights("v2eda", args.weights)[0]
+    model = read_v2eda(args.weights)
     if args.cross_fit:
         if len(args.cross_fit) < 2:
             ap.error("--cross-fit: expected the folders of N >= 2 fold models")
-        folds = [load_weights("v2eda", d)[0] for d in args.cross_fit]
+        folds = [read_v2eda(d) for d in args.cross_fit]
         train_cfg = load_training_config()
         split_seed = int(train_cfg["split_seed"])
-        table = add_vsi_cross_fitted(load_table(args.add_vsi), model, folds,
+        table = add_vsi_cross_fitted(read_table(args.add_vsi), model, folds,
                                      fractions=tuple(train_cfg["split_fractions"]), seed=split_seed)
     else:
-        table = add_vsi(load_table(args.add_vsi), model)
+        table = add_vsi(read_table(args.add_vsi), model)
     save_table(table, Path(args.add_vsi))
     print(f"{args.add_vsi}: VSI on {table.vsi_valid.sum()} of {len(table)} frames")
     return 0

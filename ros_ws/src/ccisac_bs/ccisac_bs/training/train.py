@@ -28,17 +28,17 @@ clean and with few / many echo losses (docs/reference.md section 2: per window, 
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import sys
 import time
+import zipfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from ccisac_msgs_py import frames
+from ccisac_msgs_py import cli, frames
 from ccisac_msgs_py.types import Method
 
 from ..models import MODEL_NAMES, V2EDA_NAMES, build_model
@@ -272,12 +272,13 @@ def evaluate_tracking(table: datasets.FrameTable, weights_dir=None, *, split: st
 
 def main(argv: list[str] | None = None) -> int:
     cfg = load_training_config()
-    ap = argparse.ArgumentParser(prog="ccisac-train", description=__doc__.split("\n\n")[0])
+    ap = cli.ArgumentParser(prog="ccisac-train", description=__doc__.split("\n\n")[0])
     ap.add_argument("model", choices=(*MODEL_NAMES, "eval"), help="model to train, or 'eval' (tracking RMSE table)")
-    ap.add_argument("--data", nargs="+", required=True, help="FrameTable .npz files or .mcap logs")
+    ap.add_argument("--data", nargs="+", required=True, type=cli.input_file, help="FrameTable .npz files or .mcap logs")
     ap.add_argument("--out", default=None, help="output folder (default runs/train; --ship: the package weights)")
     ap.add_argument("--ship", action="store_true", help=f"write the weights into {SOURCE_WEIGHTS_DIR}")
-    ap.add_argument("--weights", default=None, help="eval: weights folder (default: the shipped weights)")
+    ap.add_argument("--weights", default=None, type=cli.input_dir,
+                    help="eval: weights folder (default: the shipped weights)")
     ap.add_argument("--epochs", type=int, default=int(cfg["epochs"]))
     ap.add_argument("--lr", type=float, default=float(cfg["learning_rate"]))
     ap.add_argument("--batch-size", type=int, default=int(cfg["batch_size"]))
@@ -286,7 +287,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="the train/val/test split (and the cross-fit folds); keep it to compare seeds of a model")
     ap.add_argument("--split", choices=("flight", "frame"), default=cfg["split"])
     ap.add_argument("--no-augment", dest="augment", action="store_false", default=bool(cfg["augment"]))
-    ap.add_argument("--threads", type=int, default=int(cfg["threads"]))
+    ap.add_argument("--threads", type=cli.number(1, integer=True), default=int(cfg["threads"]))
     ap.add_argument("--echo-loss-augment", type=float, default=float(cfg.get("echo_loss_augment", 0.0)),
                     help="tracking models: P(one imputed history echo) per training window")
     ap.add_argument("--cross-fit-fold", metavar="K/N", default=None,
@@ -297,7 +298,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.epochs < 1 or args.batch_size < 1 or not args.lr > 0:
         ap.error("--epochs and --batch-size must be >= 1 and --lr > 0")
     torch.set_num_threads(args.threads)
-    table = datasets.FrameTable.concatenate([datasets.load_any(p) for p in args.data])
+    tables = []
+    for path in args.data:
+        try:
+            tables.append(datasets.load_any(path))
+        except (ValueError, KeyError, OSError, EOFError, zipfile.BadZipFile) as exc:  # not a table / log of frames
+            ap.error(f"--data {path}: not a frame table (.npz) or log (.mcap): {exc}")
+    table = datasets.FrameTable.concatenate(tables)
     fractions = tuple(cfg["split_fractions"])
     if args.model == "eval":
         res = evaluate_tracking(table, args.weights, split=args.split, fractions=fractions, seed=args.split_seed)

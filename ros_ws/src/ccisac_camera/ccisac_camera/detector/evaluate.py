@@ -18,13 +18,14 @@ Protocol
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
 from dataclasses import replace
 
 import numpy as np
+
+from ccisac_msgs_py import cli
 
 from ..render import Renderer
 from ..scene import Scene, SceneConfig, default_config_path, read_node_params
@@ -233,45 +234,52 @@ def summarise(rows: list[dict]) -> dict:
 
 def main(argv: list[str] | None = None) -> int:
     p = read_node_params(default_config_path("camera_node.yaml"), "camera_node")
-    ap = argparse.ArgumentParser(prog="ccisac-eval-detector", description=__doc__.split("\n")[0])
+    ap = cli.ArgumentParser(prog="ccisac-eval-detector", description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", default=f"{p.get('eval_seed_first', 9000)}:{p.get('eval_seed_last', 9009)}",
                     help="evaluation scene seeds FIRST:LAST (inclusive), unseen in training")
     ap.add_argument("--frames", type=int, default=int(p.get("eval_frames", 200)), help="frames per seed")
-    ap.add_argument("--weights", default=p.get("weights") or None, help="weights file (default: the shipped ones)")
-    ap.add_argument("--score-threshold", type=float, default=float(p.get("score_threshold", 0.5)))
+    ap.add_argument("--weights", type=cli.input_file, default=p.get("weights") or None,
+                    help="weights file (default: the shipped ones)")
+    ap.add_argument("--score-threshold", type=cli.number(0.0, 1.0), default=float(p.get("score_threshold", 0.5)))
     ap.add_argument("--stride", type=int, default=FRAME_STRIDE, help="frames between evaluated frames of a seed")
     ap.add_argument("--track", type=int, default=None, metavar="N",
                     help="evaluate detect-then-track with a full detection at least every N frames (use --stride 1)")
     ap.add_argument("--no-flips", action="store_true",
                     help="ablation: the re-centred pass on the patch alone, scored by the first pass "
                          "(the detector before the flip-averaged pass)")
-    ap.add_argument("--onnx", default=None, metavar="FILE",
+    ap.add_argument("--onnx", type=cli.input_file, default=None, metavar="FILE",
                     help="evaluate a YOLO-format ONNX detector through OpenCV DNN instead (detector/onnx_backend.py; "
                          "ours: ccisac-train-detector export-onnx); its input size, layout and class are camera_node's "
                          "onnx.* parameters")
     ap.add_argument("--json", action="store_true", help="print the metrics as JSON")
     args = ap.parse_args(argv)
-    first, last = _parse_seeds(args.seeds)
+    try:
+        first, last = _parse_seeds(args.seeds)
+    except ValueError as exc:
+        ap.error(str(exc))
     if args.frames < 1:
-        raise SystemExit(f"--frames: expected >= 1, got {args.frames}")
+        ap.error(f"--frames: expected >= 1, got {args.frames}")
     if args.stride < 1:
-        raise SystemExit(f"--stride: expected >= 1 frames, got {args.stride}")
+        ap.error(f"--stride: expected >= 1 frames, got {args.stride}")
     if args.track is not None and args.track < 1:
-        raise SystemExit(f"--track: expected >= 1 frames, got {args.track}")
+        ap.error(f"--track: expected >= 1 frames, got {args.track}")
     import torch
 
     torch.set_num_threads(1)
     if args.onnx is not None:
         if args.track not in (None, 1) or args.no_flips or args.weights:
-            raise SystemExit("--onnx: not with --track N > 1, --no-flips or --weights (they set up the torch model)")
+            ap.error("--onnx: not with --track N > 1, --no-flips or --weights (they set up the torch model)")
         from .onnx_backend import OnnxDetector
 
         try:
             det = OnnxDetector.from_params({**p, "onnx.model": args.onnx}, args.score_threshold)
         except (ValueError, FileNotFoundError) as exc:
-            raise SystemExit(f"--onnx: {exc}") from None
+            ap.error(f"--onnx: {exc}")
     else:
-        det = Detector(args.weights, score_threshold=args.score_threshold, flips=not args.no_flips)
+        try:
+            det = Detector(args.weights, score_threshold=args.score_threshold, flips=not args.no_flips)
+        except (ValueError, FileNotFoundError) as exc:  # missing, or not this detector's weights
+            ap.error(f"--weights: {exc}")
     res = evaluate(det, range(first, last + 1), args.frames, progress=not args.json and sys.stderr.isatty(),
                    stride=args.stride, track_full_every=args.track)
     res["seeds"] = f"{first}:{last}"

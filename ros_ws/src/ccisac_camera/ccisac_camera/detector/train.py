@@ -37,7 +37,6 @@ Recipe (defaults in ``config/camera_node.yaml``, key ``train_*``; the shipped we
 
 from __future__ import annotations
 
-import argparse
 import math
 import time
 from dataclasses import dataclass
@@ -46,6 +45,8 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+
+from ccisac_msgs_py import cli
 
 from ..render import Renderer
 from ..scene import Scene, SceneConfig, default_config_path, read_node_params
@@ -545,10 +546,10 @@ def main(argv: list[str] | None = None) -> int:
         return _export_main(args_in[1:])
     finetune, refine = "--finetune" in args_in, "--refine" in args_in
     if finetune and refine:
-        raise SystemExit("--finetune and --refine: expected one of them")
+        return cli.fail("ccisac-train-detector", "--finetune and --refine: expected one of them")
     defaults = (TrainConfig.finetune_from_yaml() if finetune else TrainConfig.refine_from_yaml() if refine
                 else TrainConfig.from_yaml())
-    ap = argparse.ArgumentParser(prog="ccisac-train-detector", description=__doc__.split("\n")[0])
+    ap = cli.ArgumentParser(prog="ccisac-train-detector", description=__doc__.split("\n")[0])
     ap.add_argument("--out", type=Path, default=Path("detector_weights.pt"), help="weights file to write")
     ap.add_argument("--finetune", action="store_true",
                     help="stage 2 of the recipe: defaults from the finetune_* keys of camera_node.yaml (needs --init)")
@@ -556,40 +557,44 @@ def main(argv: list[str] | None = None) -> int:
                     help="stage 2 only, stage 1 frozen: defaults from the refine_* keys of camera_node.yaml "
                          "(needs --init)")
     ap.add_argument("--init", default=defaults.init, help="weights (.pt) to start from (fine-tuning)")
-    ap.add_argument("--steps", type=int, default=defaults.steps)
-    ap.add_argument("--seed", type=int, default=defaults.seed)
-    ap.add_argument("--frames-per-step", type=int, default=defaults.frames_per_step)
-    ap.add_argument("--lr", type=float, default=defaults.lr)
-    ap.add_argument("--positives-per-frame", type=int, default=defaults.positives_per_frame)
-    ap.add_argument("--hard-share", type=float, default=defaults.hard_share)
-    ap.add_argument("--iou-loss-start", type=int, default=defaults.iou_loss_start)
-    ap.add_argument("--warmup-steps", type=int, default=defaults.warmup_steps)
+    ap.add_argument("--steps", type=cli.number(1, integer=True), default=defaults.steps)
+    ap.add_argument("--seed", type=cli.number(0, integer=True), default=defaults.seed)
+    ap.add_argument("--frames-per-step", type=cli.number(1, integer=True), default=defaults.frames_per_step)
+    ap.add_argument("--lr", type=cli.number(0.0, lo_open=True), default=defaults.lr)
+    ap.add_argument("--positives-per-frame", type=cli.number(1, integer=True), default=defaults.positives_per_frame)
+    ap.add_argument("--hard-share", type=cli.number(0.0, 1.0), default=defaults.hard_share)
+    ap.add_argument("--iou-loss-start", type=cli.number(0, integer=True), default=defaults.iou_loss_start)
+    ap.add_argument("--warmup-steps", type=cli.number(0, integer=True), default=defaults.warmup_steps)
     ap.add_argument("--seeds", default=f"{defaults.seed_first}:{defaults.seed_last}",
                     help="training scene seeds FIRST:LAST (inclusive; keep disjoint from the evaluation seeds)")
-    ap.add_argument("--occlusion-rate", type=float, default=None,
+    ap.add_argument("--occlusion-rate", type=cli.number(0.0, 1.0), default=None,
                     help="training scenes: P(a flight has an occluder across the UAV's path) instead of "
                          "scene_node.yaml's occlusion_rate (more occluded frames to learn from)")
-    ap.add_argument("--occluded-share", type=float, default=defaults.occluded_share,
+    ap.add_argument("--occluded-share", type=cli.number(0.0, 1.0), default=defaults.occluded_share,
                     help="share of the on-image frames of a flight with an occluder drawn at the occluder")
-    ap.add_argument("--resume", type=Path, default=None, help="checkpoint (.ckpt) to continue from")
-    ap.add_argument("--max-steps", type=int, default=None, help="stop after this many steps of this call")
+    ap.add_argument("--resume", type=cli.input_file, default=None, help="checkpoint (.ckpt) to continue from")
+    ap.add_argument("--max-steps", type=cli.number(1, integer=True), default=None,
+                    help="stop after this many steps of this call")
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args(args_in)
     if (args.finetune or args.refine) and not args.init and args.resume is None:
         flag = "--finetune" if args.finetune else "--refine"
-        raise SystemExit(f"{flag}: expected --init WEIGHTS (trained weights) or --resume CKPT")
-    first, last = _parse_seeds(args.seeds)
+        ap.error(f"{flag}: expected --init WEIGHTS (trained weights) or --resume CKPT")
+    if args.init and not Path(args.init).is_file():
+        ap.error(f"--init {args.init}: no such file")
+    try:
+        first, last = _parse_seeds(args.seeds)
+    except ValueError as exc:
+        ap.error(str(exc))
     cfg = TrainConfig(seed=args.seed, steps=args.steps, frames_per_step=args.frames_per_step, lr=args.lr,
                       seed_first=first, seed_last=last, init=str(args.init or ""),
                       positives_per_frame=args.positives_per_frame, hard_share=args.hard_share,
                       iou_loss_start=args.iou_loss_start, warmup_steps=args.warmup_steps,
                       stage2_only=defaults.stage2_only, occluded_share=args.occluded_share)
     if not 0.0 <= cfg.occluded_share <= 1.0:
-        raise SystemExit(f"--occluded-share: expected a share in [0, 1], got {cfg.occluded_share}")
+        ap.error(f"--occluded-share: expected a share in [0, 1], got {cfg.occluded_share}")
     scene_config = None
     if args.occlusion_rate is not None:
-        if not 0.0 <= args.occlusion_rate <= 1.0:
-            raise SystemExit(f"--occlusion-rate: expected a probability in [0, 1], got {args.occlusion_rate}")
         scene_config = SceneConfig.from_yaml(occlusion_rate=args.occlusion_rate)
     hist = train(cfg, args.out, resume=args.resume, progress=not args.no_progress, max_steps=args.max_steps,
                  scene_config=scene_config)
@@ -598,15 +603,16 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _average_main(argv: list[str]) -> int:
-    ap = argparse.ArgumentParser(prog="ccisac-train-detector average",
+    ap = cli.ArgumentParser(prog="ccisac-train-detector average",
                                  description="write the uniform average of detector weight files (a model soup)")
-    ap.add_argument("weights", type=Path, nargs="+", help="weight files (.pt) fine-tuned from the same weights")
+    ap.add_argument("weights", type=cli.input_file, nargs="+",
+                    help="weight files (.pt) fine-tuned from the same weights")
     ap.add_argument("--out", type=Path, required=True, help="weights file to write")
     args = ap.parse_args(argv)
     try:
         avg = average_weights(args.weights)
     except (ValueError, FileNotFoundError) as exc:
-        raise SystemExit(f"average: {exc}") from None
+        ap.error(str(exc))
     args.out.parent.mkdir(parents=True, exist_ok=True)
     torch.save(avg, args.out)
     print(f"wrote {args.out}: the average of {len(args.weights)} weight files")
@@ -617,27 +623,27 @@ def _parse_seeds(text: str) -> tuple[int, int]:
     try:
         a, b = (int(v) for v in text.split(":"))
     except ValueError:
-        raise SystemExit(f"--seeds: expected FIRST:LAST (integers), got {text!r}") from None
+        raise ValueError(f"--seeds: expected FIRST:LAST (integers), got {text!r}") from None
     if a < 0 or b < a:
-        raise SystemExit(f"--seeds: expected 0 <= FIRST <= LAST, got {text!r}")
+        raise ValueError(f"--seeds: expected 0 <= FIRST <= LAST, got {text!r}")
     return a, b
 
 
 def _export_main(argv: list[str]) -> int:
     from .onnx_backend import export_onnx
 
-    ap = argparse.ArgumentParser(
+    ap = cli.ArgumentParser(
         prog="ccisac-train-detector export-onnx",
         description="write the detector as one YOLO-format ONNX graph (detector/onnx_backend.py) for camera_node's "
                     "onnx backend and ccisac-eval-detector --onnx")
-    ap.add_argument("--weights", type=Path, default=None, help="weights file (default: the shipped ones)")
-    ap.add_argument("--out", type=Path, required=True, help="the .onnx file to write")
+    ap.add_argument("--weights", type=cli.input_file, default=None, help="weights file (default: the shipped ones)")
+    ap.add_argument("--out", type=cli.output_file, required=True, help="the .onnx file to write")
     ap.add_argument("--no-flips", action="store_true", help="the re-centred pass on the patch alone")
     args = ap.parse_args(argv)
     try:
         out = export_onnx(args.weights, args.out, flips=not args.no_flips)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
-        raise SystemExit(f"export-onnx: {exc}") from None
+        ap.error(str(exc))
     print(f"wrote {out} ({out.stat().st_size / 1e6:.1f} MB): input frame (1, 3, 540, 960) RGB in [0, 1], "
           "output (1, 1, 6) = cx, cy, w, h [px], score, class score (yolov5 layout)")
     return 0
