@@ -191,3 +191,31 @@ def test_bs_slot_marker_array_draws_the_lit_beams_and_the_decision():
     assert m[spatial.NS_VSI].action == Marker.DELETE  # the VSI was not valid
     assert m[spatial.NS_ESI].action == m[spatial.NS_MSI].action == Marker.ADD
     assert m[spatial.NS_LABEL].text == "search s=4 beams=3 hit, vision-only"
+
+
+@pytest.mark.parametrize("frame_ids", [("bs_enu", "uav"), ("a", "bc"), ("abc", "camera_optical"), ("", "x" * 7)])
+def test_tf_message_cdr_decodes_as_tf2_msgs_tfmessage(frame_ids):
+    """The hand-written TFMessage CDR is what a standard reader (rosbags' Jazzy types) decodes, for frame ids
+    of every length modulo 8 (the strings move the 8-byte alignment of the transform's doubles)."""
+    from rosbags.typesys import Stores, get_typestore
+
+    parent, child = frame_ids
+    tfs = [spatial.transform_stamped(1_234_567_891, parent, child, (1.5, -2.25, 30.0), (0.0, 0.6, 0.0, 0.8)),
+           spatial.transform_stamped(5, child, parent + "z", (-7.0, 0.125, 1e-3), (0.5, 0.5, 0.5, 0.5))]
+    store = get_typestore(Stores.ROS2_JAZZY)
+    msg = store.deserialize_cdr(spatial.tf_message_cdr(tfs), "tf2_msgs/msg/TFMessage")
+    assert len(msg.transforms) == 2
+    for got, want in zip(msg.transforms, tfs):
+        assert (got.header.stamp.sec, got.header.stamp.nanosec) == (want.header.stamp.sec, want.header.stamp.nanosec)
+        assert (got.header.frame_id, got.child_frame_id) == (want.header.frame_id, want.child_frame_id)
+        np.testing.assert_array_equal(spatial.transform_matrix(got), spatial.transform_matrix(want))
+    empty = store.deserialize_cdr(spatial.tf_message_cdr([]), "tf2_msgs/msg/TFMessage")
+    assert len(empty.transforms) == 0
+
+
+def test_tf_message_schema_falls_back_where_tf2_msgs_is_missing():
+    from ccisac_msgs_py import schemas
+
+    text = schemas.schema_text("tf2_msgs/msg/TFMessage")
+    assert text.startswith(spatial.TF_MESSAGE_MSG)
+    assert "MSG: geometry_msgs/TransformStamped" in text and "MSG: geometry_msgs/Quaternion" in text

@@ -66,12 +66,16 @@ def connect(port: int):
     return websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=[SUBPROTOCOL], open_timeout=WAIT_S)
 
 
-def test_channels_schemas_and_messages(ros_context, spin):
+def test_channels_schemas_and_messages(ros_context, spin, request):
     from rclpy.node import Node
 
     from ccisac_bringup.foxglove_bridge_node import FoxgloveBridgeNode
 
     src = Node("test_source", context=ros_context)
+    # a latched publisher left alive (a failed test's traceback keeps the node) would feed later tests' graphs;
+    # once spun, the spinner destroys it
+    spun = []
+    request.addfinalizer(lambda: None if spun else src.destroy_node())
     static = src.create_publisher(topics.TF_CAMERA.msg_class, topics.TF_CAMERA.name, topics.TF_CAMERA.qos.to_rclpy())
     tf = spatial.camera_transform(7, (70.0, -70.0, 0.0), np.eye(3))
     static.publish(tf)  # before the bridge exists: transient local brings it to the bridge, the bridge to clients
@@ -79,6 +83,7 @@ def test_channels_schemas_and_messages(ros_context, spin):
     try:
         vsi_pub = src.create_publisher(topics.VSI.msg_class, topics.VSI.name, topics.VSI.qos.to_rclpy())
         spin(bridge, src)
+        spun.append(True)
         assert wait_for_subscribers(vsi_pub, timeout_s=WAIT_S)
         assert wait_for(lambda: topics.TF_CAMERA.name in bridge.latched, WAIT_S)
         sent = VSI(123_456_789, True, 2.25, 0.61, 0.93)
@@ -87,20 +92,24 @@ def test_channels_schemas_and_messages(ros_context, spin):
             async with connect(bridge.port) as ws:
                 assert ws.subprotocol == SUBPROTOCOL
                 c = Client(ws)
-                channels = await c.advertised({t.name for t in topics.ALL_TOPICS})
-                assert set(channels) == {t.name for t in topics.ALL_TOPICS}
-                for t in topics.ALL_TOPICS:
+                served = (*topics.ALL_TOPICS, topics.TF, topics.TF_STATIC)  # /tf, /tf_static: TF_RECORDED_AS
+                channels = await c.advertised({t.name for t in served})
+                assert set(channels) == {t.name for t in served}
+                for t in served:
                     ch = channels[t.name]
                     name = schemas.ros_type_name(t.msg_type)
                     assert (ch["encoding"], ch["schemaEncoding"], ch["schemaName"]) == ("cdr", "ros2msg", name)
                     assert ch["schema"] == schemas.schema_text(name), t.name
                 await c.subscribe(topics.VSI.name)
                 await c.subscribe(topics.TF_CAMERA.name)
+                await c.subscribe(topics.TF_STATIC.name)
                 # the latched transform comes on subscription; the server handled the VSI subscription before it
                 _, data = await c.message(topics.TF_CAMERA.name)
                 got = deserialize_message(data, topics.TF_CAMERA.msg_class)  # (CDR padding bytes are unspecified)
                 np.testing.assert_array_equal(spatial.transform_matrix(got), spatial.transform_matrix(tf))
                 assert (got.header, got.child_frame_id) == (tf.header, tf.child_frame_id)
+                _, data = await c.message(topics.TF_STATIC.name)  # the same transform as a tf2_msgs/TFMessage
+                assert data == spatial.tf_message_cdr([tf])
                 vsi_pub.publish(convert.vsi_to_msg(sent))
                 _, data = await c.message(topics.VSI.name)
                 return data

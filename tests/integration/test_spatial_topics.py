@@ -62,6 +62,18 @@ def test_every_spatial_topic_is_recorded(rec):
     assert len(rec[topics.TF_UAV.name]) == len(rec[topics.TRUTH.name]) == FRAMES
 
 
+def test_the_recording_has_tf_and_tf_static_as_tf2_messages(rec):
+    """/tf and /tf_static (tf2_msgs/msg/TFMessage, written by the recorder) hold the contract transforms."""
+    for contract, ros in topics.TF_RECORDED_AS.items():
+        assert len(rec[ros.name]) == len(rec[contract]) > 0, ros.name
+        for tf_msg, tf in zip(rec[ros.name], rec[contract]):
+            assert len(tf_msg.transforms) == 1
+            got = tf_msg.transforms[0]
+            assert (got.header.frame_id, got.child_frame_id) == (tf.header.frame_id, tf.child_frame_id)
+            assert stamp(got.header) == stamp(tf.header)
+            np.testing.assert_array_equal(spatial.transform_matrix(got), spatial.transform_matrix(tf))
+
+
 def test_the_transforms_form_one_tree_rooted_at_bs_enu(rec):
     parents: dict[str, set[str]] = defaultdict(set)
     for t in (topics.TF_CAMERA, topics.TF_UAV):

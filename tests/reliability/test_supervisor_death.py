@@ -147,8 +147,9 @@ def test_sigkill_of_the_launcher_stops_every_node_and_the_mcap_is_complete(tmp_p
                 os.kill(pid, signal.SIGKILL)
         if launcher.poll() is None:
             launcher.kill()
-    for name in pids:
-        assert "stopping as on SIGTERM" in logs[name], (name, logs[name][-2000:])
+    for name in pids:  # the pipe's end-of-file or PR_SET_PDEATHSIG's SIGTERM, whichever came first, stopped it
+        assert "stopping as on SIGTERM" in logs[name] or "SIGTERM received; stopping" in logs[name], (
+            name, logs[name][-2000:])
     mcap = out / "graph.mcap"
     assert mcap_recover.is_complete(mcap)  # footer, summary: the recorder finished its file
     with open(mcap, "rb") as fh:

@@ -10,6 +10,8 @@ schema encoding ``ros2msg`` with the same schema text the recorder writes into t
 (:func:`ccisac_msgs_py.schemas.schema_text`). The Foxglove app connects with "Open connection > Foxglove
 WebSocket" and the layout docs/foxglove/ccisac.json shows the camera, the 3-D scene and the angle plots.
 Log time of a message: its arrival on the node's clock (simulated time under ``--clock lockstep``).
+The contract transforms are also served on ``/tf`` and ``/tf_static`` as ``tf2_msgs/msg/TFMessage``, as the
+recorder writes them (``topics.TF_RECORDED_AS``, ``spatial.tf_message_cdr``).
 
 It lives in ccisac_bringup, the system package, so neither the camera nor the BS host needs foxglove-sdk. A
 message that cannot be forwarded is counted (``forward_errors``) and logged, never fatal.
@@ -19,7 +21,7 @@ from __future__ import annotations
 
 from rclpy.node import Node
 
-from ccisac_msgs_py import schemas, topics
+from ccisac_msgs_py import schemas, spatial, topics
 from ccisac_msgs_py.node_runtime import (
     Diagnostics,
     Param,
@@ -78,9 +80,12 @@ class FoxgloveBridgeNode(Node):
                                                 message_backlog_size=int(p["message_backlog"]))
         except Exception as exc:  # noqa: BLE001 - the SDK raises its own error types (port in use, bad host)
             raise ParameterError(f"cannot serve on {p['host']}:{p['port']}: {exc}") from None
-        for t in self.topics:
+        #: contract transform topic -> its /tf or /tf_static channel
+        self.tf_of = {t.name: topics.TF_RECORDED_AS[t.name] for t in self.topics if t.name in topics.TF_RECORDED_AS}
+        for t in (*self.topics, *self.tf_of.values()):
             self.channels[t.name] = foxglove.Channel(t.name, schema=channel_schema(t), message_encoding="cdr",
                                                      context=self.fox_context)
+        for t in self.topics:
             self.create_subscription(t.msg_class, t.name, lambda data, t=t: self._on_raw(t, data), t.qos.to_rclpy(),
                                      raw=True)
         self.port = int(self.server.port)
@@ -88,6 +93,20 @@ class FoxgloveBridgeNode(Node):
 
     def _on_raw(self, topic: topics.Topic, data: bytes) -> None:
         data, now = bytes(data), self.clock.now_ns()
+        self._forward(topic, data, now)
+        tf_topic = self.tf_of.get(topic.name)
+        if tf_topic is not None:
+            from rclpy.serialization import deserialize_message
+
+            try:
+                cdr = spatial.tf_message_cdr([deserialize_message(data, topic.msg_class)])
+            except Exception as exc:  # noqa: BLE001 - one message must not stop the bridge
+                self.diag.count("forward_errors")
+                self.rlog.warn("tf", f"{topic.name}: no {tf_topic.name} message: {type(exc).__name__}: {exc}")
+                return
+            self._forward(tf_topic, cdr, now)
+
+    def _forward(self, topic: topics.Topic, data: bytes, now: int) -> None:
         if topic.qos.durability is topics.Durability.TRANSIENT_LOCAL:
             self.latched[topic.name] = (data, now)
         try:

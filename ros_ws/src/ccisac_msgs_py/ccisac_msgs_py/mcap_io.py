@@ -80,15 +80,23 @@ class McapWriter:
             topic=topic.name,
             message_encoding="cdr",
             schema_id=sid,
-            metadata={
-                "offered_qos_profiles": offered_qos_yaml(topic.qos),
-                "topic_type_hash": schemas.type_hash(type_name),
-            },
+            metadata=self._metadata(topic, type_name),
         )
         self._channels[topic.name] = cid
         self._seq[topic.name] = 0
         self.counts[topic.name] = 0
         return cid
+
+    @staticmethod
+    def _metadata(topic: Topic, type_name: str) -> dict[str, str]:
+        """rosbag2's channel metadata; ``topic_type_hash`` only where the type's description is installed
+        (rosbag2 reads channels without it, as in bags before Jazzy; ``schemas.FALLBACK_MSG_TEXT``)."""
+        meta = {"offered_qos_profiles": offered_qos_yaml(topic.qos)}
+        try:
+            meta["topic_type_hash"] = schemas.type_hash(type_name)
+        except FileNotFoundError:
+            pass
+        return meta
 
     def write_cdr(self, topic: Topic, data: bytes, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         cid = self._channel(topic)

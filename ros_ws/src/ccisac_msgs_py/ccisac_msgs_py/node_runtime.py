@@ -408,7 +408,13 @@ def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, 
         # takes a plain lock: called from a Python signal handler it deadlocked the main thread when the signal
         # landed while that thread held the lock (a second shutdown request during the first: camera_node hung,
         # stacks in docs/reliability.md, "Ways a run ends").
-        signal.signal(signal.SIGTERM, lambda *_: stop_requested.set())
+        term_line = f"{name}: SIGTERM received; stopping\n".encode()
+
+        def on_sigterm(*_) -> None:
+            os.write(2, term_line)  # not print(): the handler may land inside a print of the main thread
+            stop_requested.set()
+
+        signal.signal(signal.SIGTERM, on_sigterm)
 
         def supervisor_gone(reason: str) -> None:
             print(f"{name}: {reason}; stopping as on SIGTERM", file=sys.stderr, flush=True)

@@ -8,7 +8,8 @@ system time, or simulated time with ``use_sim_time`` (under ``ccisac-launch --cl
 recording's log times are then on the time base of its header stamps, and ``ccisac-replay --clock``
 plays them back as that simulated time; a message taken before the first ``/clock`` is logged at 0,
 as rosbag2 does); publish time = the DDS source timestamp (host time). ``/clock`` itself is not
-recorded (``topics.CLOCK``).
+recorded (``topics.CLOCK``). The contract transforms (``/ccisac/tf/uav``, ``/ccisac/tf_static/camera``) are
+also written on ``/tf`` and ``/tf_static`` as ``tf2_msgs/msg/TFMessage`` (``topics.TF_RECORDED_AS``).
 
 Losing nothing:
 * the open chunk is flushed every ``flush_period_s`` (host time: the bound on what SIGKILL loses holds
@@ -31,7 +32,7 @@ from pathlib import Path
 
 from rclpy.node import Node
 
-from . import cli, topics
+from . import cli, spatial, topics
 from .mcap_io import McapWriter
 from .node_runtime import (
     Diagnostics,
@@ -91,7 +92,26 @@ class RecorderNode(Node):
             self._fail(exc)
             return
         self.diag.count("received")
+        tf_topic = topics.TF_RECORDED_AS.get(topic.name)
+        if tf_topic is not None:
+            self._write_tf(tf_topic, topic, data, recv, sent)
         self.diag.latency("write", time.perf_counter() - t0)
+
+    def _write_tf(self, tf_topic: topics.Topic, topic: topics.Topic, data: bytes, recv: int, sent: int) -> None:
+        """The contract transform ``data`` again on ``/tf`` or ``/tf_static`` as a ``TFMessage``
+        (``topics.TF_RECORDED_AS``); a transform that does not decode is counted, the original is kept."""
+        from rclpy.serialization import deserialize_message
+
+        try:
+            tf = deserialize_message(bytes(data), topic.msg_class)
+            cdr = spatial.tf_message_cdr([tf])
+        except Exception:  # noqa: BLE001 - one bad message never stops the recording
+            self.diag.count("tf_errors")
+            return
+        try:
+            self.writer.write_cdr(tf_topic, cdr, recv, sent)
+        except OSError as exc:
+            self._fail(exc)
 
     def _flush(self) -> None:
         if self.failed is None:

@@ -45,11 +45,23 @@ def _share_file(pkg: str, name: str, suffix: str) -> Path:
         raise FileNotFoundError(f"no {suffix} for {pkg}/msg/{name}: {exc}") from None
 
 
+#: ``.msg`` texts of types the graph records but this venv may lack (``pkg/Type`` -> text): tf2_msgs has no
+#: PyPI wheel, and the recorder writes ``/tf`` / ``/tf_static`` (``spatial.tf_message_cdr``). An installed
+#: ``.msg`` always wins.
+FALLBACK_MSG_TEXT = {"tf2_msgs/TFMessage": "geometry_msgs/TransformStamped[] transforms\n"}
+
+
 @functools.cache
 def msg_text(type_name: str) -> str:
-    """The ``.msg`` text of one type, as installed."""
+    """The ``.msg`` text of one type, as installed (else :data:`FALLBACK_MSG_TEXT`)."""
     pkg, name = _split_type(type_name)
-    return _share_file(pkg, name, ".msg").read_text()
+    try:
+        return _share_file(pkg, name, ".msg").read_text()
+    except FileNotFoundError:
+        fallback = FALLBACK_MSG_TEXT.get(f"{pkg}/{name}")
+        if fallback is None:
+            raise
+        return fallback
 
 
 def dependencies(type_name: str) -> list[str]:

@@ -30,6 +30,7 @@ ray (``Marker.DELETE`` on the same namespace and id), so a viewer never shows a 
 from __future__ import annotations
 
 import math
+import struct
 from collections.abc import Sequence
 
 import numpy as np
@@ -184,6 +185,47 @@ def tf_message_class():
         return TF.msg_class  # the type the contract names for /tf and /tf_static
     except (ImportError, AttributeError):
         return None
+
+
+#: ``tf2_msgs/msg/TFMessage`` as its ``.msg`` text (the schema of ``/tf`` and ``/tf_static`` in a recording
+#: where tf2_msgs is not installed: :mod:`ccisac_msgs_py.schemas` falls back to it).
+TF_MESSAGE_MSG = "geometry_msgs/TransformStamped[] transforms\n"
+#: CDR encapsulation header, little endian (plain CDR, options 0): what rclpy writes.
+CDR_LE_HEADER = b"\x00\x01\x00\x00"
+
+
+def tf_message_cdr(transforms: Sequence) -> bytes:
+    """CDR bytes of a ``tf2_msgs/msg/TFMessage`` holding ``transforms`` (``TransformStamped`` or any object with
+    its fields), the bytes rclpy would publish on ``/tf`` or ``/tf_static``.
+
+    Hand-written because tf2_msgs has no PyPI wheel (no type support to serialise with here), and a recording's
+    ``/tf`` must still be the type rviz, Foxglove and tf2 tools know. Layout (XCDR1, little endian; alignment
+    relative to the first byte after the 4-byte encapsulation header): ``uint32`` count, then per transform
+    ``int32 sec, uint32 nanosec, string frame_id, string child_frame_id`` (a string: ``uint32`` length
+    including the NUL, the bytes, the NUL; 4-aligned), then 7 ``float64`` (translation x, y, z; rotation x, y,
+    z, w; 8-aligned).
+    """
+    body = bytearray()
+
+    def align(n: int) -> None:
+        body.extend(b"\x00" * (-len(body) % n))
+
+    def string(s: str) -> None:
+        raw = s.encode("utf-8") + b"\x00"
+        align(4)
+        body.extend(struct.pack("<I", len(raw)))
+        body.extend(raw)
+
+    body.extend(struct.pack("<I", len(transforms)))
+    for tf in transforms:
+        align(4)
+        body.extend(struct.pack("<iI", int(tf.header.stamp.sec), int(tf.header.stamp.nanosec)))
+        string(tf.header.frame_id)
+        string(tf.child_frame_id)
+        tr, r = tf.transform.translation, tf.transform.rotation
+        align(8)
+        body.extend(struct.pack("<7d", tr.x, tr.y, tr.z, r.x, r.y, r.z, r.w))
+    return CDR_LE_HEADER + bytes(body)
 
 
 # --- camera --------------------------------------------------------------------------------------

@@ -229,10 +229,15 @@ BS_MARKERS = Topic(
 #: The spatial topics: views of the records above for rviz / Foxglove (no decoder in convert.DECODERS).
 SPATIAL_TOPICS: tuple[Topic, ...] = (TF_CAMERA, TF_UAV, CAMERA_INFO, CAMERA_FRUSTUM, DETECTION_BOX, BS_MARKERS)
 #: The ROS transform topics (``tf2_msgs/msg/TFMessage``), published beside TF_CAMERA / TF_UAV where tf2_msgs is
-#: installed (``spatial.tf_message_class``); not in ALL_TOPICS: this venv has no tf2_msgs to record them with.
+#: installed (``spatial.tf_message_class``). Not in ALL_TOPICS (not subscribed: this venv has no tf2_msgs type
+#: support); the recorder writes them into every recording from TF_UAV / TF_CAMERA instead (TF_RECORDED_AS).
 TF = Topic("/tf", "tf2_msgs/msg/TFMessage", STATE, "scene_node", "bs_enu -> uav (where tf2_msgs is installed)")
 TF_STATIC = Topic("/tf_static", "tf2_msgs/msg/TFMessage", LATCHED, "camera_node",
                   "bs_enu -> camera_optical (where tf2_msgs is installed)")
+#: Contract transform topic -> the ROS transform topic the recorder also writes it on, as a one-transform
+#: ``TFMessage`` (``spatial.tf_message_cdr``), same log time: a recording opens with ``/tf`` and ``/tf_static``
+#: in rviz-style tools and tf2 readers, with or without tf2_msgs on the recording host.
+TF_RECORDED_AS: dict[str, Topic] = {TF_UAV.name: TF, TF_CAMERA.name: TF_STATIC}
 
 #: Simulated time (not recorded: module docstring). Under ``--clock lockstep`` scene_node publishes it (frame k's
 #: capture time, once per frame and again while it waits), ``ccisac-replay --clock`` from the log times.

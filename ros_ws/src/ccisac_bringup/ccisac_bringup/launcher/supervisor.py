@@ -568,7 +568,13 @@ def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...],
     up = False
     with _StopSignals() as stop_signals:
         try:
-            alive = lambda: launcher.poll() is None  # noqa: E731
+            flight = {"over": False}
+
+            def alive() -> bool:
+                state = launcher.poll()
+                flight["over"] = flight["over"] or state == "flight_over"
+                return state is None
+
             if first != names:
                 if wait_until_spinning(first, DISCOVERY_TIMEOUT_S, alive=alive):
                     log(f"{', '.join(first)} spinning; starting {FLIGHT_NODE}")
@@ -576,7 +582,11 @@ def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...],
                 elif launcher.failure is None:
                     log(f"not every node of {first} spun within {DISCOVERY_TIMEOUT_S} s; starting {FLIGHT_NODE}")
                     launcher.start([FLIGHT_NODE])  # discovery below decides; the flight may then miss frames
-            if launcher.failure is not None or not wait_for_discovery(names, DISCOVERY_TIMEOUT_S, alive=alive):
+            # a short flight (lockstep runs as fast as the host allows) may end before the probe has seen
+            # scene_node: its clean exit is the flight's end, not a discovery failure
+            discovered = launcher.failure is None and (
+                wait_for_discovery(names, DISCOVERY_TIMEOUT_S, alive=alive) or flight["over"])
+            if not discovered:
                 if launcher.failure is None:
                     log(f"discovery failed: not every node of {names} appeared within {DISCOVERY_TIMEOUT_S} s")
                 failed = True
