@@ -37,6 +37,15 @@ def wait_matched(pubs, timeout_s=20.0) -> bool:
     return wait_for(lambda: all(p.get_subscription_count() >= 1 for p in pubs), timeout_s)
 
 
+def flushed_counts(path: Path) -> dict[str, int]:
+    """Messages per test topic in what the recorder has flushed so far (read while it writes)."""
+    counts: dict[str, int] = {}
+    if path.exists():
+        for m in mcap_io.read_messages(path, [t.name for t in RECORDED], allow_partial=True):
+            counts[m.topic] = counts.get(m.topic, 0) + 1
+    return counts
+
+
 def make_publishers(node):
     return {t: node.create_publisher(t.msg_class, t.name, t.qos.to_rclpy()) for t in RECORDED}
 
@@ -55,7 +64,10 @@ def test_recorded_counts_equal_published_and_rosbags_decodes_all(ros_context, sp
         for t, p in pubs.items():
             p.publish(sample(t, i))
         time.sleep(0.01)
-    time.sleep(1.0)
+    # stop once the recorder has written them all (its flushed chunks, read while it writes), not after a sleep:
+    # on a loaded host 46 of 60 per topic were still unwritten after 1 s
+    expected = {t.name: n for t in RECORDED}
+    assert wait_for(lambda: flushed_counts(out) == expected, 60.0), (flushed_counts(out), processes.output(rec))
     assert processes.stop(rec) == 0, processes.output(rec)
     with AnyReader([out]) as reader:
         counts: dict[str, int] = {}

@@ -86,9 +86,12 @@ def test_scene_node_stamps_and_ticks_follow_the_published_clock(ros_context, spi
     assert wait_for(lambda: src.count_subscribers(topics.TRUTH.name) >= 1 and
                     src.count_publishers(topics.TRUTH.name) >= 1, 30.0), processes.output(proc)
     c0 = 1_000 * NS_PER_S  # far from the epoch: a wall-clock stamp could not pass for it
-    for i in range(12):  # 1.2 s of simulated time in ~0.6 s of wall time
+    for i in range(12):  # 1.2 s of simulated time, one tick at a time
+        before = len(odom.messages)
         clock.set(c0 + i * 100 * MS)
-        time.sleep(0.05)
+        # the tick's frame, if it makes one, before the next tick: /clock keeps only the newest tick (depth 1),
+        # so ticks sent faster than a loaded scene_node takes them would be skipped, not queued
+        wait_for(lambda before=before: len(odom.messages) > before, 2.0)
     got = odom.wait(8, timeout_s=10.0)
     stamps = [convert.stamp_from_msg(m.header.stamp) for m in got]
     assert len(stamps) >= 8, processes.output(proc)
