@@ -51,6 +51,7 @@ def make_publishers(node):
 
 
 def test_recorded_counts_equal_published_and_rosbags_decodes_all(ros_context, spin, processes, tmp_path):
+    from rclpy.duration import Duration
     from rclpy.node import Node
 
     out = tmp_path / "run" / "graph.mcap"
@@ -63,6 +64,12 @@ def test_recorded_counts_equal_published_and_rosbags_decodes_all(ros_context, sp
     for i in range(n):
         for t, p in pubs.items():
             p.publish(sample(t, i))
+        if i == 0:
+            # the first round acknowledged by the recorder's readers before the rest: a matched subscription is
+            # not yet a reader that has matched this writer (on a loaded host 44 of 60 samples sent before that
+            # never reached it); then the writers' reliable history (depth 50) covers the burst
+            for p in pubs.values():
+                assert p.wait_for_all_acked(Duration(seconds=30)), "the first round was not acknowledged"
         time.sleep(0.01)
     # stop once the recorder has written them all (its flushed chunks, read while it writes), not after a sleep:
     # on a loaded host 46 of 60 per topic were still unwritten after 1 s
