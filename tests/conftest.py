@@ -21,11 +21,10 @@ sys.path.insert(0, str(TESTS_DIR))  # makes tests/ros_harness.py importable unde
 
 _LOCK_DIR = Path("/tmp/ccisac-ros-domains")
 _DOMAIN_RANGE = range(11, 101)  # ROS_DOMAIN_ID 0..101 is safe on Linux; leave 0..10 to humans
-_lock_fh = None
+_lock_fhs: list = []  # every domain this run holds (the locks last as long as the run)
 
 
 def _claim_domain_id() -> int:
-    global _lock_fh
     _LOCK_DIR.mkdir(exist_ok=True)
     start = os.getpid() % len(_DOMAIN_RANGE)
     for i in range(len(_DOMAIN_RANGE)):
@@ -36,7 +35,7 @@ def _claim_domain_id() -> int:
         except BlockingIOError:
             fh.close()
             continue
-        _lock_fh = fh
+        _lock_fhs.append(fh)
         return dom
     raise RuntimeError(f"no free ROS_DOMAIN_ID in {_DOMAIN_RANGE}")
 
@@ -52,6 +51,13 @@ def pytest_configure(config):
 @pytest.fixture(scope="session")
 def domain_id() -> int:
     return int(os.environ["ROS_DOMAIN_ID"])
+
+
+@pytest.fixture(scope="module")
+def own_domain_env() -> dict:
+    """The environment for subprocesses of one module's graph in a domain of its own (held for the rest of the
+    run): nothing a test before it left on the run's domain (a latched publisher, a late process) reaches it."""
+    return {**os.environ, "ROS_DOMAIN_ID": str(_claim_domain_id())}
 
 
 @pytest.fixture
