@@ -202,6 +202,21 @@ def load_any(path: str | Path) -> FrameTable:
     raise ValueError(f"data file {path}: expected a .npz table or a .mcap log")
 
 
+def load_tables(paths) -> FrameTable:
+    """The ``--data`` files of a training CLI as one table; ``ValueError`` naming the first file that is missing
+    or is not a FrameTable (``.npz``) or a log (``.mcap``)."""
+    for p in paths:
+        if not Path(p).is_file():
+            raise ValueError(f"--data {p}: no such file")
+    tables = []
+    for p in paths:
+        try:
+            tables.append(load_any(p))
+        except (ValueError, OSError, KeyError) as exc:
+            raise ValueError(f"--data {p}: expected a FrameTable (.npz or .mcap): {exc}") from None
+    return FrameTable.concatenate(tables)
+
+
 # --- samples and windows ---------------------------------------------------------------------
 
 def _in_window(truth: np.ndarray, window: frames.AngleWindow) -> np.ndarray:

@@ -152,18 +152,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ship", action="store_true", help=f"write kf.json into {SOURCE_WEIGHTS_DIR}")
     ap.add_argument("--split-seed", type=int, default=int(cfg["split_seed"]))
     args = ap.parse_args(argv)
-    for p in args.data:
-        if not Path(p).is_file():
-            print(f"kf_tuning: --data {p}: no such file", file=sys.stderr)
-            return 2
-    tables = []
-    for p in args.data:
-        try:
-            tables.append(datasets.load_any(p))
-        except (ValueError, OSError, KeyError) as exc:
-            print(f"kf_tuning: --data {p}: expected a FrameTable (.npz or .mcap): {exc}", file=sys.stderr)
-            return 2
-    table = datasets.FrameTable.concatenate(tables)
+    try:
+        table = datasets.load_tables(args.data)
+    except ValueError as exc:
+        print(f"kf_tuning: {exc}", file=sys.stderr)
+        return 2
     try:
         settings = tune_kf(table, tuple(cfg["split_fractions"]), args.split_seed)
     except ValueError as exc:

@@ -121,19 +121,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=int(cfg["seed"]))
     ap.add_argument("--epochs", type=int, default=300)
     args = ap.parse_args(argv)
-    for p in args.data:
-        if not Path(p).is_file():
-            print(f"vsi_calibration: --data {p}: no such file", file=sys.stderr)
-            return 2
+    try:
+        table = datasets.load_tables(args.data)
+    except ValueError as exc:
+        print(f"vsi_calibration: {exc}", file=sys.stderr)
+        return 2
     torch.set_num_threads(int(cfg["threads"]))
-    tables = []
-    for p in args.data:
-        try:
-            tables.append(datasets.load_any(p))
-        except (ValueError, OSError, KeyError) as exc:
-            print(f"vsi_calibration: --data {p}: expected a FrameTable (.npz or .mcap): {exc}", file=sys.stderr)
-            return 2
-    table = datasets.FrameTable.concatenate(tables)
     try:
         model = train_uncertainty(table, tuple(cfg["split_fractions"]), args.split_seed, epochs=args.epochs,
                                   seed=args.seed)
