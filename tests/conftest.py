@@ -1,9 +1,12 @@
-"""Test-run isolation for ROS 2: a free ROS_DOMAIN_ID per test run, localhost-only discovery.
+"""Test-run isolation for ROS 2: a free ROS_DOMAIN_ID per test module, localhost-only discovery.
 
-Set before any test imports rclpy (pytest_configure runs first), inherited by every
-node subprocess the tests start. The domain id is held by an flock on a file in
-/tmp/ccisac-ros-domains for the whole run, so parallel runs on one machine never share
-a domain.
+The run's domain is set before any test imports rclpy (pytest_configure runs first). Every module
+that talks ROS (its tests use ``ros_context``, ``spin``, ``processes`` or ``domain_id``, or it lives
+in tests/graph, tests/integration or tests/reliability) then gets a domain of its own for its
+duration, in ``os.environ`` (inherited by every node subprocess it starts) and in ``domain_id``:
+a process or latched publisher an earlier module left behind, still shutting down on a loaded
+host, can never match this module's readers or writers. Each domain is held by an flock on a file
+in /tmp/ccisac-ros-domains until the run ends, so parallel runs on one machine never share one.
 """
 
 from __future__ import annotations
@@ -48,16 +51,40 @@ def pytest_configure(config):
     os.environ.setdefault("PYTHONUNBUFFERED", "1")
 
 
-@pytest.fixture(scope="session")
-def domain_id() -> int:
-    return int(os.environ["ROS_DOMAIN_ID"])
+_ROS_FIXTURES = frozenset({"ros_context", "spin", "processes", "domain_id"})
+_ROS_DIRS = frozenset({"graph", "integration", "reliability"})
+
+
+def _module_talks_ros(request) -> bool:
+    path = Path(str(request.node.path))
+    if path.parent.name in _ROS_DIRS:
+        return True
+    return any(
+        _ROS_FIXTURES & set(getattr(item, "fixturenames", ()))
+        for item in request.session.items
+        if Path(str(item.path)) == path
+    )
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _module_domain(request):
+    """A ROS domain of the module's own while it runs (see the module docstring); the run's domain after."""
+    if not _module_talks_ros(request):
+        yield
+        return
+    before = os.environ["ROS_DOMAIN_ID"]
+    os.environ["ROS_DOMAIN_ID"] = str(_claim_domain_id())
+    try:
+        yield
+    finally:
+        os.environ["ROS_DOMAIN_ID"] = before
 
 
 @pytest.fixture(scope="module")
-def own_domain_env() -> dict:
-    """The environment for subprocesses of one module's graph in a domain of its own (held for the rest of the
-    run): nothing a test before it left on the run's domain (a latched publisher, a late process) reaches it."""
-    return {**os.environ, "ROS_DOMAIN_ID": str(_claim_domain_id())}
+def domain_id() -> int:
+    """This module's ROS domain id."""
+    return int(os.environ["ROS_DOMAIN_ID"])
+
 
 
 @pytest.fixture

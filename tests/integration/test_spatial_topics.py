@@ -32,14 +32,14 @@ def stamp(header) -> int:
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory, own_domain_env):
+def run_dir(tmp_path_factory):
     out = tmp_path_factory.mktemp("spatial") / "run"
     args = ["--clock", "lockstep", "--duration", str(DURATION_S), "--fps", str(FPS), "--seed", str(SEED),
             "--out", str(out)]
-    # its own domain: the test counts latched messages (once each), which any latched publisher left on the
-    # run's domain by an earlier test would add to
+    # the module's own ROS domain (conftest): the test counts latched messages (once each), which a latched
+    # publisher an earlier module left behind would add to
     r = subprocess.run([sys.executable, "-m", "ccisac_bringup.launcher", *args], capture_output=True, text=True,
-                       timeout=300, env=own_domain_env)
+                       timeout=300)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
     return out
 
