@@ -33,8 +33,16 @@ def start_recorder(processes, out: Path, *extra: str):
     return processes.start(LIB / "recorder_node", "--output", str(out), *extra)
 
 
-def wait_matched(pubs, timeout_s=20.0) -> bool:
-    return wait_for(lambda: all(p.get_subscription_count() >= 1 for p in pubs), timeout_s)
+def wait_matched(pubs, timeout_s=20.0, node=None) -> bool:
+    """Every publisher matched; with ``node``, also every topic's subscription by recorder_node discovered
+    (not some other subscriber's match)."""
+
+    def recorder_on(p) -> bool:
+        return any(i.node_name == "recorder_node" for i in node.get_subscriptions_info_by_topic(p.topic_name))
+
+    return wait_for(
+        lambda: all(p.get_subscription_count() >= 1 and (node is None or recorder_on(p)) for p in pubs), timeout_s
+    )
 
 
 def flushed_counts(path: Path) -> dict[str, int]:
@@ -59,7 +67,7 @@ def test_recorded_counts_equal_published_and_rosbags_decodes_all(ros_context, sp
     src = Node("test_source", context=ros_context)
     pubs = make_publishers(src)
     spin(src)
-    assert wait_matched(pubs.values()), processes.output(rec)
+    assert wait_matched(pubs.values(), node=src), processes.output(rec)
     n = 60
     for i in range(n):
         for t, p in pubs.items():
