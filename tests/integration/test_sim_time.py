@@ -204,7 +204,10 @@ def test_lockstep_watchdog_advances_the_clock_without_a_decision(ros_context, sp
     assert proc.returncode == 0, processes.output(proc)  # the run ends: 3 frames, each given up
     assert bs.truths == [lockstep_stamp_ns(k, 10.0) for k in range(3)]
     assert time.monotonic() - t_first >= 1.0  # frames 0 and 1 (at least) waited their watchdog
-    assert last_counter(diags, "scene_node", "lockstep_timeouts") == 3
+    # the final diagnostics (published as the node stops, acknowledged before it exits) reach the collector's
+    # executor thread after the process has gone: wait for them, not for the first read
+    assert wait_for(lambda: last_counter(diags, "scene_node", "lockstep_timeouts") == 3, 10.0), \
+        last_counter(diags, "scene_node", "lockstep_timeouts")
     assert processes.output(proc).count("no decision of frame") == 3
 
 

@@ -15,7 +15,10 @@ DeepSense 6G frames, docs/reference.md section 4)
 Why hand-written: no library renders a sky camera with these impairments; OpenCV does the
 rasterisation, filtering and JPEG coding, numpy the compositing. The costly fields (sky, cloud noise,
 sensor noise) are computed once per flight / per renderer and shifted per frame, so a frame costs a few
-milliseconds.
+milliseconds. Per frame, the sky with its cloud window is kept while the window does not move, the UAV and
+the birds are painted on patches around them only, and the frame is composed in the JPEG coder's BGR order:
+each pixel is the value the whole-frame composition gives (docs/camera.md, "Render and truth cost"). The
+truth box needs the sprite's alpha only (``render_uav_sprite(..., with_color=False)``).
 """
 
 from __future__ import annotations
@@ -97,32 +100,76 @@ def _model_faces(model: Quadrotor):
 @dataclass(frozen=True, eq=False)
 class _StackedFaces:
     """The faces of a model stacked for one projection per frame: vertices (V, 3) [m], face ``i``
-    owning rows ``bounds[i]:bounds[i + 1]``; normals (F, 3); shading colours (F, 3) float32; alphas (F,)."""
+    owning rows ``bounds[i]:bounds[i + 1]``; normals (F, 3); shading colours (F, 3) float32; alphas (F,);
+    ``groups``: per vertex count ``c``, (face indices (g,), their vertex rows (g, c)) for the vectorised
+    mean depth of :func:`_painter_order`."""
 
     verts: np.ndarray
     bounds: tuple[int, ...]
     normals: np.ndarray
     rgb: np.ndarray
     alpha: tuple[float, ...]
+    groups: tuple[tuple[np.ndarray, np.ndarray], ...]
 
 
 @functools.lru_cache(maxsize=32)
 def _stacked_faces(model: Quadrotor) -> _StackedFaces:
     faces = _model_faces(model)
     bounds = np.cumsum([0] + [len(f[0]) for f in faces])
+    counts = np.diff(bounds)
+    groups = tuple((np.flatnonzero(counts == c), np.array([np.arange(bounds[i], bounds[i + 1])
+                                                          for i in np.flatnonzero(counts == c)]))
+                   for c in np.unique(counts))
     return _StackedFaces(np.concatenate([f[0] for f in faces]), tuple(int(b) for b in bounds),
                          np.array([f[3] for f in faces], dtype=float),
-                         np.array([np.asarray(f[1], dtype=np.float32) for f in faces]), tuple(f[2] for f in faces))
+                         np.array([np.asarray(f[1], dtype=np.float32) for f in faces]), tuple(f[2] for f in faces),
+                         groups)
+
+
+#: Relative gap [-] between the vectorised mean depths of two faces at or below which :func:`_painter_order`
+#: compares their face-by-face means instead: the two means differ by a few ulp (< 1e-14 relative) at most, so
+#: a larger gap orders two faces as the face-by-face means do.
+PAINTER_TIE_RTOL = 1e-9
+
+
+def _painter_order(z_all: np.ndarray, faces: _StackedFaces) -> list[int]:
+    """Face indices far to near (painter's algorithm): by descending mean vertex depth ``z_all`` (V,) [m], ties
+    in face order, i.e. the order of a stable sort on the face-by-face ``-z[b_i:b_i+1].mean()``.
+
+    The vectorised means order the faces; each run of faces whose neighbouring vectorised means lie within
+    :data:`PAINTER_TIE_RTOL` (exact ties: the four arms' inner end faces share their centroid) is re-sorted on
+    the face-by-face means. Faces in different runs are further apart than the two means can differ, so the
+    result is that stable sort."""
+    depth = np.empty(len(faces.alpha))
+    for idx, rows in faces.groups:
+        depth[idx] = z_all[rows].mean(axis=1)
+    order = np.argsort(-depth, kind="stable").tolist()
+    ranked = depth[order]
+    close = np.flatnonzero(ranked[:-1] - ranked[1:] <= PAINTER_TIE_RTOL * max(1.0, float(np.abs(ranked).max())))
+    if len(close) == 0:
+        return order
+    b = faces.bounds
+    j, n = 0, len(close)
+    while j < n:  # maximal runs order[s:e + 1] of close neighbours
+        s = e = int(close[j])
+        while j < n and int(close[j]) == e:
+            e += 1
+            j += 1
+        run = order[s:e + 1]
+        exact = {i: float(z_all[b[i]:b[i + 1]].mean()) for i in run}
+        order[s:e + 1] = sorted(run, key=lambda i: (-exact[i], i))
+    return order
 
 
 @dataclass(frozen=True, eq=False)
 class Sprite:
     """A rendered UAV: top-left pixel ``(x0, y0)`` of the patch, premultiplied colour (h, w, 3) and alpha
-    (h, w), both float32 in [0, 1]. The patch may extend beyond the image."""
+    (h, w), both float32 in [0, 1]. The patch may extend beyond the image. ``color`` is None for a sprite
+    drawn with ``with_color=False`` (the truth box needs the alpha only)."""
 
     x0: int
     y0: int
-    color: np.ndarray
+    color: np.ndarray | None
     alpha: np.ndarray
 
     @property
@@ -132,12 +179,13 @@ class Sprite:
 
 def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, attitude_xyzw,
                       velocity_enu_mps=(0.0, 0.0, 0.0), exposure_s: float = 0.0,
-                      sun_dir_enu=(0.0, 0.0, 1.0), ambient: float = 0.35) -> Sprite | None:
+                      sun_dir_enu=(0.0, 0.0, 1.0), ambient: float = 0.35, with_color: bool = True) -> Sprite | None:
     """Project and rasterise the quadrotor at a pose; None if it is behind the camera or too close.
 
     Shading: ``rgb * (ambient + (1 - ambient) max(0, n . sun))`` per face (Lambert).
     Motion blur: the sprite is convolved with a line of length ``|du/dt| * exposure_s`` [px] along the
     image velocity of the UAV centre (``velocity_enu_mps`` [m/s] projected over 10 ms).
+    ``with_color=False``: the alpha alone (the same values as with the colour; ``Sprite.color`` is None).
     """
     p = np.asarray(position_enu_m, dtype=float)
     rot = Rotation.from_quat(attitude_xyzw).as_matrix()
@@ -145,16 +193,16 @@ def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, a
     depth_c = camera.to_camera(p)[2]
     if depth_c <= max(2.0, model.span_m):
         return None
-    sun = np.asarray(sun_dir_enu, dtype=float)
     # every vertex in one projection (the same products per vertex as face by face)
     allv, z_all = camera.project(faces.verts @ rot.T + p)
     if not np.isfinite(allv).all():
         return None
     b = faces.bounds
-    projected = []
-    for i, a in enumerate(faces.alpha):
-        shade = ambient + (1.0 - ambient) * max(0.0, float(rot @ faces.normals[i] @ sun))
-        projected.append((float(z_all[b[i]:b[i + 1]].mean()), i, faces.rgb[i] * shade, a))
+    order = _painter_order(z_all, faces)
+    if with_color:
+        sun = np.asarray(sun_dir_enu, dtype=float)
+        shaded = {i: faces.rgb[i] * (ambient + (1.0 - ambient) * max(0.0, float(rot @ faces.normals[i] @ sun)))
+                  for i in order}
     # motion blur vector [px] over the exposure
     blur = np.zeros(2)
     if exposure_s > 0:
@@ -172,15 +220,17 @@ def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, a
     if w_px > MAX_SPRITE_PX or h_px > MAX_SPRITE_PX:
         return None
     ss = SPRITE_SUPERSAMPLE
-    color = np.zeros((h_px * ss, w_px * ss, 3), np.float32)
+    color = np.zeros((h_px * ss, w_px * ss, 3), np.float32) if with_color else None
     alpha = np.zeros((h_px * ss, w_px * ss), np.float32)
     shift = 2  # 2 fractional bits for cv2.fillPoly on top of the supersampling
     # fixed-point vertices of every face at once (elementwise: the same values as face by face)
     pts_all = np.round((allv - (x0, y0)) * ss * (1 << shift)).astype(np.int32)
-    for _, i, rgb, a in sorted(projected, key=lambda q: -q[0]):  # far faces first (painter's algorithm)
+    for i in order:  # far faces first (painter's algorithm)
+        a = faces.alpha[i]
         pts = pts_all[b[i]:b[i + 1]].reshape(-1, 1, 2)
         if a >= 1.0:
-            cv2.fillPoly(color, [pts], tuple(float(c) for c in rgb), lineType=cv2.LINE_8, shift=shift)
+            if with_color:
+                cv2.fillPoly(color, [pts], tuple(shaded[i].tolist()), lineType=cv2.LINE_8, shift=shift)
             cv2.fillPoly(alpha, [pts], 1.0, lineType=cv2.LINE_8, shift=shift)
             continue
         # translucent face (spinning rotor disk): blend over its bounding box only
@@ -190,12 +240,14 @@ def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, a
             continue
         m = np.zeros((bh + 1, bw + 1), np.float32)
         cv2.fillPoly(m, [pts - np.array([bx, by]) * (1 << shift)], float(a), lineType=cv2.LINE_8, shift=shift)
-        m = m[: color.shape[0] - by, : color.shape[1] - bx]
+        m = m[: alpha.shape[0] - by, : alpha.shape[1] - bx]
         sl = (slice(by, by + m.shape[0]), slice(bx, bx + m.shape[1]))
-        color[sl] = color[sl] * (1.0 - m[..., None]) + m[..., None] * rgb
+        if with_color:
+            color[sl] = color[sl] * (1.0 - m[..., None]) + m[..., None] * shaded[i]
         alpha[sl] = alpha[sl] * (1.0 - m) + m
-    color = cv2.resize(color, (w_px, h_px), interpolation=cv2.INTER_AREA)
     alpha = cv2.resize(alpha, (w_px, h_px), interpolation=cv2.INTER_AREA)
+    if with_color:
+        color = cv2.resize(color, (w_px, h_px), interpolation=cv2.INTER_AREA)
     length = float(np.hypot(*blur))
     if length >= 1.0:
         k = int(math.ceil(length)) | 1
@@ -205,7 +257,8 @@ def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, a
         cv2.line(kernel, (int(round(c - d[0])), int(round(c - d[1]))), (int(round(c + d[0])), int(round(c + d[1]))),
                  1.0, 1, cv2.LINE_AA)
         kernel /= kernel.sum()
-        color = cv2.filter2D(color, -1, kernel, borderType=cv2.BORDER_CONSTANT)
+        if with_color:
+            color = cv2.filter2D(color, -1, kernel, borderType=cv2.BORDER_CONSTANT)
         alpha = cv2.filter2D(alpha, -1, kernel, borderType=cv2.BORDER_CONSTANT)
     return Sprite(x0, y0, color, np.clip(alpha, 0.0, 1.0))
 
@@ -319,6 +372,10 @@ class Renderer:
 
     ``scene`` is a :class:`ccisac_camera.scene.Scene` (anything with ``camera``, ``fps`` and
     ``flight_setup(flight_id)``). Deterministic: the same truth gives the same frame.
+
+    Internally the frame is composed in BGR channel order (the per-flight fields and the noise bank are stored
+    so), the order the JPEG coder reads; the decoder writes RGB. Every pixel is the same value as when composed
+    in RGB and converted around the coder (docs/camera.md, "Render and truth cost").
     """
 
     #: Side margin [px] of the sensor-noise bank (frames take random windows from it).
@@ -332,8 +389,15 @@ class Renderer:
         self._rays = self.camera.ray_enu(np.stack([u, v], axis=-1)).astype(np.float32)
         nrng = np.random.default_rng(noise_seed)
         m = self.NOISE_MARGIN_PX
-        self._noise = nrng.standard_normal((h + m, w + m, 3)).astype(np.float32)
+        # the bank's RGB draw, stored in BGR order like the frame (the same numbers per pixel and channel)
+        self._noise = np.ascontiguousarray(nrng.standard_normal((h + m, w + m, 3)).astype(np.float32)[..., ::-1])
         self._flight_cache: dict[int, tuple] = {}
+        self._sky_key, self._sky = None, None  # _sky_frame's last window
+        #: The JPEG file (bytes as (n,) uint8) whose decoding the last :meth:`render` returned, None when that
+        #: flight's ``jpeg_quality`` >= 100: what the simulated camera delivered, ready to publish as it is.
+        self.last_jpeg: np.ndarray | None = None
+        if callable(getattr(scene, "share_sprites", None)):
+            scene.share_sprites()  # the scene's truth draws the sprite's colour too: render reuses it (sprite_for)
 
     # sky of one flight ----------------------------------------------------------------------------
     def _flight_fields(self, flight_id: int):
@@ -358,15 +422,17 @@ class Renderer:
         detail = fractal_noise(crng, h + my, w + mx, sky.cloud_scale_px / 4)
         thr = 1.0 - sky.cloud_cover
         cloud_alpha = (np.clip((field - thr) / 0.18, 0.0, 1.0) * (0.6 + 0.4 * detail)).astype(np.float32)
-        cloud_rgb = ((0.72 + 0.28 * detail)[..., None] * CLOUD_RGB * 255.0).astype(np.float32)
+        cloud_bgr = ((0.72 + 0.28 * detail)[..., None] * CLOUD_RGB[::-1] * 255.0).astype(np.float32)
         occ = setup.occluder_alpha
-        occ_rgb = None
+        occ_bgr = None
         if occ is not None:
-            occ_rgb = np.zeros((h, w, 3), np.float32)
+            occ_bgr = np.zeros((h, w, 3), np.float32)
             for o in setup.occluders:
-                occ_rgb[o.alpha > 0] = np.asarray(o.rgb, np.float32) * 255.0
-        out = ((base * 255.0).astype(np.float32), cloud_alpha, (1.0 - cloud_alpha).astype(np.float32), cloud_rgb,
-               (mx, my), occ, None if occ is None else (1.0 - occ).astype(np.float32), occ_rgb)
+                occ_bgr[o.alpha > 0] = np.asarray(o.rgb, np.float32)[::-1] * 255.0
+        base_bgr = np.ascontiguousarray((base * 255.0).astype(np.float32)[..., ::-1])
+        # the occluder blend's weights: (1 - occ) + 1e-6 keeps the sum of the two above zero
+        out = (base_bgr, cloud_alpha, (1.0 - cloud_alpha).astype(np.float32), cloud_bgr,
+               (mx, my), occ, None if occ is None else (1.0 - occ).astype(np.float32) + 1e-6, occ_bgr)
         if len(self._flight_cache) >= 2:
             self._flight_cache.pop(next(iter(self._flight_cache)))
         self._flight_cache[flight_id] = out
@@ -377,31 +443,57 @@ class Renderer:
         self._flight_fields(int(flight_id))
 
     # one frame ------------------------------------------------------------------------------------
+    def _sky_frame(self, flight_id: int, fields, ox: int, oy: int):
+        """The flight's sky with the cloud window at ``(ox, oy)`` [px], before and after the occluders (BGR float32
+        (H, W, 3), read-only; the same object twice without occluders). The last window is kept: the clouds drift
+        less than a pixel per frame, so consecutive frames often share it."""
+        key = (flight_id, ox, oy)
+        if self._sky_key != key:
+            base, c_alpha, c_beta, c_bgr, _, occ, occ_w, occ_bgr = fields
+            h, w = self.camera.height_px, self.camera.width_px
+            win = (slice(oy, oy + h), slice(ox, ox + w))
+            # per-pixel alpha blend sky / clouds (cv2.blendLinear: (w1 s1 + w2 s2) / (w1 + w2)); the windows are
+            # row-strided views, which OpenCV reads in place (no copy of the three fields per frame)
+            clear = cv2.blendLinear(base, c_bgr[win], c_beta[win], c_alpha[win])
+            behind = clear if occ is None else cv2.blendLinear(clear, occ_bgr, occ_w, occ)
+            clear.flags.writeable = False
+            behind.flags.writeable = False
+            self._sky_key, self._sky = key, (clear, behind)
+        return self._sky
+
+    # one frame ------------------------------------------------------------------------------------
     def render(self, truth) -> np.ndarray:
-        """The RGB frame (H, W, 3) uint8 for a ``UAVTruth`` of the scene."""
+        """The RGB frame (H, W, 3) uint8 for a ``UAVTruth`` of the scene.
+
+        Composition (back to front): sky and clouds, the UAV, the occluders, the birds; then illumination gain,
+        sensor noise, 8-bit cast and the JPEG round trip. The sky layers are the cached :meth:`_sky_frame`; the
+        UAV and the birds are composed on copies of its patches around them only (:func:`_dirty_rects`), each
+        patch through the same per-pixel operations as the whole frame, so every pixel is what composing the
+        whole frame gives (docs/camera.md, "Render and truth cost").
+        """
         setup = self.scene.flight_setup(truth.flight_id)
         k = truth.frame_index
         sky = setup.sky
-        base, c_alpha, c_beta, c_rgb, (mx, my), occ, occ_beta, occ_rgb = self._flight_fields(truth.flight_id)
+        fields = self._flight_fields(truth.flight_id)
+        mx, my = fields[4]
+        occ, occ_w, occ_bgr = fields[5:8]
         h, w = self.camera.height_px, self.camera.width_px
         dx, dy = sky.cloud_drift_px
         ox = int(round(dx * k)) if dx >= 0 else mx - 4 + int(round(dx * k))
         oy = int(round(dy * k)) if dy >= 0 else my - 4 + int(round(dy * k))
         ox, oy = min(max(ox, 0), mx), min(max(oy, 0), my)
-        win = (slice(oy, oy + h), slice(ox, ox + w))
-        # per-pixel alpha blend sky / clouds (cv2.blendLinear: (w1 s1 + w2 s2) / (w1 + w2)); the windows are
-        # row-strided views, which OpenCV reads in place (no copy of the three fields per frame)
-        img = cv2.blendLinear(base, c_rgb[win], c_beta[win], c_alpha[win])
+        clear, behind = self._sky_frame(truth.flight_id, fields, ox, oy)
         # the UAV (the sprite the scene drew for this truth if it has it: the same pose gives the same sprite)
         cached, sprite = self.scene.sprite_for(truth) if hasattr(self.scene, "sprite_for") else (False, None)
         if not cached:
             sprite = render_uav_sprite(self.camera, setup.model, truth.position_enu_m, truth.attitude_xyzw,
                                        truth.velocity_enu_mps, sky.exposure_s, sky.sun_dir_enu)
+        # what paints over the sky: (rect (x0, y0, x1, y1) [px] it paints inside, None for the UAV (item 0) |
+        # (polyline points (3, 1, 2) [1/4 px], thickness [px], grey level) for a bird)
+        items = []
         if sprite is not None:
-            _composite(img, sprite)
-        # foreground occluders
-        if occ is not None:
-            img = cv2.blendLinear(img, occ_rgb, occ_beta + 1e-6, occ)
+            sh, sw = sprite.alpha.shape
+            items.append(((sprite.x0, sprite.y0, sprite.x0 + sw, sprite.y0 + sh), None))
         # birds
         t = k / self.scene.fps
         for bird in setup.birds:
@@ -420,37 +512,103 @@ class Renderer:
                    (c[0] + px * half - math.cos(head) * tip_dy, c[1] + py * half - math.sin(head) * tip_dy)]
             arr = np.round(np.array(pts) * 4).astype(np.int32).reshape(-1, 1, 2)
             thick = max(1, int(round(bird.span_px / 10)))
-            cv2.polylines(img, [arr], False, (255.0 * bird.gray,) * 3, thick, cv2.LINE_AA, shift=2)
+            reach = thick + BIRD_REACH_MARGIN_PX  # the AA polyline paints within this of its vertices
+            lo, hi = arr.reshape(-1, 2).min(axis=0) >> 2, (arr.reshape(-1, 2).max(axis=0) >> 2) + 1
+            items.append(((int(lo[0]) - reach, int(lo[1]) - reach, int(hi[0]) + reach, int(hi[1]) + reach),
+                          (arr, thick, 255.0 * bird.gray)))
         # illumination over the flight, sensor noise, quantisation, JPEG
         gain = 1.0 + sky.illumination_amplitude * math.sin(
             2 * math.pi * t / sky.illumination_period_s + sky.illumination_phase_rad)
         rng = np.random.default_rng((sky.seed, k))
         nx, ny = rng.integers(0, self.NOISE_MARGIN_PX, 2)
         noise = self._noise[ny:ny + h, nx:nx + w]
-        out = cv2.addWeighted(img, gain, noise, sky.noise_sigma, 0.0, dtype=cv2.CV_8U)  # saturating cast
+        out = cv2.addWeighted(behind, gain, noise, sky.noise_sigma, 0.0, dtype=cv2.CV_8U)  # saturating cast; BGR
+        for (x0, y0, x1, y1), members in _dirty_rects([r for r, _ in items], w, h):
+            sl = (slice(y0, y1), slice(x0, x1))
+            if items[members[0]][1] is None:  # the UAV (item 0) is in this patch: UAV, then the occluders over it
+                patch = clear[sl].copy()
+                _composite(patch, sprite, x0, y0)
+                if occ is not None:
+                    patch = cv2.blendLinear(patch, occ_bgr[sl], occ_w[sl], occ[sl])
+            else:
+                patch = behind[sl].copy()
+            for i in members:  # the birds, in front of everything, in their order
+                if items[i][1] is not None:
+                    arr, thick, gray = items[i][1]
+                    cv2.polylines(patch, [arr - np.int32(4) * np.array([x0, y0], np.int32)], False, (gray,) * 3,
+                                  thick, cv2.LINE_AA, shift=2)
+            out[sl] = cv2.addWeighted(patch, gain, noise[sl], sky.noise_sigma, 0.0, dtype=cv2.CV_8U)
         if sky.jpeg_quality < 100:
-            out = jpeg_roundtrip(out, sky.jpeg_quality)
-        return out
+            rgb, self.last_jpeg = _jpeg_roundtrip_bgr(out, sky.jpeg_quality)
+            return rgb
+        self.last_jpeg = None
+        return cv2.cvtColor(out, cv2.COLOR_BGR2RGB)
 
 
-def _composite(img: np.ndarray, sprite: Sprite) -> None:
+#: Column alignment [px] of the patches :func:`_dirty_rects` hands out: every patch row is a whole number of
+#: 64-pixel blocks (192 float32 values), so OpenCV's vectorised loops cover it without a scalar tail, as they
+#: cover a whole frame row (960 px = 15 blocks); a pixel then takes the same arithmetic in a patch as in the frame.
+PATCH_ALIGN_PX = 64
+#: Pixels [px] beyond its vertices plus its thickness within which an anti-aliased polyline of cv2 paints (its
+#: half width, the round joins of radius thickness / 2, one pixel of anti-aliasing; 4 leaves room).
+BIRD_REACH_MARGIN_PX = 4
+
+
+def _dirty_rects(rects, width_px: int, height_px: int) -> list[tuple[tuple[int, int, int, int], list[int]]]:
+    """Disjoint patches covering ``rects`` (list of ``(x0, y0, x1, y1)`` [px], pixel edges): each rect clipped to
+    the image, its columns widened to :data:`PATCH_ALIGN_PX` multiples, overlapping ones merged into their
+    bounding rect; returns ``[(patch, indices of the rects inside it, ascending)]``. Empty rects are dropped."""
+    a = PATCH_ALIGN_PX
+    out = []
+    for i, (x0, y0, x1, y1) in enumerate(rects):
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, width_px), min(y1, height_px)
+        if x1 <= x0 or y1 <= y0:
+            continue
+        out.append(([x0 // a * a, y0, min(-(-x1 // a) * a, width_px), y1], [i]))
+    merged = True
+    while merged:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                (p, mi), (q, mj) = out[i], out[j]
+                if p[0] < q[2] and q[0] < p[2] and p[1] < q[3] and q[1] < p[3]:
+                    out[i] = ([min(p[0], q[0]), min(p[1], q[1]), max(p[2], q[2]), max(p[3], q[3])], sorted(mi + mj))
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return [(tuple(r), m) for r, m in out]
+
+
+def _composite(img: np.ndarray, sprite: Sprite, x_off: int = 0, y_off: int = 0) -> None:
+    """Paint a coloured sprite over a BGR float32 patch (H, W, 3) [0, 255] whose top-left pixel is ``(x_off,
+    y_off)`` of the frame, in place."""
     h, w = img.shape[:2]
     sh, sw = sprite.alpha.shape
-    ix0, iy0 = max(sprite.x0, 0), max(sprite.y0, 0)
-    ix1, iy1 = min(sprite.x0 + sw, w), min(sprite.y0 + sh, h)
+    sx0, sy0 = sprite.x0 - x_off, sprite.y0 - y_off
+    ix0, iy0 = max(sx0, 0), max(sy0, 0)
+    ix1, iy1 = min(sx0 + sw, w), min(sy0 + sh, h)
     if ix1 <= ix0 or iy1 <= iy0:
         return
-    sl = (slice(iy0 - sprite.y0, iy1 - sprite.y0), slice(ix0 - sprite.x0, ix1 - sprite.x0))
+    sl = (slice(iy0 - sy0, iy1 - sy0), slice(ix0 - sx0, ix1 - sx0))
     a = sprite.alpha[sl][..., None]
     region = img[iy0:iy1, ix0:ix1]
-    img[iy0:iy1, ix0:ix1] = region * (1.0 - a) + 255.0 * sprite.color[sl]
+    img[iy0:iy1, ix0:ix1] = region * (1.0 - a) + 255.0 * sprite.color[sl][..., ::-1]
 
 
 def jpeg_roundtrip(rgb: np.ndarray, quality: int) -> np.ndarray:
     """Encode/decode an RGB uint8 frame as JPEG at ``quality`` [1, 100] (block and ringing artefacts)."""
+    return _jpeg_roundtrip_bgr(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), quality)[0]
+
+
+def _jpeg_roundtrip_bgr(bgr: np.ndarray, quality: int) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`jpeg_roundtrip` of a BGR uint8 frame (the coder's own order), decoded straight to RGB
+    (``IMREAD_COLOR_RGB``: the decoder's colour conversion writes RGB, the same values as BGR then swapped).
+    Returns (RGB uint8 (H, W, 3), the JPEG file bytes (n,) uint8)."""
     if not 1 <= int(quality) <= 100:
         raise ValueError(f"quality: expected an integer in [1, 100], got {quality}")
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
     if not ok:
         raise RuntimeError("jpeg_roundtrip: OpenCV could not encode the frame")
-    return cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR_RGB), buf

@@ -153,6 +153,7 @@ class Scene:
         self.fps = self.config.fps
         self._setup = functools.lru_cache(maxsize=4)(self._make_setup)
         self._sprites: OrderedDict = OrderedDict()  # (flight_id, i) -> (p, q, v, sprite), newest last
+        self._sprite_colour = False  # share_sprites(): the truth draws the sprite's colour for a renderer too
 
     @property
     def frames_per_flight(self) -> int:
@@ -177,17 +178,23 @@ class Scene:
             setup.truth_cache[i] = self._truth_of(setup, i)
         return setup.truth_cache[i]
 
+    def share_sprites(self) -> None:
+        """From now on :meth:`truth` draws the UAV sprite with its colour, for a renderer of this scene to reuse
+        (:meth:`sprite_for`; ``render.Renderer`` calls this). Without it the truth rasterises the sprite's alpha
+        only: the box and the visible fraction need no more, and the alpha is the same either way."""
+        self._sprite_colour = True
+
     def sprite_for(self, truth) -> tuple[bool, Sprite | None]:
-        """``(True, sprite)`` if the UAV sprite of ``truth`` was drawn by :meth:`truth` moments ago for exactly
-        this pose (flight, frame, position, attitude, velocity), else ``(False, None)``. The sprite may be
-        None (UAV behind the camera); its arrays are shared, read them only."""
+        """``(True, sprite)`` if the UAV sprite of ``truth`` was drawn with its colour by :meth:`truth` moments
+        ago for exactly this pose (flight, frame, position, attitude, velocity), else ``(False, None)``. The
+        sprite may be None (UAV behind the camera); its arrays are shared, read them only."""
         key = (int(truth.flight_id), int(truth.frame_index))
         hit = self._sprites.get(key)
         if hit is None:
             return False, None
         p, q, v, sprite = hit
         same = (tuple(truth.position_enu_m) == p and tuple(truth.attitude_xyzw) == q
-                and tuple(truth.velocity_enu_mps) == v)
+                and tuple(truth.velocity_enu_mps) == v and (sprite is None or sprite.color is not None))
         return (True, sprite) if same else (False, None)
 
     def __iter__(self):
@@ -247,7 +254,8 @@ class Scene:
     def _truth_of(self, setup: FlightSetup, i: int) -> UAVTruth:
         fl = setup.flight
         p, v, q = fl.position_enu_m[i], fl.velocity_enu_mps[i], fl.attitude_xyzw[i]
-        sprite = render_uav_sprite(self.camera, setup.model, p, q, v, setup.sky.exposure_s, setup.sky.sun_dir_enu)
+        sprite = render_uav_sprite(self.camera, setup.model, p, q, v, setup.sky.exposure_s, setup.sky.sun_dir_enu,
+                                   with_color=self._sprite_colour)
         self._sprites[(setup.flight_id, i)] = (tuple(float(c) for c in p), tuple(float(c) for c in q),
                                                tuple(float(c) for c in v), sprite)
         while len(self._sprites) > SPRITE_CACHE_FRAMES:
