@@ -52,7 +52,7 @@ from ccisac_msgs_py.types import Method
 
 from .bs_faults import SNR_STEP_RANGE_DB
 from .bs_params import BsRetuner
-from .slot_markers import slot_marker_array
+from .slot_markers import slot_marker_cdr
 from .slot_physics import (
     BEAM_TIMINGS,
     MAX_FIXED_LATENCY_MS,
@@ -190,15 +190,16 @@ class BsNode(Node):
                                  "no decision for this frame")
             return
         out = run.outcome
-        self.pubs[topics.ESI.name].publish(convert.esi_to_msg(out.esi))
-        self.pubs[topics.MSI.name].publish(convert.msi_to_msg(out.msi))
-        self.pubs[topics.RESOURCES.name].publish(convert.resources_to_msg(out.resources))
+        # serialised straight from templates (docs/graph.md, "Per-message cost"): the messages *_to_msg builds
+        self.pubs[topics.ESI.name].publish(convert.esi_to_cdr(out.esi))
+        self.pubs[topics.MSI.name].publish(convert.msi_to_cdr(out.msi))
+        self.pubs[topics.RESOURCES.name].publish(convert.resources_to_cdr(out.resources))
         try:  # the slot in 3-D (docs/graph.md, "Spatial topics"), before the decision that ends the slot
-            self.pubs[topics.BS_MARKERS.name].publish(slot_marker_array(run, slot.vsi))
+            self.pubs[topics.BS_MARKERS.name].publish(slot_marker_cdr(run, slot.vsi))
         except Exception as exc:  # noqa: BLE001 - a view must never cost a decision
             self.diag.count("marker_errors")
             self.guard.rlog.warn("markers", f"markers of frame {slot.stamp_ns} ns: {type(exc).__name__}: {exc}")
-        self.pubs[topics.BEAM.name].publish(convert.beam_to_msg(out.beam))
+        self.pubs[topics.BEAM.name].publish(convert.beam_to_cdr(out.beam))
         self.diag.count("slots")
         self.diag.count("published", 4)
         self.diag.count("beams", out.beam.beams_scanned)

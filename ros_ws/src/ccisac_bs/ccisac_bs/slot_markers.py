@@ -29,16 +29,27 @@ def slot_label(run: SlotRun) -> str:
 
 def slot_marker_array(run: SlotRun, vsi: VSI | None):
     """The MarkerArray of one slot, stamped with the frame's capture time (module docstring)."""
+    args, kwargs = _slot_marker_args(run, vsi)
+    return spatial.slot_markers(*args, **kwargs)
+
+
+def slot_marker_cdr(run: SlotRun, vsi: VSI | None) -> bytes:
+    """:func:`slot_marker_array` serialised, what ``bs_node`` publishes (``spatial.slot_markers_cdr``: the same
+    message, without building it in Python; docs/graph.md, "Per-message cost")."""
+    args, kwargs = _slot_marker_args(run, vsi)
+    return spatial.slot_markers_cdr(*args, **kwargs)
+
+
+def _slot_marker_args(run: SlotRun, vsi: VSI | None) -> tuple[tuple, dict]:
+    """The arguments of ``spatial.slot_markers`` for one slot."""
     out = run.outcome
     d = out.beam
     esi, msi = out.esi, out.msi
-    return spatial.slot_markers(
-        d.stamp_ns,
-        [beam_cell(b) for b, _t in run.lit],
-        beam_cell(Beam(d.level, d.m_h, d.m_v)),
-        d.hit,
+    args = (d.stamp_ns, [beam_cell(b) for b, _t in run.lit], beam_cell(Beam(d.level, d.m_h, d.m_v)), d.hit)
+    kwargs = dict(
         vsi=(vsi.theta_rad, vsi.phi_rad) if vsi is not None and vsi.valid else None,
         esi=(esi.theta_rad, esi.phi_rad, esi.range_m) if esi.valid else None,
         msi=(msi.theta_rad, msi.phi_rad) if msi.valid else None,
         label=slot_label(run),
     )
+    return args, kwargs

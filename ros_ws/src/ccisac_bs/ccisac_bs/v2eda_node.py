@@ -141,7 +141,7 @@ class V2edaNode(Node):
 
     def _publish(self, vsi: VSI) -> None:
         self.frames.release(vsi.stamp_ns)
-        self.pub.publish(convert.vsi_to_msg(vsi))
+        self.pub.publish(convert.vsi_to_cdr(vsi))  # vsi_to_msg serialised (docs/graph.md, "Per-message cost")
         self.diag.count("published")
         if not vsi.valid:
             self.diag.count("invalid_vsi")

@@ -158,12 +158,14 @@ class SceneNode(Node):
         truth = self.scene.truth(self.k)
         if stamp_ns is None:
             stamp_ns = self.get_clock().now().nanoseconds
-        odom, cam = convert.truth_to_msgs(dataclasses.replace(truth, stamp_ns=stamp_ns))
+        # the messages truth_to_msgs / uav_transform build, serialised from templates (docs/graph.md,
+        # "Per-message cost")
+        odom, cam = convert.truth_to_cdr(dataclasses.replace(truth, stamp_ns=stamp_ns))
         self.pub_odom.publish(odom)
         self.pub_cam.publish(cam)
-        tf = spatial.uav_transform(stamp_ns, truth.position_enu_m, truth.attitude_xyzw)
-        self.pub_tf_uav.publish(tf)
+        self.pub_tf_uav.publish(spatial.uav_transform_cdr(stamp_ns, truth.position_enu_m, truth.attitude_xyzw))
         if self.pub_tf is not None:
+            tf = spatial.uav_transform(stamp_ns, truth.position_enu_m, truth.attitude_xyzw)
             self.pub_tf.publish(self.tf_class(transforms=[tf]))
         self.k += 1
         self.published += 1

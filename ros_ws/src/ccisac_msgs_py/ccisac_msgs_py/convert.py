@@ -28,6 +28,7 @@ field and what was expected.
 from __future__ import annotations
 
 import math
+import struct
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -60,11 +61,160 @@ def stamp_to_msg(stamp_ns: int) -> Time:
     return Time(sec=int(stamp_ns // NS_PER_S), nanosec=int(stamp_ns % NS_PER_S))
 
 
+def stamp_parts(stamp_ns: int) -> tuple[int, int]:
+    """Nanoseconds -> the ``(sec, nanosec)`` words of a ``builtin_interfaces/Time`` on the wire, as
+    ``serialize_message(stamp_to_msg(stamp_ns))`` writes them: checked as :func:`stamp_to_msg` is, and ``sec``
+    taken modulo 2**32 as rclpy's conversion to the int32 field does (pack both as ``<II``)."""
+    if stamp_ns < 0:
+        raise ContractError(f"stamp_ns: expected >= 0, got {stamp_ns}")
+    sec, nsec = divmod(int(stamp_ns), NS_PER_S)
+    return sec & 0xFFFF_FFFF, nsec
+
+
 def stamp_from_msg(stamp: Time) -> int:
     """``builtin_interfaces/Time`` -> nanoseconds (rejects negative times)."""
     if stamp.sec < 0:
         raise ContractError(f"header.stamp.sec: expected >= 0, got {stamp.sec}")
     return int(stamp.sec) * NS_PER_S + int(stamp.nanosec)
+
+
+# ---------------------------------------------------------------------------------------
+# CDR templates: the serialised message of a fixed layout, patched in place (docs/graph.md, "Per-message cost")
+
+#: Sentinel ``(sec, nanosec)`` and float64 values a template is built with, then searched for in its bytes.
+_SENTINEL_STAMP = (0x5EC0DE01, 0x0ACE1234)
+
+
+def _sentinel(i: int) -> float:
+    """The i-th sentinel float64 (about 1.35, an unlikely bit pattern: found once in a template's bytes)."""
+    return struct.unpack("<d", struct.pack("<Q", 0x3FF5_A5C3_0000_0001 + (i << 20)))[0]
+
+
+class CdrTemplate:
+    """The CDR bytes of a message whose layout is fixed (constant strings and sequence lengths), with the offsets
+    of its header stamp and of its variable float64 fields, so that one message of that layout is serialised by
+    copying the bytes and packing the values in place: the message ``rclpy.serialization.serialize_message``
+    gives, field for field (the template *is* its output, with the sentinels replaced and its padding bytes, which
+    Fast-CDR leaves uninitialised, zeroed: :func:`_zero_padded`), at a fraction of the CPU of building the Python
+    message and converting it (bench/message_bench.py).
+
+    ``build(stamp_msg, values)``: the message, the usual way, of a ``builtin_interfaces/Time`` and ``n_values``
+    float64 values; it is called once, with sentinels, and every sentinel must appear exactly once in the bytes.
+    """
+
+    def __init__(self, build, n_values: int):
+        from rclpy.serialization import serialize_message
+
+        values = [_sentinel(i) for i in range(n_values)]
+        msg = build(Time(sec=_SENTINEL_STAMP[0], nanosec=_SENTINEL_STAMP[1]), values)
+        base = _zero_padded(msg, serialize_message(msg))
+        self.stamp_offset = self._find(base, struct.pack("<iI", *_SENTINEL_STAMP), "header stamp")
+        offsets = [self._find(base, struct.pack("<d", v), f"value {i}") for i, v in enumerate(values)]
+        # contiguous runs of values: one struct.pack_into each
+        self.runs: list[tuple[int, int, int, struct.Struct]] = []  # (offset, first value, count, packer)
+        i = 0
+        while i < n_values:
+            j = i + 1
+            while j < n_values and offsets[j] == offsets[j - 1] + 8:
+                j += 1
+            self.runs.append((offsets[i], i, j - i, struct.Struct(f"<{j - i}d")))
+            i = j
+        self.base = bytes(base)
+        self._stamp = struct.Struct("<II")  # stamp_parts
+        self.n_values = n_values
+
+    @staticmethod
+    def _find(base: bytes, pattern: bytes, what: str) -> int:
+        at = base.find(pattern)
+        if at < 0 or base.find(pattern, at + 1) >= 0:
+            raise RuntimeError(f"CdrTemplate: the {what} sentinel is not found exactly once in the message")
+        return at
+
+    def cdr(self, stamp_ns: int, values) -> bytes:
+        """The CDR bytes of the message stamped ``stamp_ns`` [ns] holding ``values`` (``n_values`` float64)."""
+        buf = bytearray(self.base)
+        self._stamp.pack_into(buf, self.stamp_offset, *stamp_parts(stamp_ns))
+        vals = [float(v) for v in values]
+        if len(vals) != self.n_values:
+            raise ValueError(f"CdrTemplate: expected {self.n_values} values, got {len(vals)}")
+        for off, first, n, packer in self.runs:
+            packer.pack_into(buf, off, *vals[first:first + n])
+        return bytes(buf)
+
+
+#: CDR primitive -> (struct code, size = alignment [bytes]) (``get_fields_and_field_types`` names).
+_CDR_PRIMITIVES = {
+    "double": ("d", 8), "float": ("f", 4), "int64": ("q", 8), "uint64": ("Q", 8), "int32": ("i", 4),
+    "uint32": ("I", 4), "int16": ("h", 2), "uint16": ("H", 2), "int8": ("b", 1), "uint8": ("B", 1),
+    "octet": ("B", 1), "char": ("B", 1), "boolean": ("?", 1),
+}
+
+
+def _cdr_plain(msg) -> bytes:
+    """Little-endian plain CDR of a ROS message written field by field with zero padding (strings, primitives,
+    fixed arrays, sequences and nested messages: what the templates' messages hold)."""
+    buf = bytearray()
+
+    def align(n: int) -> None:
+        buf.extend(b"\x00" * (-len(buf) % n))
+
+    def prim(code: str, size: int, vals) -> None:
+        align(size)
+        buf.extend(struct.pack(f"<{len(vals)}{code}", *vals))
+
+    def value(typ: str, v) -> None:
+        if typ in _CDR_PRIMITIVES:
+            prim(*_CDR_PRIMITIVES[typ], [v])
+        elif typ == "string":
+            raw = v.encode("utf-8") + b"\x00"
+            prim("I", 4, [len(raw)])
+            buf.extend(raw)
+        elif typ.startswith("sequence<"):
+            inner = typ[len("sequence<"):-1]
+            prim("I", 4, [len(v)])
+            many(inner, v)
+        elif typ.endswith("]"):
+            many(typ[:typ.index("[")], v)
+        else:
+            message(v)
+
+    def many(inner: str, vs) -> None:
+        if inner in _CDR_PRIMITIVES:
+            prim(*_CDR_PRIMITIVES[inner], list(vs))
+        else:
+            for x in vs:
+                value(inner, x)
+
+    def message(m) -> None:
+        for name, typ in m.get_fields_and_field_types().items():
+            value(typ, getattr(m, name))
+
+    message(msg)
+    return b"\x00\x01\x00\x00" + bytes(buf)
+
+
+def _zero_padded(msg, ref: bytes) -> bytes:
+    """``ref`` (rclpy's CDR of ``msg``) with its padding bytes zeroed: :func:`_cdr_plain`, used where it is ``ref``
+    but for bytes that are zero in it (then every difference is padding: the two decode alike), else ``ref``.
+    Fast-CDR leaves padding uninitialised, so without this two runs' templates would differ there."""
+    own = _cdr_plain(msg)
+    if len(own) == len(ref) and all(o == r or o == 0 for o, r in zip(own, ref)):
+        from rclpy.serialization import deserialize_message
+
+        if repr(deserialize_message(own, type(msg))) == repr(deserialize_message(ref, type(msg))):
+            return own
+    return ref
+
+
+_TEMPLATES: dict[str, CdrTemplate] = {}
+
+
+def _template(key: str, build, n_values: int) -> CdrTemplate:
+    """The template of ``key``, built on first use (rclpy's serialiser is needed only then)."""
+    t = _TEMPLATES.get(key)
+    if t is None:
+        t = _TEMPLATES[key] = CdrTemplate(build, n_values)
+    return t
 
 
 # ---------------------------------------------------------------------------------------
@@ -105,14 +255,28 @@ _NOT_APPLICABLE = {n: [math.nan] * n for n in {len(f) for f in RECORD_FIELDS.val
 
 def _record_to_msg(kind: str, stamp_ns: int, values: dict) -> JointState:
     names = RECORD_FIELDS[kind]
+    return _record_msg(kind, stamp_to_msg(stamp_ns), [float(values[n]) for n in names])
+
+
+def _record_msg(kind: str, stamp: Time, position: list) -> JointState:
+    names = RECORD_FIELDS[kind]
     msg = JointState()
-    msg.header.stamp = stamp_to_msg(stamp_ns)
+    msg.header.stamp = stamp
     msg.header.frame_id = RECORD_FRAMES[kind]
     msg.name = list(names)
-    msg.position = [float(values[n]) for n in names]
+    msg.position = position
     msg.velocity = _NOT_APPLICABLE[len(names)]
     msg.effort = _NOT_APPLICABLE[len(names)]
     return msg
+
+
+def record_cdr(kind: str, stamp_ns: int, values: dict) -> bytes:
+    """The CDR bytes of the record ``kind`` (:data:`RECORD_FIELDS`): the message
+    ``serialize_message(_record_to_msg(kind, stamp_ns, values))`` holds, from its template (what the nodes
+    publish; :class:`CdrTemplate`)."""
+    names = RECORD_FIELDS[kind]
+    t = _template(f"record.{kind}", lambda stamp, pos: _record_msg(kind, stamp, pos), len(names))
+    return t.cdr(stamp_ns, [values[n] for n in names])
 
 
 def _record_from_msg(kind: str, msg) -> tuple[int, dict]:
@@ -165,6 +329,11 @@ def vsi_to_msg(vsi: VSI) -> JointState:
     return _record_to_msg("vsi", vsi.stamp_ns, vsi.__dict__)
 
 
+def vsi_to_cdr(vsi: VSI) -> bytes:
+    """:func:`vsi_to_msg`, serialised (the bytes rclpy would publish; :func:`record_cdr`)."""
+    return record_cdr("vsi", vsi.stamp_ns, vsi.__dict__)
+
+
 def vsi_from_msg(msg: JointState) -> VSI:
     stamp, v = _record_from_msg("vsi", msg)
     return VSI(
@@ -178,6 +347,11 @@ def vsi_from_msg(msg: JointState) -> VSI:
 
 def esi_to_msg(esi: ESI) -> JointState:
     return _record_to_msg("esi", esi.stamp_ns, esi.__dict__)
+
+
+def esi_to_cdr(esi: ESI) -> bytes:
+    """:func:`esi_to_msg`, serialised (:func:`record_cdr`)."""
+    return record_cdr("esi", esi.stamp_ns, esi.__dict__)
 
 
 def esi_from_msg(msg: JointState) -> ESI:
@@ -197,6 +371,11 @@ def msi_to_msg(msi: MSI) -> JointState:
     return _record_to_msg("msi", msi.stamp_ns, {**msi.__dict__, "method": int(msi.method)})
 
 
+def msi_to_cdr(msi: MSI) -> bytes:
+    """:func:`msi_to_msg`, serialised (:func:`record_cdr`)."""
+    return record_cdr("msi", msi.stamp_ns, {**msi.__dict__, "method": int(msi.method)})
+
+
 def msi_from_msg(msg: JointState) -> MSI:
     stamp, v = _record_from_msg("msi", msg)
     return MSI(
@@ -211,6 +390,11 @@ def msi_from_msg(msg: JointState) -> MSI:
 
 def beam_to_msg(beam: BeamDecision) -> JointState:
     return _record_to_msg("beam", beam.stamp_ns, {**beam.__dict__, "phase": int(beam.phase), "stage": int(beam.stage)})
+
+
+def beam_to_cdr(beam: BeamDecision) -> bytes:
+    """:func:`beam_to_msg`, serialised (:func:`record_cdr`)."""
+    return record_cdr("beam", beam.stamp_ns, {**beam.__dict__, "phase": int(beam.phase), "stage": int(beam.stage)})
 
 
 def beam_from_msg(msg: JointState) -> BeamDecision:
@@ -231,6 +415,11 @@ def resources_to_msg(res: SlotResources) -> JointState:
     return _record_to_msg("resources", res.stamp_ns, res.__dict__)
 
 
+def resources_to_cdr(res: SlotResources) -> bytes:
+    """:func:`resources_to_msg`, serialised (:func:`record_cdr`)."""
+    return record_cdr("resources", res.stamp_ns, res.__dict__)
+
+
 def resources_from_msg(msg: JointState) -> SlotResources:
     stamp, v = _record_from_msg("resources", msg)
     return SlotResources(stamp_ns=stamp, **{k: v[k] for k in RECORD_FIELDS["resources"]})
@@ -240,46 +429,58 @@ def resources_from_msg(msg: JointState) -> SlotResources:
 # ground truth: Odometry + camera record
 
 
-def _rotate(q_xyzw, vec, inverse: bool = False) -> np.ndarray:
-    """Rotate ``vec`` by unit quaternion ``q`` (body -> world), or by its inverse."""
-    x, y, z, w = q_xyzw
+def _rotate(q_xyzw, vec, inverse: bool = False) -> tuple[float, float, float]:
+    """Rotate ``vec`` by unit quaternion ``q`` (body -> world), or by its inverse: ``v + w t + u x t`` with
+    ``t = 2 u x v``. Scalar float64 arithmetic in the order ``numpy.cross`` evaluates it (the same bits as the
+    array form, a tenth of its CPU: docs/graph.md, "Per-message cost")."""
+    x, y, z, w = (float(c) for c in q_xyzw)
     if inverse:
         x, y, z = -x, -y, -z
-    u = np.array([x, y, z])
-    v = np.asarray(vec, dtype=float)
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    v0, v1, v2 = (float(c) for c in vec)
+    c0, c1, c2 = y * v2 - z * v1, z * v0 - x * v2, x * v1 - y * v0
+    t0, t1, t2 = 2.0 * c0, 2.0 * c1, 2.0 * c2
+    return (v0 + w * t0 + (y * t2 - z * t1), v1 + w * t1 + (z * t0 - x * t2), v2 + w * t2 + (x * t1 - y * t0))
 
 
 def truth_to_msgs(truth: UAVTruth) -> tuple[Odometry, JointState]:
     """UAVTruth -> (``/ccisac/truth`` Odometry, ``/ccisac/truth/camera`` record)."""
+    odom = _odometry_msg(stamp_to_msg(truth.stamp_ns), _odometry_values(truth))
+    cam = _record_msg("truth_camera", stamp_to_msg(truth.stamp_ns), _truth_camera_values(truth))
+    return odom, cam
+
+
+def _odometry_values(truth: UAVTruth) -> list:
+    """The variable float64 fields of the truth's Odometry: position (3), attitude (4), body-frame velocity (3)."""
+    vb = _rotate(truth.attitude_xyzw, truth.velocity_enu_mps, inverse=True)
+    return [*truth.position_enu_m, *truth.attitude_xyzw, *(float(c) for c in vb)]
+
+
+def _odometry_msg(stamp: Time, v: list) -> Odometry:
     odom = Odometry()
-    odom.header.stamp = stamp_to_msg(truth.stamp_ns)
+    odom.header.stamp = stamp
     odom.header.frame_id = frames.BS_FRAME
     odom.child_frame_id = frames.UAV_FRAME
     p = odom.pose.pose.position
-    p.x, p.y, p.z = truth.position_enu_m
+    p.x, p.y, p.z = v[0:3]
     o = odom.pose.pose.orientation
-    o.x, o.y, o.z, o.w = truth.attitude_xyzw
-    vb = _rotate(truth.attitude_xyzw, truth.velocity_enu_mps, inverse=True)
+    o.x, o.y, o.z, o.w = v[3:7]
     lin = odom.twist.twist.linear
-    lin.x, lin.y, lin.z = (float(c) for c in vb)
+    lin.x, lin.y, lin.z = v[7:10]
+    return odom
+
+
+def _truth_camera_values(truth: UAVTruth) -> list:
     xc, yc, w, h = truth.box_xywh
-    cam = _record_to_msg(
-        "truth_camera",
-        truth.stamp_ns,
-        {
-            "in_view": truth.in_view,
-            "x_c": xc,
-            "y_c": yc,
-            "w": w,
-            "h": h,
-            "visible_fraction": truth.visible_fraction,
-            "flight_id": truth.flight_id,
-            "frame_index": truth.frame_index,
-        },
-    )
-    return odom, cam
+    return [float(c) for c in (truth.in_view, xc, yc, w, h, truth.visible_fraction, truth.flight_id,
+                               truth.frame_index)]
+
+
+def truth_to_cdr(truth: UAVTruth) -> tuple[bytes, bytes]:
+    """:func:`truth_to_msgs`, serialised: the CDR bytes of (Odometry, camera record), from their templates."""
+    odom = _template("truth.odometry", _odometry_msg, 10)
+    cam = _template("record.truth_camera", lambda stamp, pos: _record_msg("truth_camera", stamp, pos),
+                    len(RECORD_FIELDS["truth_camera"]))
+    return odom.cdr(truth.stamp_ns, _odometry_values(truth)), cam.cdr(truth.stamp_ns, _truth_camera_values(truth))
 
 
 def truth_from_odometry(odom: Odometry) -> UAVTruth:

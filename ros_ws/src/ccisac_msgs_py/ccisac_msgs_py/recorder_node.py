@@ -72,9 +72,16 @@ class RecorderNode(Node):
         self.failed: OSError | None = None
         self.diag = Diagnostics(self)
         self.clock = RosClock(self)  # log times: the node's clock (simulated time with use_sim_time)
+        from rclpy.event_handler import SubscriptionEventCallbacks
+
         for t in self.topics:
+            # no QoS event handlers: rclpy's default ones are two waitables per subscription that every spin puts
+            # in the wait set (38 for the contract's topics, about 2/3 of the recorder's CPU per message;
+            # docs/graph.md, "Per-message cost"); an incompatible publisher is still reported by its own
+            # publisher's default handler, on the publishing node
             self.create_subscription(
-                t.msg_class, t.name, lambda data, info, t=t: self._on_raw(t, data, info), t.qos.to_rclpy(), raw=True
+                t.msg_class, t.name, lambda data, info, t=t: self._on_raw(t, data, info), t.qos.to_rclpy(), raw=True,
+                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False),
             )
         self.create_timer(float(p["flush_period_s"]), self._flush, clock=steady_clock())
         self.get_logger().info(f"recording {len(self.topics)} topics to {self.path}")
@@ -99,12 +106,10 @@ class RecorderNode(Node):
 
     def _write_tf(self, tf_topic: topics.Topic, topic: topics.Topic, data: bytes, recv: int, sent: int) -> None:
         """The contract transform ``data`` again on ``/tf`` or ``/tf_static`` as a ``TFMessage``
-        (``topics.TF_RECORDED_AS``); a transform that does not decode is counted, the original is kept."""
-        from rclpy.serialization import deserialize_message
-
+        (``topics.TF_RECORDED_AS``; read from the CDR, not deserialised: docs/graph.md, "Per-message cost"); a
+        transform that does not decode is counted, the original is kept."""
         try:
-            tf = deserialize_message(bytes(data), topic.msg_class)
-            cdr = spatial.tf_message_cdr([tf])
+            cdr = spatial.tf_message_cdr_of_transform(data, topic.msg_class)
         except Exception:  # noqa: BLE001 - one bad message never stops the recording
             self.diag.count("tf_errors")
             return

@@ -29,6 +29,7 @@ ray (``Marker.DELETE`` on the same namespace and id), so a viewer never shows a 
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from collections.abc import Sequence
@@ -41,7 +42,7 @@ from std_msgs.msg import ColorRGBA
 from visualization_msgs.msg import ImageMarker, Marker, MarkerArray
 
 from . import frames
-from .convert import stamp_to_msg
+from .convert import _template, stamp_parts, stamp_to_msg
 
 #: Length [m] at which beam cells are outlined: past the range of most flights of the default envelope
 #: (config/scene_node.yaml: 20-90 m altitude, so 28-127 m at the FoV window's 45 deg elevation).
@@ -132,6 +133,11 @@ def matrix_from_quaternion(q_xyzw) -> np.ndarray:
 # --- transforms ----------------------------------------------------------------------------------
 def transform_stamped(stamp_ns: int, parent: str, child: str, translation_m, rotation_xyzw) -> TransformStamped:
     """``parent -> child`` at ``stamp_ns`` [ns]: the child's origin [m] in ``parent`` and its rotation."""
+    return _transform_msg(stamp_to_msg(int(stamp_ns)), parent, child, _transform_values(translation_m, rotation_xyzw))
+
+
+def _transform_values(translation_m, rotation_xyzw) -> list[float]:
+    """Translation [m] (3) and normalised rotation ``(x, y, z, w)`` (4) of a transform, checked."""
     t = np.asarray(translation_m, dtype=float).reshape(3)
     if not np.all(np.isfinite(t)):
         raise ValueError(f"translation_m: expected 3 finite values [m], got {t.tolist()}")
@@ -140,14 +146,18 @@ def transform_stamped(stamp_ns: int, parent: str, child: str, translation_m, rot
     if not (math.isfinite(norm) and norm > 0.0):
         raise ValueError(f"rotation_xyzw: expected a non-zero finite quaternion (x, y, z, w), got {q.tolist()}")
     q = q / norm
+    return [*(float(c) for c in t), *(float(c) for c in q)]
+
+
+def _transform_msg(stamp, parent: str, child: str, v) -> TransformStamped:
     msg = TransformStamped()
-    msg.header.stamp = stamp_to_msg(int(stamp_ns))
+    msg.header.stamp = stamp
     msg.header.frame_id = parent
     msg.child_frame_id = child
     tr = msg.transform.translation
-    tr.x, tr.y, tr.z = (float(c) for c in t)
+    tr.x, tr.y, tr.z = v[0:3]
     r = msg.transform.rotation
-    r.x, r.y, r.z, r.w = (float(c) for c in q)
+    r.x, r.y, r.z, r.w = v[3:7]
     return msg
 
 
@@ -161,6 +171,13 @@ def camera_transform(stamp_ns: int, position_enu_m, rotation_cam_from_enu) -> Tr
 def uav_transform(stamp_ns: int, position_enu_m, attitude_xyzw) -> TransformStamped:
     """``bs_enu -> uav`` of the truth: position [m] in ``bs_enu`` and body attitude ``(x, y, z, w)``."""
     return transform_stamped(stamp_ns, frames.BS_FRAME, frames.UAV_FRAME, position_enu_m, attitude_xyzw)
+
+
+def uav_transform_cdr(stamp_ns: int, position_enu_m, attitude_xyzw) -> bytes:
+    """:func:`uav_transform`, serialised: the CDR bytes rclpy would publish, from a template
+    (``convert.CdrTemplate``; docs/graph.md, "Per-message cost")."""
+    t = _template("tf.uav", lambda stamp, v: _transform_msg(stamp, frames.BS_FRAME, frames.UAV_FRAME, v), 7)
+    return t.cdr(int(stamp_ns), _transform_values(position_enu_m, attitude_xyzw))
 
 
 def transform_matrix(msg: TransformStamped) -> np.ndarray:
@@ -205,6 +222,15 @@ def tf_message_cdr(transforms: Sequence) -> bytes:
     including the NUL, the bytes, the NUL; 4-aligned), then 7 ``float64`` (translation x, y, z; rotation x, y,
     z, w; 8-aligned).
     """
+    return _tf_records_cdr(
+        (int(tf.header.stamp.sec), int(tf.header.stamp.nanosec), tf.header.frame_id, tf.child_frame_id,
+         (tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z,
+          tf.transform.rotation.x, tf.transform.rotation.y, tf.transform.rotation.z, tf.transform.rotation.w))
+        for tf in transforms)
+
+
+def _tf_records_cdr(records) -> bytes:
+    """``TFMessage`` CDR of ``(sec, nanosec, frame_id, child_frame_id, 7 float64)`` records (layout above)."""
     body = bytearray()
 
     def align(n: int) -> None:
@@ -216,16 +242,50 @@ def tf_message_cdr(transforms: Sequence) -> bytes:
         body.extend(struct.pack("<I", len(raw)))
         body.extend(raw)
 
-    body.extend(struct.pack("<I", len(transforms)))
-    for tf in transforms:
+    records = list(records)
+    body.extend(struct.pack("<I", len(records)))
+    for sec, nanosec, frame_id, child, values in records:
         align(4)
-        body.extend(struct.pack("<iI", int(tf.header.stamp.sec), int(tf.header.stamp.nanosec)))
-        string(tf.header.frame_id)
-        string(tf.child_frame_id)
-        tr, r = tf.transform.translation, tf.transform.rotation
+        body.extend(struct.pack("<iI", sec, nanosec))
+        string(frame_id)
+        string(child)
         align(8)
-        body.extend(struct.pack("<7d", tr.x, tr.y, tr.z, r.x, r.y, r.z, r.w))
+        body.extend(struct.pack("<7d", *values))
     return CDR_LE_HEADER + bytes(body)
+
+
+def _cdr_string(data: bytes, at: int) -> tuple[str, int]:
+    """A CDR string of ``data`` (relative to byte 4, after the encapsulation header) at body offset ``at``:
+    (the text, the body offset after it); ValueError when it does not fit or is not NUL-terminated UTF-8."""
+    at += -at % 4
+    (n,) = struct.unpack_from("<I", data, 4 + at)
+    end = 4 + at + 4 + n
+    if n < 1 or end > len(data) or data[end - 1] != 0 or 0 in data[4 + at + 4:end - 1]:
+        raise ValueError("string out of bounds or not NUL-terminated")
+    return data[4 + at + 4:end - 1].decode("utf-8"), at + 4 + n
+
+
+def tf_message_cdr_of_transform(data: bytes, msg_class=None) -> bytes:
+    """``TFMessage`` CDR holding the one ``geometry_msgs/TransformStamped`` whose CDR bytes are ``data``: the bytes
+    ``tf_message_cdr([deserialize_message(data, TransformStamped)])`` gives, read straight from the CDR (little
+    endian, the exact layout) without building the Python message (the recorder's ``/tf``: docs/graph.md,
+    "Per-message cost"); any other input goes the deserialising way, so it fails where that fails."""
+    data = bytes(data)
+    try:
+        if data[:4] != CDR_LE_HEADER:
+            raise ValueError("not little-endian plain CDR")
+        sec, nanosec = struct.unpack_from("<iI", data, 4)
+        frame_id, at = _cdr_string(data, 8)
+        child, at = _cdr_string(data, at)
+        at += -at % 8
+        if 4 + at + 56 != len(data):
+            raise ValueError("size")
+        values = struct.unpack_from("<7d", data, 4 + at)
+    except (ValueError, struct.error, UnicodeDecodeError):
+        from rclpy.serialization import deserialize_message
+
+        return tf_message_cdr([deserialize_message(data, msg_class or TransformStamped)])
+    return _tf_records_cdr([(sec, nanosec, frame_id, child, values)])
 
 
 # --- camera --------------------------------------------------------------------------------------
@@ -367,45 +427,181 @@ def slot_markers(stamp_ns: int, scanned: Sequence[Cell], chosen: Cell | None, hi
     One marker per namespace of :data:`BS_NAMESPACES`, id 0, so each slot replaces the last one's.
     """
     out: list[Marker] = []
-    m = _marker(stamp_ns, frames.BS_FRAME, NS_SCANNED, Marker.LINE_LIST, COLOURS[NS_SCANNED])
+    for spec in _slot_marker_specs(scanned, chosen, hit, vsi, esi, msi, label, range_m):
+        m = _marker(stamp_ns, frames.BS_FRAME, spec.ns, spec.kind, spec.rgba)
+        m.action = spec.action
+        m.scale.x, m.scale.y, m.scale.z = spec.scale
+        m.pose.position.x, m.pose.position.y, m.pose.position.z = spec.position
+        if spec.points is not None:
+            m.points = _points(spec.points)
+        m.text = spec.text
+        out.append(m)
+    return MarkerArray(markers=out)
+
+
+def slot_markers_cdr(stamp_ns: int, scanned: Sequence[Cell], chosen: Cell | None, hit: bool, *,
+                     vsi: tuple[float, float] | None = None, esi: tuple[float, float, float] | None = None,
+                     msi: tuple[float, float] | None = None, label: str = "",
+                     range_m: float = BEAM_MARKER_RANGE_M) -> bytes:
+    """:func:`slot_markers`, serialised: the CDR bytes ``serialize_message`` gives for that MarkerArray, written
+    from the same marker values without building the Python message (points straight from their float64
+    array; docs/graph.md, "Per-message cost")."""
+    sec, nanosec = stamp_parts(int(stamp_ns))
+    specs = _slot_marker_specs(scanned, chosen, hit, vsi, esi, msi, label, range_m, cells_as_bytes=True)
+    w = _CdrWriter()
+    w.u32(len(specs))
+    for spec in specs:
+        _marker_cdr(w, sec, nanosec, frames.BS_FRAME, spec)
+    return w.bytes()
+
+
+class _MarkerSpec:
+    """The values of one slot marker that vary (the rest are :func:`_marker`'s)."""
+
+    __slots__ = ("ns", "kind", "rgba", "action", "scale", "position", "points", "text")
+
+    def __init__(self, ns: str, kind: int, rgba):
+        self.ns, self.kind, self.rgba = ns, kind, rgba
+        self.action = Marker.ADD
+        self.scale = (0.0, 0.0, 0.0)
+        self.position = (0.0, 0.0, 0.0)
+        self.points = None  # (n, 3) [m], or (n, float64 bytes) of cached cells
+        self.text = ""
+
+
+#: Cells whose segment bytes are kept (:func:`_cell_cdr_points`): a flight scans and tracks a few hundred beams.
+CELL_CACHE_SIZE = 4096
+
+
+@functools.lru_cache(maxsize=CELL_CACHE_SIZE)
+def _cell_cdr_points(cell: Cell, range_m: float, samples: int) -> bytes:
+    """The little-endian float64 bytes of ``cell_segments(cell, range_m, samples)`` (a pure function of the cell:
+    the same beam scanned again costs a look-up)."""
+    return np.ascontiguousarray(cell_segments(cell, range_m, samples), dtype="<f8").tobytes()
+
+
+def _cells_cdr_points(cells, range_m: float, samples: int) -> tuple[int, bytes]:
+    """(points, float64 bytes) of the segments of ``cells`` in order: ``cell_segments(cells).reshape(-1, 3)``."""
+    parts = [_cell_cdr_points(tuple(float(c) for c in cell), float(range_m), samples) for cell in cells]
+    return len(parts) * (8 + 8 * samples), b"".join(parts)
+
+
+def _slot_marker_specs(scanned, chosen, hit, vsi, esi, msi, label, range_m,
+                       cells_as_bytes: bool = False) -> list[_MarkerSpec]:
+    """The markers of :func:`slot_markers` as values, in :data:`BS_NAMESPACES` order (the beam cells' points as
+    ``(count, float64 bytes)`` with ``cells_as_bytes``, for :func:`slot_markers_cdr`)."""
+    out: list[_MarkerSpec] = []
+    m = _MarkerSpec(NS_SCANNED, Marker.LINE_LIST, COLOURS[NS_SCANNED])
     if scanned:
-        m.scale.x = SCANNED_LINE_M
-        m.points = _points(cell_segments(scanned, range_m, SCANNED_EDGE_SAMPLES).reshape(-1, 3))
+        m.scale = (SCANNED_LINE_M, 0.0, 0.0)
+        m.points = (_cells_cdr_points(scanned, range_m, SCANNED_EDGE_SAMPLES) if cells_as_bytes else
+                    cell_segments(scanned, range_m, SCANNED_EDGE_SAMPLES).reshape(-1, 3))
     else:
         m.action = Marker.DELETE
     out.append(m)
-    m = _marker(stamp_ns, frames.BS_FRAME, NS_CHOSEN, Marker.LINE_LIST,
-                COLOURS["chosen_hit" if hit else "chosen_miss"])
+    m = _MarkerSpec(NS_CHOSEN, Marker.LINE_LIST, COLOURS["chosen_hit" if hit else "chosen_miss"])
     if chosen is not None:
-        m.scale.x = CHOSEN_LINE_M
-        m.points = _points(cell_segments(chosen, range_m))
+        m.scale = (CHOSEN_LINE_M, 0.0, 0.0)
+        m.points = (_cells_cdr_points([chosen], range_m, CELL_EDGE_SAMPLES) if cells_as_bytes else
+                    cell_segments(chosen, range_m))
     else:
         m.action = Marker.DELETE
     out.append(m)
     for ns, angles in ((NS_VSI, vsi), (NS_ESI, esi), (NS_MSI, msi)):
-        m = _marker(stamp_ns, frames.BS_FRAME, ns, Marker.ARROW, COLOURS[ns])
+        m = _MarkerSpec(ns, Marker.ARROW, COLOURS[ns])
         if angles is not None:
-            m.scale.x, m.scale.y, m.scale.z = RAY_ARROW_M
-            m.points = _points(ray_points(angles[0], angles[1], RAY_LENGTH_M))
+            m.scale = RAY_ARROW_M
+            m.points = ray_points(angles[0], angles[1], RAY_LENGTH_M)
         else:
             m.action = Marker.DELETE
         out.append(m)
-    m = _marker(stamp_ns, frames.BS_FRAME, NS_ESI_RANGE, Marker.SPHERE, COLOURS[NS_ESI_RANGE])
+    m = _MarkerSpec(NS_ESI_RANGE, Marker.SPHERE, COLOURS[NS_ESI_RANGE])
     if esi is not None and esi[2] > 0:
-        m.scale.x = m.scale.y = m.scale.z = ESI_POINT_M
-        p = frames.bs_polar_to_enu(esi[0], esi[1], esi[2])
-        m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(c) for c in p)
+        m.scale = (ESI_POINT_M, ESI_POINT_M, ESI_POINT_M)
+        m.position = tuple(float(c) for c in frames.bs_polar_to_enu(esi[0], esi[1], esi[2]))
     else:
         m.action = Marker.DELETE
     out.append(m)
-    m = _marker(stamp_ns, frames.BS_FRAME, NS_LABEL, Marker.TEXT_VIEW_FACING, COLOURS[NS_LABEL])
-    m.scale.z = LABEL_HEIGHT_M
-    m.pose.position.z = -LABEL_HEIGHT_M
+    m = _MarkerSpec(NS_LABEL, Marker.TEXT_VIEW_FACING, COLOURS[NS_LABEL])
+    m.scale = (0.0, 0.0, LABEL_HEIGHT_M)
+    m.position = (0.0, 0.0, -LABEL_HEIGHT_M)
     m.text = label
     if not label:
         m.action = Marker.DELETE
     out.append(m)
-    return MarkerArray(markers=out)
+    return out
+
+
+class _CdrWriter:
+    """Plain little-endian CDR (XCDR1) into a bytearray; alignment relative to the byte after the 4-byte
+    encapsulation header, as Fast-CDR aligns (module :func:`tf_message_cdr`)."""
+
+    __slots__ = ("buf",)
+
+    def __init__(self):
+        self.buf = bytearray()
+
+    def align(self, n: int) -> None:
+        pad = -len(self.buf) % n
+        if pad:
+            self.buf.extend(b"\x00" * pad)
+
+    def u32(self, v: int) -> None:
+        self.align(4)
+        self.buf.extend(_U32.pack(v))
+
+    def string(self, s: str) -> None:
+        raw = s.encode("utf-8")
+        self.align(4)
+        self.buf.extend(_U32.pack(len(raw) + 1))
+        self.buf.extend(raw)
+        self.buf.append(0)
+
+    def bytes(self) -> bytes:
+        return CDR_LE_HEADER + bytes(self.buf)
+
+
+_U32 = struct.Struct("<I")
+_I32X3 = struct.Struct("<3i")
+_STAMP = struct.Struct("<iI")
+_STAMP_WIRE = struct.Struct("<II")
+_POSE_SCALE = struct.Struct("<10d")
+_RGBA_LIFETIME_LOCKED = struct.Struct("<4fiI?")
+#: ``colors`` (empty), ``texture_resource`` (""), ``texture`` (CompressedImage: stamp 0, frame_id "", format "",
+#: data empty) and ``uv_coordinates`` (empty) of a Marker: 4-byte items, so their bytes do not depend on alignment.
+_MARKER_MIDDLE = (_U32.pack(0) + _U32.pack(1) + b"\x00\x00\x00\x00" + _STAMP.pack(0, 0) + _U32.pack(1)
+                  + b"\x00\x00\x00\x00" + _U32.pack(1) + b"\x00\x00\x00\x00" + _U32.pack(0) + _U32.pack(0))
+
+
+def _marker_cdr(w: _CdrWriter, sec: int, nanosec: int, frame_id: str, spec: _MarkerSpec) -> None:
+    """One ``visualization_msgs/Marker`` of :func:`_marker` + ``spec`` (field order of Marker.msg)."""
+    w.align(4)
+    w.buf.extend(_STAMP_WIRE.pack(sec, nanosec))  # convert.stamp_parts
+    w.string(frame_id)
+    w.string(spec.ns)
+    w.align(4)
+    w.buf.extend(_I32X3.pack(0, spec.kind, spec.action))
+    w.align(8)
+    w.buf.extend(_POSE_SCALE.pack(*spec.position, 0.0, 0.0, 0.0, 1.0, *spec.scale))
+    r, g, b, a = (float(c) for c in spec.rgba)
+    w.buf.extend(_RGBA_LIFETIME_LOCKED.pack(r, g, b, a, 0, 0, False))
+    pts = spec.points
+    if isinstance(pts, tuple):  # (count, float64 bytes) of cached cells
+        n, raw = pts
+    else:
+        n = 0 if pts is None else len(pts)
+        raw = b"" if pts is None else np.ascontiguousarray(pts, dtype="<f8").tobytes()
+    w.u32(n)
+    if n:
+        w.align(8)
+        w.buf.extend(raw)
+    w.align(4)
+    w.buf.extend(_MARKER_MIDDLE)
+    w.string(spec.text)
+    w.string("")  # mesh_resource
+    w.string("")  # mesh_file.filename
+    w.u32(0)  # mesh_file.data
+    w.buf.append(0)  # mesh_use_embedded_materials
 
 
 def marker_segments(marker) -> np.ndarray:
