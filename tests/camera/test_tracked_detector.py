@@ -142,3 +142,32 @@ def test_the_tracker_follows_a_uav_out_of_the_frame(detector, sequence):
     tracker._prev, tracker._last = (t0.stamp_ns - 33_000_000, w - 50.0, h / 2), (t0.stamp_ns, w + 400.0, h / 2)
     tracker.detect(rgb, t1.stamp_ns)  # no exception; falls back to the full detection if stage 2 sees no UAV
     assert tracker.counts["tracked"] + tracker.counts["full"] == 1
+
+
+def test_the_folded_tracked_pass_equals_the_unfolded_one_to_float_rounding(detector, sequence):
+    """``TwoStageDetector.fold_tracked_pass`` (``Detector(fold_tracked=True)``, camera_node's ``track.fold_bn``): the
+    same score and box as the unfolded modules; the default Detector keeps the unfolded pass."""
+    from ccisac_camera.detector.model import TwoStageDetector
+
+    scene, seq = sequence
+    assert "_tracked_refine" not in detector.model.__dict__  # off by default: the offline figures bit for bit
+    fast = TwoStageDetector()
+    fast.load_state_dict(detector.model.state_dict())
+    fast.eval()
+    fast.fold_tracked_pass()
+    eager = TwoStageDetector()
+    eager.load_state_dict(detector.model.state_dict())
+    eager.eval()
+    assert "_tracked_refine" in fast.__dict__ and "_tracked_refine" not in eager.__dict__
+    for truth, rgb in seq[::6]:
+        gt = gt_box_px(truth, scene.camera.width_px, scene.camera.height_px)
+        for dx in (0.0, 9.0, -30.0):
+            cx, cy = (gt[0] + gt[2]) / 2 + dx, (gt[1] + gt[3]) / 2
+            s_fast, b_fast = fast.detect_at(rgb, cx, cy)
+            s_ref, b_ref = eager.detect_at(rgb, cx, cy)
+            assert s_fast == pytest.approx(s_ref, abs=1e-5)
+            assert np.allclose(b_fast, b_ref, atol=1e-3)
+    eager.fold_tracked_pass()
+    assert "_tracked_refine" in eager.__dict__ and not any("_tracked_refine" in k for k in eager.state_dict())
+    eager.train()  # new weights may follow: the folded copy is dropped
+    assert "_tracked_refine" not in eager.__dict__

@@ -89,6 +89,13 @@ NODE_PARAMS = (
           "the predicted centre while the UAV is held (1 = full detection on every frame)", lo=1, hi=10_000),
     Param("track.passes", "stage-2 passes of a tracked frame", lo=1, hi=4),
     Param("track.max_gap_s", "a track older than this is not followed [s]", lo=1e-3, hi=10.0),
+    Param("track.background", "true: full detections on a worker thread beside the tracked pass, merged "
+          "track.merge_after frames later (no frame waits for one); false: in the frame that needs one"),
+    Param("track.fold_bn", "true: the tracked pass on stage 2 with batch norm folded into its convolutions "
+          "(faster; equal to float rounding, not bit for bit)"),
+    Param("track.search_every", "with no track held, a full detection at most every n frames", lo=1, hi=10_000),
+    Param("track.merge_after", "a background full detection is merged at the start of the n-th frame after its "
+          "own, waiting there if it has not landed", lo=1, hi=100),
     Param("publish_image", "full frames on the graph", choices=("none", "compressed", "raw")),
     Param("image_every_n", "publish every n-th full frame", lo=1, hi=10_000, dynamic=True),
     Param("jpeg_quality", "JPEG quality of compressed frames", lo=1, hi=100, dynamic=True),
@@ -300,6 +307,7 @@ class CameraNode(Node):
     def destroy_node(self):
         if self._images is not None:
             self._images.close()
+        self.detector.close()  # the background full detection's worker
         if not self.rendered:
             self.player.close()
         return super().destroy_node()

@@ -100,17 +100,20 @@ def build_detector(params: dict):
     a full detection on every frame)."""
     from .detector.infer import Detector, TrackedDetector
 
-    if not isinstance(params["flips"], bool):
-        raise ValueError(f"parameter 'flips': expected true or false, got {params['flips']!r}")
+    for key in ("flips", "track.background", "track.fold_bn"):
+        if not isinstance(params[key], bool):
+            raise ValueError(f"parameter '{key}': expected true or false, got {params[key]!r}")
     threshold = float(params["score_threshold"])
     if params["backend"] == "onnx":
         from .detector.onnx_backend import OnnxDetector
 
         return TrackedDetector(OnnxDetector.from_params(params, threshold), full_every=1)
     return TrackedDetector(
-        Detector(params["weights"] or None, threshold, int(params["top_k"]), num_threads=1, flips=params["flips"]),
+        Detector(params["weights"] or None, threshold, int(params["top_k"]), num_threads=1, flips=params["flips"],
+                 fold_tracked=params["track.fold_bn"]),
         full_every=int(params["track.full_every"]), passes=int(params["track.passes"]),
-        max_gap_s=float(params["track.max_gap_s"]),
+        max_gap_s=float(params["track.max_gap_s"]), search_every=int(params["track.search_every"]),
+        background=params["track.background"], merge_after=int(params["track.merge_after"]),
     )
 
 

@@ -21,6 +21,12 @@ camera_node:
     track.full_every: 10         # full detection at least every 10 frames (3 Hz at 30 fps); 1 = every frame
     track.passes: 1              # stage-2 passes of a tracked frame (the patch is already near the centre)
     track.max_gap_s: 0.2         # a track older than this (6 frames at 30 fps) is not followed
+    # the real-time policy (docs/camera.md, "The full detection off the critical path"; off by default: the offline
+    # figures keep the synchronous detector bit for bit; config/realtime.yaml of ccisac_bringup turns it on)
+    track.background: false      # true: full detections on a worker thread, merged track.merge_after frames later: no frame waits for one
+    track.search_every: 1        # with no track held, a full detection at most every n-th frame (realtime: 3)
+    track.merge_after: 2         # a background full detection is merged at the start of the 2nd frame after its own (waits there if late)
+    track.fold_bn: false         # true: the tracked pass with batch norm folded (faster; equal to float rounding only)
     publish_image: compressed    # none | compressed | raw; JPEG keeps MCAP logs usable (~60 KB/frame)
     image_every_n: 1             # publish every n-th full frame
     jpeg_quality: 85

@@ -27,6 +27,8 @@ explicit "no detection".
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import torch
 from torch import nn
@@ -267,7 +269,28 @@ class TwoStageDetector(nn.Module):
         box = self.refine.dense_box([m[i:i + 1] for m in maps])["box"][0]
         return self._regress(rgb, ccx, ccy, float(scores[i]), box, refine_passes, flips)
 
-    @torch.no_grad()
+    def fold_tracked_pass(self) -> None:
+        """Give the first stage-2 pass of :meth:`detect_at` (one patch) a copy of stage 2 with each batch norm
+        folded into the convolution before it (``torch.nn.utils.fusion.fuse_conv_bn_eval``: 7 fewer layers per
+        pass). Its outputs equal the unfolded ones to float rounding (~1e-6;
+        ``tests/camera/test_tracked_detector.py``); the full detection keeps the unfolded modules. Call it
+        once the weights are loaded (``infer.Detector`` does); :meth:`train` drops the copy (new weights may
+        follow). Kept outside the module's state (no state_dict key)."""
+        self.eval()
+        folded = copy.deepcopy(self.refine)
+        for block in folded.modules():
+            if (isinstance(block, nn.Sequential) and len(block) == 3 and isinstance(block[0], nn.Conv2d)
+                    and isinstance(block[1], nn.BatchNorm2d)):
+                block[0] = torch.nn.utils.fusion.fuse_conv_bn_eval(block[0], block[1])
+                block[1] = nn.Identity()
+        self.__dict__["_tracked_refine"] = folded.eval()
+
+    def train(self, mode: bool = True):
+        if mode:
+            self.__dict__.pop("_tracked_refine", None)
+        return super().train(mode)
+
+    @torch.inference_mode()
     def detect_at(self, rgb: np.ndarray, cx: float, cy: float, refine_passes: int = 1,
                   flips: bool = RECENTRED_FLIPS):
         """Stage 2 only, on the patch centred on a prior centre ``(cx, cy)`` [px] (a track's prediction;
@@ -278,12 +301,15 @@ class TwoStageDetector(nn.Module):
         as there; with one pass, one patch and no flips). Several times cheaper than a full detection
         (bench/results.json: ``detect_tracked`` vs ``detect``).
         """
-        self.eval()
+        refine = self.__dict__.get("_tracked_refine", self.refine)  # the folded copy (fold_tracked_pass)
+        if refine is self.refine or refine_passes > 1:  # the copy is always in eval mode (0.2 ms less a pass)
+            self.eval()
         h, w = rgb.shape[:2]
         # a prediction can leave the frame (a UAV flying out): the patch stays centred on the frame
         ccx, ccy = float(round(min(max(cx, 0.0), w - 1.0))), float(round(min(max(cy, 0.0), h - 1.0)))
-        score_logit, maps = self.refine.score_and_maps(self._patch_tensor(rgb, ccx, ccy))
-        box = self.refine.dense_box(maps)["box"][0]
+        patch = self._patch_tensor(rgb, ccx, ccy)
+        score_logit, maps = refine.score_and_maps(patch)
+        box = refine.dense_box(maps)["box"][0]
         return self._regress(rgb, ccx, ccy, float(torch.sigmoid(score_logit[0])), box, refine_passes, flips)
 
     def _patch_tensor(self, rgb: np.ndarray, cx: float, cy: float) -> torch.Tensor:
