@@ -13,7 +13,12 @@ Writes ``bench/results.json``:
   diffusive search of 25 beams + hierarchical fallback at s = 6, UAV not found), mcap_write.
   OpenCV runs on one thread, as in camera_node and scene_node (docs/perf.md);
 * ``e2e`` -> fps30 / fps60 -> {p50_ms, p99_ms, max_ms, dropped_frames, camera_dropped,
-  peak_rss_mb_total, cpu_s per node} from a run of the whole graph as processes;
+  peak_rss_mb_total, cpu_s per node, cpu_ms_per_frame, cpu_ms_per_frame_total} from a run of the whole graph as
+  processes; ``cpu_ms_per_frame`` [ms] is each process's CPU time (``summary.json`` ``node_resources`` cpu_s,
+  from /proc: user + system, every thread) per frame of the flight (``frames``), keyed like ``node_resources``:
+  by node for a process of one node, by host for a process of several (``--layout hosts``, its ``nodes`` listed
+  in ``layout``): CPU is measured per process, the nodes of one process share its executor thread;
+* ``cpu_ms_per_frame`` -> node -> [ms]: the fps30 run's, at the top level (the figure of docs/perf.md);
 * ``machine``: cores and CPU model.
 
 Timings on a shared machine are noisy: each stage is measured over many calls and the
@@ -165,12 +170,15 @@ def stage_timings(n: int) -> dict:
     return out
 
 
-def e2e(fps: float, seconds: float, out_dir: Path, extra_args: tuple[str, ...] = (), name: str | None = None) -> dict:
-    """One run of the whole graph as processes (``ccisac-launch``; ``extra_args`` passed on)."""
+def e2e(fps: float, seconds: float, out_dir: Path, extra_args: tuple[str, ...] = (), name: str | None = None,
+        timeout_s: float | None = None) -> dict:
+    """One run of the whole graph as processes (``ccisac-launch``; ``extra_args`` passed on), bounded by
+    ``timeout_s`` [s] of host time (None: the flight plus 120 s; a lockstep flight may take longer than its own
+    length on a loaded host)."""
     run = out_dir / (name or f"fps{int(fps)}")
     cmd = [sys.executable, "-m", "ccisac_bringup.launcher", "--duration", str(seconds), "--fps", str(fps),
            "--out", str(run), *extra_args]
-    subprocess.run(cmd, check=False, capture_output=True, timeout=seconds + 120)
+    subprocess.run(cmd, check=False, capture_output=True, timeout=seconds + 120 if timeout_s is None else timeout_s)
     s = json.loads((run / "summary.json").read_text())
     from ccisac_msgs_py import mcap_io, topics
 
@@ -181,13 +189,24 @@ def e2e(fps: float, seconds: float, out_dir: Path, extra_args: tuple[str, ...] =
                 camera.update({kv.key: kv.value for kv in st.values})  # the last report holds the totals
     camera_dropped = int(float(camera.get("dropped_frames", 0)))
     res = s.get("node_resources", {})
+    per_frame = cpu_ms_per_frame(res, s["frames"])
     return {
         "p50_ms": s["latency_ms"]["p50"], "p99_ms": s["latency_ms"]["p99"], "max_ms": s["latency_ms"]["max"],
         "frames": s["frames"], "dropped_frames": s["dropped_frames"], "camera_dropped": camera_dropped,
         "detections": s["detections"], "peak_rss_mb_total": round(sum(r["peak_rss_mb"] for r in res.values()), 1),
-        "nodes": res, "exit_codes": s["node_exit_codes"],
+        "nodes": res, "exit_codes": s["node_exit_codes"], "layout": s.get("layout"),
+        "cpu_ms_per_frame": per_frame,
+        "cpu_ms_per_frame_total": None if not per_frame else round(sum(per_frame.values()), 2),
         "camera": {k: v for k, v in camera.items() if k.startswith(("detect_", "latency_ms.", "published"))},
     }
+
+
+def cpu_ms_per_frame(resources: dict[str, dict], frames: int) -> dict[str, float]:
+    """CPU [ms] per frame of each process of ``summary.json``'s ``node_resources`` (cpu_s over ``frames``); {} when
+    the run had no frames or no resources (a failed run)."""
+    if not frames:
+        return {}
+    return {n: round(1e3 * float(r["cpu_s"]) / frames, 2) for n, r in resources.items() if r.get("cpu_s") is not None}
 
 
 def offline(workers: int = 1, cases: tuple[str, ...] = ()) -> dict:
@@ -242,11 +261,14 @@ def main(argv=None) -> int:
                 print(f"e2e {fps:.0f} fps: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms (budget {budget:.1f}), "
                       f"max {r['max_ms']:.1f} ms, dropped {r['dropped_frames']} slots / {r['camera_dropped']} camera "
                       f"frames of {r['frames']}, peak RSS {r['peak_rss_mb_total']:.0f} MB (budget 2048)")
+                print(f"  CPU per frame {r['cpu_ms_per_frame_total']} ms (one core: {budget:.1f}): "
+                      + ", ".join(f"{n} {v:.1f}" for n, v in r["cpu_ms_per_frame"].items()))
     # a part not measured this time (--skip-e2e, no --offline) is carried over from the previous results file,
     # marked as such, so that the file always holds every figure
     prev = json.loads(args.out.read_text()) if args.out.is_file() else {}
     if args.skip_e2e and prev.get("e2e"):
         results["e2e"] = {**prev["e2e"], "carried_over": True}
+    results["cpu_ms_per_frame"] = results["e2e"].get("fps30", {}).get("cpu_ms_per_frame")
     results["offline_x_realtime"] = None
     if not args.offline and prev.get("offline"):
         results["offline_x_realtime"] = prev.get("offline_x_realtime")

@@ -319,10 +319,12 @@ def test_the_summary_of_a_run_without_a_recording(tmp_path):
                                   escalated={"bs_node": "SIGTERM"}, kills=[{"node": "bs_node", "kill_s": 2.0,
                                                                             "respawn_s": None}], t0_ns=5)
     params = graph.build_params(None, {"level": 6}, tmp_path, graph.select_graph("bs_node,recorder_node"))
-    bad, unclean = cli.write_summary(tmp_path, result, params, ["kill=bs_node@2"], 1.5)
+    layout = {"name": "per-node", "executor": "single", "processes": {"bs_node": ["bs_node"]}}
+    bad, unclean = cli.write_summary(tmp_path, result, params, ["kill=bs_node@2"], 1.5, layout)
     assert bad == {} and unclean == {"bs_node": {"exit_code": 0, "escalated_to": "SIGTERM"}}
     s = json.loads((tmp_path / "summary.json").read_text())
     assert list(s) == ["node_exit_codes", "respawns", "wall_s", "mcap", "node_resources", "faults", "level",
-                       "method", "snr_db", "unclean_stops"]
+                       "method", "snr_db", "layout", "unclean_stops"]
+    assert s["layout"] == layout
     assert s["node_resources"]["bs_node"]["peak_rss_mb"] is None and s["level"] == 6
     assert s["faults"] == {"flags": ["kill=bs_node@2"], "kills": result.kills, "t0_ns": 5}

@@ -24,6 +24,13 @@
   node (re-armed, never cancelled) on that same clock, so it follows ``/clock`` under simulated time;
   :func:`steady_clock` for the timers that are about the host, not the physics (diagnostics, the
   recorder's flush, the lockstep watchdog).
+* Executors (docs/graph.md, "Process layout and executors"): :func:`make_executor` builds the executor a
+  node process spins on, by name (:data:`EXECUTORS`: ``single``, rclpy's SingleThreadedExecutor, the
+  default; ``multi``, MultiThreadedExecutor; ``events``, rclpy.experimental.EventsExecutor), chosen for
+  every node process in one place, the environment variable :data:`EXECUTOR_ENV` (ccisac-launch
+  ``--executor`` sets it): :func:`executor_name`.
+* :func:`run_nodes`: several nodes of one process (a container, ``ccisac_bringup.container``) on one
+  executor, with the life cycle of :func:`run_node`.
 * :func:`run_node`: init, construct, spin, clean shutdown on SIGINT/SIGTERM; SIGUSR1 writes
   every thread's Python stack to stderr (the node's log), so a node that does not stop can be
   asked where it is (ccisac-launch does so before it escalates), and a teardown that hangs ends
@@ -79,6 +86,17 @@ SUPERVISOR_FD_ENV = "CCISAC_SUPERVISOR_FD"
 SUPERVISOR_PID_ENV = "CCISAC_SUPERVISOR_PID"
 #: ``prctl`` option that makes the kernel send a signal when the parent dies (linux/prctl.h).
 PR_SET_PDEATHSIG = 1
+#: Environment variable naming the executor every node process spins on (one of :data:`EXECUTORS`; unset or
+#: empty: :data:`DEFAULT_EXECUTOR`). ccisac-launch ``--executor`` sets it for the processes it starts.
+EXECUTOR_ENV = "CCISAC_EXECUTOR"
+#: The executors a node process can spin on (docs/graph.md, "Process layout and executors"): name -> rclpy class.
+EXECUTORS = {
+    "single": "rclpy.executors.SingleThreadedExecutor",
+    "multi": "rclpy.executors.MultiThreadedExecutor",
+    "events": "rclpy.experimental.EventsExecutor",
+}
+#: The executor of a node process unless :data:`EXECUTOR_ENV` names another (what ``rclpy.spin`` uses).
+DEFAULT_EXECUTOR = "single"
 
 
 def load_defaults(path: str | Path, node_name: str) -> dict:
@@ -369,6 +387,120 @@ def watch_supervisor(on_gone: Callable[[str], None], environ=None) -> threading.
     return thread
 
 
+def executor_name(environ=None) -> str:
+    """The executor named by :data:`EXECUTOR_ENV` in ``environ`` (default ``os.environ``), :data:`DEFAULT_EXECUTOR`
+    when unset or empty; ``ValueError`` naming the variable and the choices for anything else."""
+    env = os.environ if environ is None else environ
+    name = env.get(EXECUTOR_ENV, "").strip() or DEFAULT_EXECUTOR
+    if name not in EXECUTORS:
+        raise ValueError(f"{EXECUTOR_ENV}={name!r}: expected one of {sorted(EXECUTORS)}")
+    return name
+
+
+def make_executor(name: str, context=None, num_threads: int | None = None):
+    """A new rclpy executor of kind ``name`` (:data:`EXECUTORS`) on ``context`` (None: the default context);
+    ``num_threads`` only for ``multi`` (None: rclpy's default). ``ValueError`` for an unknown name."""
+    if name not in EXECUTORS:
+        raise ValueError(f"executor {name!r}: expected one of {sorted(EXECUTORS)}")
+    if name == "events":
+        from rclpy.experimental import EventsExecutor
+
+        return EventsExecutor(context=context)
+    from rclpy import executors
+
+    if name == "multi":
+        return _exiting_multi_threaded(executors.MultiThreadedExecutor)(num_threads=num_threads, context=context)
+    return executors.SingleThreadedExecutor(context=context)
+
+
+class _ExitingPool:
+    """The worker pool of a MultiThreadedExecutor that hands a callback's ``SystemExit`` to ``on_exit`` (a
+    BaseException raised in a worker thread is otherwise lost: rclpy's Task keeps only ``Exception``)."""
+
+    def __init__(self, pool, on_exit: Callable[[SystemExit], None]):
+        self._pool, self._on_exit = pool, on_exit
+
+    def _run(self, fn, *args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except SystemExit as exc:
+            self._on_exit(exc)
+
+    def submit(self, fn, *args, **kwargs):
+        return self._pool.submit(self._run, fn, *args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._pool, name)
+
+
+def _exiting_multi_threaded(base):
+    """``base`` (rclpy's MultiThreadedExecutor) whose spin ends with the ``SystemExit`` a callback raised, re-raised
+    on the spinning thread, as the single-threaded executor does (scene_node ends its process at the flight's end:
+    under the plain MultiThreadedExecutor that exit was lost and the process spun on)."""
+
+    class ExitingMultiThreadedExecutor(base):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            self._exit: SystemExit | None = None
+            self._executor = _ExitingPool(self._executor, self._callback_exit)
+
+        def _callback_exit(self, exc: SystemExit) -> None:
+            if self._exit is None:
+                self._exit = exc
+            self.wake()
+
+        def spin_once(self, timeout_sec: float | None = None) -> None:
+            if self._exit is not None:
+                raise self._exit
+            super().spin_once(timeout_sec)
+            if self._exit is not None:
+                raise self._exit
+
+    return ExitingMultiThreadedExecutor
+
+
+#: Longest wait [s] of one ``spin_once`` of the events executor in :func:`spin`: the loop's re-check of the context
+#: (a shutdown wakes it at once: ``context.on_shutdown(executor.wake)``).
+EVENTS_SPIN_ONCE_S = 1.0
+
+
+def takes_message_info(node) -> bool:
+    """Whether a subscription of ``node`` has a callback that takes the message's info (``(msg, info)``, the
+    recorder's receive stamps), which the events executor of this rclpy (7.1.6) cannot call (``SystemError: null
+    argument to internal routine`` from its ``spin_once``)."""
+    from rclpy.subscription import Subscription
+
+    return any(getattr(sub, "_callback_type", None) == Subscription.CallbackType.WithMessageInfo
+               for sub in getattr(node, "subscriptions", ()))
+
+
+def usable_executor(name: str, nodes: Sequence) -> tuple[str, str | None]:
+    """The executor ``nodes`` can spin on when ``name`` is asked for, and why it differs (None: it does not):
+    ``events`` falls back to ``single`` where a node's subscription takes the message info
+    (:func:`takes_message_info`)."""
+    if name == "events":
+        needing = [n.get_name() for n in nodes if takes_message_info(n)]
+        if needing:
+            return "single", (f"the events executor cannot pass the message info that {', '.join(needing)} "
+                              f"subscribes with; spinning on the single-threaded executor")
+    return name, None
+
+
+def spin(executor, name: str) -> None:
+    """Spin ``executor`` (made by :func:`make_executor` as ``name``) until its context shuts down. The events
+    executor is spun by ``spin_once`` in a loop: its ``spin()`` in this rclpy (7.1.6) never ran a callback and
+    held the GIL (docs/graph.md, "Process layout and executors"); ``spin_once`` runs them, and returns on
+    shutdown (``ExternalShutdownException``)."""
+    if name != "events":
+        executor.spin()
+        return
+    import rclpy
+
+    context = getattr(executor, "context", None) or rclpy.get_default_context()
+    while context.ok():
+        executor.spin_once(timeout_sec=EVENTS_SPIN_ONCE_S)
+
+
 def _stopper(stop_requested: threading.Event, spun_out: threading.Event) -> None:
     """The one thread that shuts rclpy down on a stop request (SIGTERM, the supervisor gone), while spinning."""
     import rclpy
@@ -385,8 +517,20 @@ def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, 
     during construction prints ``<name>: <error>`` and returns 2. Stopping (docs/reliability.md,
     "Stopping"): final diagnostics, the node's ``close()``, then teardown bounded by
     ``TEARDOWN_TIMEOUT_S``; ``STACK_DUMP_SIGNAL`` dumps the stacks at any time. Started by a supervisor
-    (:func:`watch_supervisor`), the node stops the same way when the supervisor dies.
+    (:func:`watch_supervisor`), the node stops the same way when the supervisor dies. The executor:
+    :func:`executor_name` (:data:`EXECUTOR_ENV`).
     """
+    return run_nodes([factory], argv, name=name)
+
+
+def run_nodes(factories: Sequence[Callable[..., object]], argv: Sequence[str] | None = None, *,
+              name: str = "node", executor: str | None = None) -> int:
+    """:func:`run_node` for several nodes in one process, all on one executor (``executor``, None:
+    :func:`executor_name`): built in the order of ``factories`` (each gets the command line without ROS
+    arguments; a :class:`ParameterError` of any one: ``<name>: <error>`` and 2, the ones built before destroyed),
+    spun together; at the stop each node's final diagnostics and ``close()`` in reverse order, then teardown. A
+    callback that raises ``SystemExit`` (scene_node at the end of the flight) ends the spin of every node of the
+    process; the exception propagates after the stop, as from :func:`run_node`."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
     from rclpy.impl.implementation_singleton import rclpy_implementation
@@ -394,13 +538,21 @@ def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, 
     RCLError = rclpy_implementation.RCLError
 
     argv = list(sys.argv if argv is None else argv)
+    try:
+        kind = executor_name() if executor is None else executor
+    except ValueError as exc:
+        print(f"{name}: {exc}", file=sys.stderr)
+        return 2
     faulthandler.register(STACK_DUMP_SIGNAL, all_threads=True)
     rclpy.init(args=argv)
-    node = None
+    nodes: list = []
+    ex = None
     stop_requested, spun_out = threading.Event(), threading.Event()
     try:
+        rest = rclpy.utilities.remove_ros_args(argv)[1:]
         try:
-            node = factory(rclpy.utilities.remove_ros_args(argv)[1:])
+            for factory in factories:
+                nodes.append(factory(rest))
         except ParameterError as exc:
             print(f"{name}: invalid configuration: {exc}", file=sys.stderr)
             return 2
@@ -422,32 +574,50 @@ def run_node(factory: Callable[..., object], argv: Sequence[str] | None = None, 
 
         threading.Thread(target=_stopper, args=(stop_requested, spun_out), name="stopper", daemon=True).start()
         watch_supervisor(supervisor_gone)
+        kind, why = usable_executor(kind, nodes)
+        if why:
+            print(f"{name}: {why}", file=sys.stderr, flush=True)
+        if kind == DEFAULT_EXECUTOR and len(nodes) == 1:
+            spin_one = rclpy.spin  # one node, the default: rclpy's own spin (its global single-threaded executor)
+        else:
+            ex = make_executor(kind, num_threads=max(2, len(nodes)) if kind == "multi" else None)
+            for node in nodes:
+                ex.add_node(node)
         try:
-            rclpy.spin(node)
+            if ex is None:
+                spin_one(nodes[0])
+            else:
+                spin(ex, kind)
         except (KeyboardInterrupt, ExternalShutdownException):
             pass
         except RCLError:
             # A signal's shutdown can land between the executor's check of the context and its next
             # rcl call ("failed to initialize wait set: the given context is not valid"): a clean stop.
-            if node.context.ok():
+            if rclpy.ok():
                 raise
         return 0
     finally:
         spun_out.set()  # the stopper thread ends without a shutdown of its own: the one below follows
         stop_requested.set()
-        if node is not None:
+        for node in reversed(nodes):
             diag = getattr(node, "diag", None)
             if isinstance(diag, Diagnostics):  # the final counters, so a recording has them all
                 try:
                     diag.publish()
                 except Exception:  # noqa: BLE001 - the context may already be shutting down
                     pass
+        for node in reversed(nodes):
             close = getattr(node, "close", None)
             if callable(close):
                 close()  # the node's own last work (the recorder finishes its file): never cut short
         # From here on only rcl/DDS teardown and interpreter exit remain; bounded, with the stacks in the log.
         faulthandler.dump_traceback_later(TEARDOWN_TIMEOUT_S, exit=True)
-        if node is not None:
+        if ex is not None:
+            try:
+                ex.shutdown(timeout_sec=1.0)
+            except Exception:  # noqa: BLE001 - the context may already be shut down
+                pass
+        for node in reversed(nodes):
             node.destroy_node()
         rclpy.try_shutdown()
 

@@ -2,7 +2,8 @@
 
     ccisac-launch [--config FILE] [--duration S] [--seed N] [--snr-db X] [--level S] [--method M]
                   [--fps F] [--latency-ms L] [--clock wall|lockstep] [--out DIR] [--respawn]
-                  [--single-process] [--nodes NODE,...] [--fault KIND=VALUE ...] [--foxglove]
+                  [--layout per-node|hosts|single] [--executor single|multi|events] [--single-process]
+                  [--nodes NODE,...] [--fault KIND=VALUE ...] [--foxglove]
 
 1. Writes ``DIR/params.yaml``: every node's parameter overrides (the ``--config`` file, a
    ROS parameter YAML with sections per node, then the flags and ``--fault``) and starts each node of
@@ -34,8 +35,18 @@ scene_node is restarted (the frames it misses are given up by the watchdog); sce
 run (a new one would start the clock over). ``--latency-ms`` sets bs_node's processing latency L of the
 echo physics (``latency_ms``; -1 measures it on the node clock, which is 0 under lockstep).
 
-``--single-process`` runs all nodes in this process on one multi-threaded executor
-(each node module exposes ``NODE_CLASS``), which is convenient for profiling.
+``--layout`` (docs/graph.md, "Process layout and executors"): ``per-node`` (the default) starts one process per
+node; ``hosts`` one process per host of :data:`.graph.HOSTS` (camera host: camera_node + scene_node; BS host:
+bs_node + v2eda_node; the recorder and any other node alone), its nodes on one executor
+(``ccisac_bringup.container``); ``single`` (``--single-process``) runs all nodes in this process on one executor
+(each node module exposes ``NODE_CLASS``, multi-threaded unless ``--executor`` says otherwise), which is
+convenient for profiling. Under ``hosts`` ``summary.json``'s ``node_exit_codes``, ``respawns`` and
+``unclean_stops`` stay per node (each node of a process gets its process's), ``node_resources`` is per process
+(a container's entry keyed by its host, with its ``nodes``), ``layout`` names the processes; ``--respawn``
+restarts a whole process (never the one of the recorder or, under lockstep, of scene_node) and ``--fault
+kill=NODE@T`` is refused for a node that shares its process. ``--executor`` (``single``, ``multi``, ``events``:
+``ccisac_msgs_py.node_runtime.EXECUTORS``) sets the executor of every node process (``CCISAC_EXECUTOR``; default
+single-threaded).
 
 Fault injection (docs/reliability.md): ``--fault KIND=VALUE`` (repeatable) sets the fault
 parameters of the nodes (:data:`.fault_flags.FAULT_FLAGS`), e.g. ``--fault camera-blackout=2:4
@@ -61,6 +72,7 @@ import time
 from pathlib import Path
 
 from ccisac_msgs_py import cli
+from ccisac_msgs_py.node_runtime import DEFAULT_EXECUTOR, EXECUTORS, executor_name
 from ccisac_msgs_py.summary import json_safe, summarise
 from ccisac_msgs_py.types import LEVEL_MAX, LEVEL_MIN, Method
 
@@ -68,20 +80,26 @@ from . import fault_flags
 from .graph import (
     CLOCKS,
     DEFAULT_CLOCK,
+    DEFAULT_LAYOUT,
     FLAG_PARAMS,
+    LAYOUTS,
     LOCKSTEP_NO_RESPAWN,
     NodeSpec,
     build_params,
     check_executable,
     is_lockstep,
     lockstep_bound_s,
+    processes,
     select_graph,
     summary_params,
     with_foxglove,
     write_params_file,
 )
-from .supervisor import RunResult, run_processes, run_single_process, run_verdict
+from .supervisor import SINGLE_PROCESS_EXECUTOR, RunResult, run_processes, run_single_process, run_verdict
 from .validate import validate_run
+
+#: The process of ``--layout single`` in ``summary.json`` (``layout``, ``node_resources``): the launcher's own.
+SINGLE_PROCESS_NAME = "ccisac-launch"
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -102,7 +120,14 @@ def build_parser() -> argparse.ArgumentParser:
                         "(no drops, repeatable; docs/graph.md, Clocks)")
     parser.add_argument("--out", type=Path, default=Path("runs/latest"), help="output directory")
     parser.add_argument("--respawn", action="store_true", help="restart nodes that die")
-    parser.add_argument("--single-process", action="store_true", help="all nodes in this process")
+    parser.add_argument("--layout", choices=LAYOUTS, default=None,
+                        help=f"processes of the run: per-node (one per node), hosts (camera host, BS host, recorder: "
+                        f"several nodes on one executor per process), single (all in this process); default "
+                        f"{DEFAULT_LAYOUT} (docs/graph.md, Process layout and executors)")
+    parser.add_argument("--executor", choices=sorted(EXECUTORS), default=None,
+                        help=f"executor of every node process (default {DEFAULT_EXECUTOR}; "
+                        f"{SINGLE_PROCESS_EXECUTOR} under --layout single)")
+    parser.add_argument("--single-process", action="store_true", help="all nodes in this process (--layout single)")
     parser.add_argument("--foxglove", action="store_true",
                         help="also start foxglove_bridge_node: the topics live on ws://127.0.0.1:8765 "
                              "(layout docs/foxglove/ccisac.json; docs/graph.md, Foxglove)")
@@ -116,7 +141,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def parse_args(argv) -> argparse.Namespace:
-    return build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    resolve_layout(args, parser.error)
+    return args
+
+
+def resolve_layout(args, error) -> None:
+    """``args.layout`` from ``--layout`` and ``--single-process`` (its alias for ``single``), ``args.single_process``
+    set to match; ``error(message)`` when the two disagree."""
+    if args.single_process and args.layout not in (None, "single"):
+        error(f"--single-process is --layout single; it contradicts --layout {args.layout}")
+    args.layout = "single" if args.single_process else (args.layout or DEFAULT_LAYOUT)
+    args.single_process = args.layout == "single"
 
 
 class RunLog:
@@ -160,7 +197,8 @@ def configure(args) -> tuple[tuple[NodeSpec, ...], dict[str, dict], list[fault_f
     if args.foxglove:
         graph = with_foxglove(graph)
     faults, kills = fault_flags.parse_faults(args.fault)
-    fault_flags.check_kills(kills, graph, respawn=args.respawn, single_process=args.single_process)
+    fault_flags.check_kills(kills, graph, respawn=args.respawn, single_process=args.single_process,
+                            layout=getattr(args, "layout", None) or DEFAULT_LAYOUT)
     flags = {flag: getattr(args, flag) for flag in FLAG_PARAMS}
     params = build_params(args.config, flags, args.out.resolve(), graph, faults=faults,
                           launcher_truth_subscribers=int(watches_faults(args)), clock=args.clock)
@@ -171,14 +209,38 @@ def run_graph(args, graph, params: dict, params_file: Path, kills, log) -> RunRe
     """The run itself: in this process (``--single-process``) or one process per node."""
     bound_s = lockstep_bound_s(params)  # None: the flight's own duration bounds the run
     if args.single_process:
-        return RunResult(codes=run_single_process(params, args.duration, graph, log=log, flight_bound_s=bound_s))
+        import resource
+
+        before = resource.getrusage(resource.RUSAGE_SELF)
+        codes = run_single_process(params, args.duration, graph, log=log, flight_bound_s=bound_s,
+                                   executor=args.executor)
+        after = resource.getrusage(resource.RUSAGE_SELF)
+        cpu_s = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+        # the launcher's own process holds every node: its CPU over the run (user + system, every thread) and
+        # peak RSS (ru_maxrss, KiB on Linux), as node_resources of a container (keyed by the process, its nodes)
+        resources = {SINGLE_PROCESS_NAME: {"peak_rss_mb": round(after.ru_maxrss / 1024.0, 1),
+                                           "cpu_s": round(cpu_s, 2), "nodes": [s.name for s in graph]}}
+        return RunResult(codes=codes, resources=resources)
     return run_processes(args.out.resolve(), params_file.resolve(), graph, kills, respawn=args.respawn,
                          watch_faults=watches_faults(args), duration_s=args.duration, log=log,
-                         flight_bound_s=bound_s, no_respawn=LOCKSTEP_NO_RESPAWN if is_lockstep(params) else ())
+                         flight_bound_s=bound_s, no_respawn=LOCKSTEP_NO_RESPAWN if is_lockstep(params) else (),
+                         layout=args.layout, executor=args.executor)
+
+
+def layout_summary(args, graph: tuple[NodeSpec, ...]) -> dict:
+    """``summary.json``'s ``layout``: the layout, the executor of the node processes, and each process's nodes
+    (under ``single`` the launcher's own process holds them all)."""
+    if args.single_process:
+        procs = {SINGLE_PROCESS_NAME: [s.name for s in graph]}
+        executor = args.executor or SINGLE_PROCESS_EXECUTOR
+    else:
+        procs = {p.name: list(p.node_names) for p in processes(graph, args.layout)}
+        executor = args.executor or executor_name()
+    return {"name": args.layout, "executor": executor, "processes": procs}
 
 
 def write_summary(out: Path, result: RunResult, params: dict, faults: list[str] | None,
-                  wall_s: float) -> tuple[dict, dict]:
+                  wall_s: float, layout: dict | None = None) -> tuple[dict, dict]:
     """``out/summary.json``: the recording's summary and the run's; returns :func:`run_verdict`'s
     (failures, unclean stops)."""
     summary: dict = {}
@@ -192,6 +254,8 @@ def write_summary(out: Path, result: RunResult, params: dict, faults: list[str] 
     if result.recovery is not None:  # the recorder left graph.mcap unfinished: the launcher recovered it
         summary["recovery"] = result.recovery
     summary.update(summary_params(params))
+    if layout is not None:
+        summary["layout"] = layout
     bad, unclean = run_verdict(result.codes, result.dead_at_stop, result.escalated)
     summary["unclean_stops"] = unclean
     (out / "summary.json").write_text(json.dumps(json_safe(summary), indent=2))
@@ -216,6 +280,8 @@ def check_run(args, graph: tuple[NodeSpec, ...], params: dict) -> None:
     will check them (:func:`.validate.validate_run`), and each node's executable in the ament index (not for
     ``--single-process``). ``ValueError`` / ``FileNotFoundError`` naming the node and the cause."""
     validate_run(params, graph)
+    if args.executor is None:
+        executor_name()  # a CCISAC_EXECUTOR the node processes would refuse
     if not args.single_process:
         for spec in graph:
             check_executable(spec.package, spec.name)
@@ -242,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         wall_s = time.monotonic() - t0
         try:
-            bad, unclean = write_summary(out, result, params, args.fault, wall_s)
+            bad, unclean = write_summary(out, result, params, args.fault, wall_s, layout_summary(args, graph))
         except OSError as exc:  # a full disk (docs/reliability.md, "Ways a run ends")
             print(f"ccisac-launch: cannot write {out / 'summary.json'}: {exc}; exit codes {result.codes}",
                   file=sys.stderr)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from ccisac_bs.tracker import SYNC_OFFSET_MODES
 from ccisac_msgs_py import faults
 
-from .graph import GRAPH, NodeSpec
+from .graph import GRAPH, NodeSpec, processes
 
 #: Nodes ``--fault kill=`` may not name: the flight's clock and the recording restart from scratch.
 UNKILLABLE = ("scene_node", "recorder_node")
@@ -166,12 +166,22 @@ def parse_faults(values: list[str] | None) -> tuple[dict[str, dict], list[KillFa
     return params, sorted(kills, key=lambda k: k.t_s)
 
 
-def check_kills(kills: list[KillFault], graph: tuple[NodeSpec, ...], *, respawn: bool, single_process: bool) -> None:
-    """Kills need ``--respawn`` (to recover), processes (not ``--single-process``) and their node in the graph."""
+def check_kills(kills: list[KillFault], graph: tuple[NodeSpec, ...], *, respawn: bool, single_process: bool,
+                layout: str = "per-node") -> None:
+    """Kills need ``--respawn`` (to recover), processes (not ``--single-process``), their node in the graph, and
+    under ``--layout hosts`` a node with a process of its own (a SIGKILL would take every node of a shared one)."""
     if kills and not respawn:
         raise ValueError(f"--fault kill={kills[0].node}@{kills[0].t_s:g}: needs --respawn (to recover)")
-    if kills and single_process:
+    if kills and (single_process or layout == "single"):
         raise ValueError("--fault kill=...: not with --single-process (there is no process to kill)")
     missing = sorted({k.node for k in kills} - {s.name for s in graph})
     if missing:
         raise ValueError(f"--fault kill={missing[0]}@...: {missing[0]} is not in the graph (--nodes)")
+    if kills and layout != "per-node":
+        shared = {n: p for p in processes(graph, layout) if p.shared for n in p.node_names}
+        for k in kills:
+            if k.node in shared:
+                p = shared[k.node]
+                raise ValueError(f"--fault kill={k.node}@{k.t_s:g}: under --layout {layout} {k.node} shares the "
+                                 f"process {p.name} with {', '.join(n for n in p.node_names if n != k.node)} (a "
+                                 f"SIGKILL would take them all); use --layout per-node")

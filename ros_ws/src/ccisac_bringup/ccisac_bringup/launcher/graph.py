@@ -11,6 +11,7 @@ condition and the respawned node's flight clock (:data:`T0_PARAM`).
 from __future__ import annotations
 
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -79,6 +80,20 @@ FOXGLOVE_NODE = "foxglove_bridge_node"
 #: Every node the launcher can start, by name.
 NODES: dict[str, NodeSpec] = {s.name: s for s in (*GRAPH, *EXTRA_NODES)}
 
+#: ``--layout`` (docs/graph.md, "Process layout and executors"): ``per-node``, one OS process per node (the default);
+#: ``hosts``, one process per host of :data:`HOSTS`, its nodes on one executor (``ccisac_bringup.container``), every
+#: other node alone; ``single``, every node in the launcher's own process (``--single-process``).
+LAYOUTS = ("per-node", "hosts", "single")
+DEFAULT_LAYOUT = "per-node"
+#: The hosts of ``--layout hosts``: process name -> its nodes, in the order the container builds them (the
+#: consumer before the source: camera_node is subscribed to the truth before scene_node can start the flight).
+HOSTS: dict[str, tuple[str, ...]] = {
+    "camera_host": ("camera_node", "scene_node"),
+    "bs_host": ("bs_node", "v2eda_node"),
+}
+#: The module a process of several nodes runs (``python -m``): ``ccisac_bringup.container``.
+CONTAINER_MODULE = "ccisac_bringup.container"
+
 #: The node whose clean exit means "the flight is over".
 FLIGHT_NODE = "scene_node"
 #: The node whose clean exit completes the recording (stopped last).
@@ -127,6 +142,62 @@ USE_SIM_TIME_PARAM = "use_sim_time"
 LOCKSTEP_NO_RESPAWN = (CLOCK_OWNER,)
 #: scene_node's frame rate and flight length, for the wall-clock bound of a lockstep run.
 FPS_PARAM, DURATION_PARAM = "fps", "duration_s"
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    """One OS process of a run: its name (the node's own for a process of one node, else the host's of
+    :data:`HOSTS`) and its nodes, in the order they are built."""
+
+    name: str
+    nodes: tuple[NodeSpec, ...]
+
+    @property
+    def node_names(self) -> tuple[str, ...]:
+        return tuple(n.name for n in self.nodes)
+
+    @property
+    def shared(self) -> bool:
+        """Whether several nodes share this process (a container)."""
+        return len(self.nodes) > 1
+
+    @property
+    def label(self) -> str:
+        """``package/node`` of a process of one node, ``host[node+node]`` of a container (for launch.log)."""
+        if not self.shared:
+            return f"{self.nodes[0].package}/{self.name}"
+        return f"{self.name}[{'+'.join(self.node_names)}]"
+
+    def command(self) -> list[str]:
+        """The process's command line before its ROS arguments: the node's executable in the ament index
+        (:func:`executable`), or the container module with the node names (``python -m``, this interpreter)."""
+        if not self.shared:
+            return [str(self.nodes[0].executable)]
+        return [sys.executable, "-m", CONTAINER_MODULE, "--name", self.name, "--nodes", ",".join(self.node_names)]
+
+
+def processes(graph: tuple[NodeSpec, ...], layout: str = DEFAULT_LAYOUT) -> tuple[ProcessSpec, ...]:
+    """The OS processes of ``graph`` under ``layout`` (``per-node`` or ``hosts``), ordered by their first node
+    in ``graph`` (the recorder first). Under ``hosts`` a host of which only one node is in the run is a
+    process of that node alone. ``ValueError`` for ``single`` (no process of its own) or an unknown layout."""
+    if layout not in LAYOUTS or layout == "single":
+        raise ValueError(f"--layout {layout}: processes exist for {[x for x in LAYOUTS if x != 'single']}")
+    names = [s.name for s in graph]
+    by_name = {s.name: s for s in graph}
+    host_of = {n: h for h, members in HOSTS.items() for n in members} if layout == "hosts" else {}
+    out: list[ProcessSpec] = []
+    seen: set[str] = set()
+    for name in names:
+        if name in seen:
+            continue
+        host = host_of.get(name)
+        members = [n for n in HOSTS[host] if n in by_name] if host else [name]
+        seen.update(members)
+        if len(members) == 1:
+            out.append(ProcessSpec(members[0], (by_name[members[0]],)))
+        else:
+            out.append(ProcessSpec(host, tuple(by_name[n] for n in members)))
+    return tuple(out)
 
 
 def with_foxglove(graph: tuple[NodeSpec, ...]) -> tuple[NodeSpec, ...]:

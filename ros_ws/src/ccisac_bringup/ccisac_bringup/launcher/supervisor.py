@@ -25,10 +25,21 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from ccisac_msgs_py.node_runtime import STACK_DUMP_SIGNAL, SUPERVISOR_FD_ENV, SUPERVISOR_PID_ENV
+from ccisac_msgs_py.node_runtime import EXECUTOR_ENV, STACK_DUMP_SIGNAL, SUPERVISOR_FD_ENV, SUPERVISOR_PID_ENV
 
 from .fault_flags import KillFault
-from .graph import FAULT_NODES, FLIGHT_NODE, GRAPH, RECORDER_NODE, T0_PARAM, NodeSpec, sim_time_overrides
+from .graph import (
+    DEFAULT_LAYOUT,
+    FAULT_NODES,
+    FLIGHT_NODE,
+    GRAPH,
+    RECORDER_NODE,
+    T0_PARAM,
+    NodeSpec,
+    ProcessSpec,
+    processes,
+    sim_time_overrides,
+)
 from .progress import Progress
 
 #: Grace periods [s] when stopping a node: after SIGINT before SIGTERM, then after SIGTERM before SIGKILL.
@@ -57,15 +68,22 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
 
 @dataclass
 class Running:
-    """A node's process while the launcher runs it: its log, respawns, earlier exit codes, resources."""
+    """A process while the launcher runs it (one node's, or a container's: ``nodes``): its log, respawns,
+    earlier exit codes, resources."""
 
-    spec: NodeSpec
+    spec: NodeSpec | ProcessSpec
     proc: subprocess.Popen
     log: Path
     respawns: int = 0
     exit_codes: list[int] = field(default_factory=list)
     peak_rss_mb: float = 0.0
     cpu_s: float = 0.0
+    #: The nodes the process holds (default: the one of ``spec``).
+    nodes: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.nodes:
+            self.nodes = tuple(getattr(self.spec, "node_names", (self.spec.name,)))
 
     def sample(self) -> None:
         """Peak resident memory and CPU time so far, from /proc (Linux), while the process lives."""
@@ -191,8 +209,13 @@ class Launcher:
     or report a dead node, :meth:`inject_kills`), stop with escalation, recorder last (:meth:`stop`)."""
 
     def __init__(self, out_dir: Path, params_file: Path, graph=GRAPH, respawn: bool = False, log=print,
-                 supervisor: FaultSupervisor | None = None, no_respawn: tuple[str, ...] = ()):
+                 supervisor: FaultSupervisor | None = None, no_respawn: tuple[str, ...] = (),
+                 layout: str = DEFAULT_LAYOUT, executor: str | None = None):
         self.supervisor = supervisor
+        #: The run's processes (``--layout``: :func:`.graph.processes`); ``running`` is keyed by their names.
+        self.procs: tuple[ProcessSpec, ...] = processes(graph, layout)
+        #: The executor every process spins on (``EXECUTOR_ENV``; None: the environment's, else the default).
+        self.executor = executor
         #: Nodes not restarted even with ``respawn`` (the lockstep clock's owner): their death fails the run.
         self.no_respawn = tuple(no_respawn)
         self.out_dir = out_dir
@@ -213,27 +236,34 @@ class Launcher:
         #: every node reads end-of-file and stops as on SIGTERM.
         self._lifeline_r, self._lifeline_w = os.pipe()
 
-    def _spawn(self, spec: NodeSpec, extra_params: dict | None = None) -> subprocess.Popen:
-        if not os.access(spec.executable, os.X_OK):
-            raise FileNotFoundError(f"{spec.executable}: not installed (run 'make setup')")
+    def _spawn(self, spec: ProcessSpec, extra_params: dict | None = None) -> subprocess.Popen:
+        command = spec.command()
+        if not os.access(command[0], os.X_OK):
+            raise FileNotFoundError(f"{command[0]}: not installed (run 'make setup')")
         log = self.out_dir / "logs" / f"{spec.name}.log"
         fh = open(log, "ab")  # noqa: SIM115 - the child owns it
-        args = [str(spec.executable), "--ros-args", "--params-file", str(self.params_file)]
+        args = [*command, "--ros-args", "--params-file", str(self.params_file)]
         for k, v in (extra_params or {}).items():
             args += ["-p", f"{k}:={v}"]
         env = {**os.environ, **{k: v for k, v in NODE_ENV.items() if k not in os.environ},
                SUPERVISOR_FD_ENV: str(self._lifeline_r), SUPERVISOR_PID_ENV: str(os.getpid())}
+        if self.executor is not None:
+            env[EXECUTOR_ENV] = self.executor
         return subprocess.Popen(args, stdout=fh, stderr=subprocess.STDOUT, start_new_session=True, env=env,
                                 pass_fds=(self._lifeline_r,))
 
     def start(self, names=None) -> None:
-        """Start the graph's nodes named in ``names`` (default: every one not running yet), in graph order."""
-        for spec in self.graph:
+        """Start the processes named in ``names`` (default: every one not running yet), in graph order."""
+        for spec in self.procs:
             if spec.name in self.running or (names is not None and spec.name not in names):
                 continue
             proc = self._spawn(spec)
             self.running[spec.name] = Running(spec, proc, self.out_dir / "logs" / f"{spec.name}.log")
-            self.log(f"started {spec.package}/{spec.name} (pid {proc.pid})")
+            self.log(f"started {spec.label} (pid {proc.pid})")
+
+    def process_of(self, node: str) -> str | None:
+        """The name of the process that holds ``node`` (None: not in the run)."""
+        return next((p.name for p in self.procs if node in p.node_names), None)
 
     def poll(self) -> str | None:
         """Check the nodes once: respawn or report a dead one. Returns 'flight_over', 'failed' or None."""
@@ -242,19 +272,19 @@ class Launcher:
             if code is None:
                 r.sample()
                 continue
-            if name == FLIGHT_NODE and code == 0:
-                self.log(f"{name} finished the flight")
+            if FLIGHT_NODE in r.nodes and code == 0:
+                self.log(f"{FLIGHT_NODE} finished the flight" + (f" (process {name})" if name != FLIGHT_NODE else ""))
                 return "flight_over"
             r.exit_codes.append(code)
             self.log(f"{name} exited with code {code}; see {r.log}")
-            if self.respawn and name == RECORDER_NODE:  # a new recorder would open graph.mcap anew: the run's lost
+            if self.respawn and RECORDER_NODE in r.nodes:  # a new recorder would open graph.mcap anew: the run's lost
                 self.log(f"{name} is not respawned (a new one would overwrite the recording); the run fails")
-            elif self.respawn and name in self.no_respawn:
+            elif self.respawn and set(r.nodes) & set(self.no_respawn):
                 self.log(f"{name} is not respawned (it owns the lockstep clock); the run fails")
             elif self.respawn and r.respawns < MAX_RESPAWNS:
                 r.respawns += 1
                 t0 = self.supervisor.t0_ns if self.supervisor is not None else None
-                r.proc = self._spawn(r.spec, {T0_PARAM: t0} if t0 and name in FAULT_NODES else None)
+                r.proc = self._spawn(r.spec, {T0_PARAM: t0} if t0 and set(r.nodes) & set(FAULT_NODES) else None)
                 self.log(f"respawned {name} (pid {r.proc.pid}, respawn {r.respawns}/{MAX_RESPAWNS})")
                 if self.supervisor is not None:
                     self.supervisor.respawned(name)
@@ -268,7 +298,7 @@ class Launcher:
         if self.supervisor is None:
             return
         for k in self.supervisor.due():
-            r = self.running.get(k.node)
+            r = self.running.get(self.process_of(k.node) or k.node)
             if r is None or r.proc.poll() is not None:
                 self.log(f"fault: kill={k.node}@{k.t_s:g}: {k.node} is not running")
                 continue
@@ -281,11 +311,12 @@ class Launcher:
         """Stop all nodes, recorder last; return each node's final exit code."""
         for r in self.running.values():
             r.sample()
-        order = [n for n in self.running if n != RECORDER_NODE]
+        recorder = [n for n, r in self.running.items() if RECORDER_NODE in r.nodes]
+        order = [n for n in self.running if n not in recorder]
         self._stop_group(order)
-        if RECORDER_NODE in self.running:
+        if recorder:
             time.sleep(RECORDER_DRAIN_S)
-            self._stop_group([RECORDER_NODE])
+            self._stop_group(recorder)
         self._close_lifeline()  # every node has exited
         return {n: r.proc.returncode for n, r in self.running.items()}
 
@@ -378,14 +409,20 @@ def wait_for_discovery(node_names: list[str], timeout_s: float, alive=lambda: Tr
         ctx.try_shutdown()
 
 
+#: The executor of ``--layout single`` unless ``--executor`` names another (five nodes, one process).
+SINGLE_PROCESS_EXECUTOR = "multi"
+
+
 def run_single_process(params: dict, duration_s: float | None, graph=GRAPH, log=print,
-                       flight_bound_s: float | None = None) -> dict[str, int]:
-    """All nodes on one MultiThreadedExecutor in this process; returns exit codes (0 = clean).
+                       flight_bound_s: float | None = None, executor: str | None = None) -> dict[str, int]:
+    """All nodes on one executor in this process (``executor``, None: :data:`SINGLE_PROCESS_EXECUTOR`); returns
+    exit codes (0 = clean).
 
     ``use_sim_time`` reaches each node's constructor (:func:`.graph.sim_time_overrides`); ``flight_bound_s``: the
     host-time bound of a flight that is not paced by the wall (lockstep), instead of ``duration_s``."""
     import rclpy
-    from rclpy.executors import MultiThreadedExecutor
+
+    from ccisac_msgs_py.node_runtime import make_executor, usable_executor
 
     rclpy.init()
     nodes = []
@@ -398,7 +435,10 @@ def run_single_process(params: dict, duration_s: float | None, graph=GRAPH, log=
                 node.exit_when_done = False  # the flight's end stops the loop below, not the process
             nodes.append(node)
             log(f"created {spec.name} in-process")
-        ex = MultiThreadedExecutor(num_threads=max(2, len(nodes)))
+        kind, why = usable_executor(executor or SINGLE_PROCESS_EXECUTOR, nodes)
+        if why:
+            log(why)
+        ex = make_executor(kind, num_threads=max(2, len(nodes)) if kind == "multi" else None)
         for n in nodes:
             ex.add_node(n)
         margin = FLIGHT_START_MARGIN_S if any(s.name == FLIGHT_NODE for s in graph) else 0.0
@@ -535,27 +575,55 @@ class _StopSignals:
             signal.signal(sig, old)
 
 
+def per_node(procs: tuple[ProcessSpec, ...], by_process: dict) -> dict:
+    """A mapping keyed by process name re-keyed by node: each node of a process gets the process's value (its
+    exit code, the signal it needed, its respawns); processes not in ``by_process`` are left out."""
+    return {n: by_process[p.name] for p in procs if p.name in by_process for n in p.node_names}
+
+
+def process_resources(launcher: Launcher) -> dict[str, dict]:
+    """``node_resources`` of the summary: peak RSS [MB] and CPU [s] per process, keyed by the node's name for a
+    process of one node; a container's entry is keyed by its host's name and lists its ``nodes`` (its CPU is
+    the process's: the nodes share one executor thread, so it is not split between them)."""
+    out = {}
+    for n, r in launcher.running.items():
+        entry = {"peak_rss_mb": round(r.peak_rss_mb, 1), "cpu_s": round(r.cpu_s, 2)}
+        if len(r.nodes) > 1:
+            entry["nodes"] = list(r.nodes)
+        out[n] = entry
+    return out
+
+
 def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...], kills: list[KillFault], *,
                   respawn: bool, watch_faults: bool, duration_s: float, log=print,
-                  flight_bound_s: float | None = None, no_respawn: tuple[str, ...] = ()) -> RunResult:
+                  flight_bound_s: float | None = None, no_respawn: tuple[str, ...] = (),
+                  layout: str = DEFAULT_LAYOUT, executor: str | None = None) -> RunResult:
     """Run ``graph`` as processes: start it, wait for discovery, run until the flight ends (or ``duration_s``
     plus a margin without scene_node), a node fails, or Ctrl-C; then stop it (recorder last).
 
     ``watch_faults``: follow the flight with a :class:`FaultSupervisor` (kills, respawns with ``fault.t0_ns``).
     ``flight_bound_s``: the host-time bound of a flight not paced by the wall (lockstep: frames x watchdog),
     instead of ``duration_s``; ``no_respawn``: nodes whose death fails the run even with ``respawn``.
-    Raises ``FileNotFoundError`` (after stopping what had started) when an executable is not installed.
+    ``layout`` (``per-node`` or ``hosts``: :func:`.graph.processes`) and ``executor`` (``EXECUTOR_ENV`` of every
+    process; None: inherited). Under ``hosts`` a process holds several nodes: the exit codes, respawns and stop
+    findings of the result are per node (each node of a process gets the process's), the resources per process
+    (:func:`process_resources`). Raises ``FileNotFoundError`` (after stopping what had started) when an
+    executable is not installed.
     """
     supervisor = FaultSupervisor(kills, log=log) if watch_faults else None
     launcher = Launcher(out_dir, params_file, graph, respawn=respawn, log=log, supervisor=supervisor,
-                        no_respawn=no_respawn)
+                        no_respawn=no_respawn, layout=layout, executor=executor)
     if supervisor is not None:
         supervisor.start()  # subscribed before the flight starts: it sees frame 0
     names = [s.name for s in launcher.graph]
     # the flight's source last, once every other node spins: scene_node starts the flight as soon as the truth's
     # consumers subscribe, while a node further down the chain (v2eda_node, loading its weights) may not take
     # messages yet; it missed frame 0's detection, and under lockstep the clock then waited a whole watchdog
-    first = [n for n in names if n != FLIGHT_NODE] if FLIGHT_NODE in names else names
+    # (under --layout hosts the flight's process holds camera_node too: the container builds it first)
+    last = launcher.process_of(FLIGHT_NODE)
+    first_procs = [p for p in launcher.procs if p.name != last]
+    first = [p.name for p in first_procs]
+    first_nodes = [n for p in first_procs for n in p.node_names]
     try:
         launcher.start(first)
     except FileNotFoundError:
@@ -575,13 +643,13 @@ def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...],
                 flight["over"] = flight["over"] or state == "flight_over"
                 return state is None
 
-            if first != names:
-                if wait_until_spinning(first, DISCOVERY_TIMEOUT_S, alive=alive):
-                    log(f"{', '.join(first)} spinning; starting {FLIGHT_NODE}")
-                    launcher.start([FLIGHT_NODE])
+            if last is not None:
+                if wait_until_spinning(first_nodes, DISCOVERY_TIMEOUT_S, alive=alive):
+                    log(f"{', '.join(first_nodes)} spinning; starting {FLIGHT_NODE}")
+                    launcher.start([last])
                 elif launcher.failure is None:
-                    log(f"not every node of {first} spun within {DISCOVERY_TIMEOUT_S} s; starting {FLIGHT_NODE}")
-                    launcher.start([FLIGHT_NODE])  # discovery below decides; the flight may then miss frames
+                    log(f"not every node of {first_nodes} spun within {DISCOVERY_TIMEOUT_S} s; starting {FLIGHT_NODE}")
+                    launcher.start([last])  # discovery below decides; the flight may then miss frames
             # a short flight (lockstep runs as fast as the host allows) may end before the probe has seen
             # scene_node: its clean exit is the flight's end, not a discovery failure
             discovered = launcher.failure is None and (
@@ -605,19 +673,19 @@ def run_processes(out_dir: Path, params_file: Path, graph: tuple[NodeSpec, ...],
             codes = launcher.stop()
     if failed:
         report_failed_node(launcher, at_start=not up, log=log)
-    recovery = recover_recording(out_dir / "graph.mcap", log=log) if RECORDER_NODE in launcher.running else None
+    recorded = any(RECORDER_NODE in r.nodes for r in launcher.running.values())
+    recovery = recover_recording(out_dir / "graph.mcap", log=log) if recorded else None
     if not respawn:  # the first death is the run's exit code (not the SIGINT exit of the stop)
         for name, r in launcher.running.items():
             if r.exit_codes:
                 codes[name] = r.exit_codes[0]
     return RunResult(
-        codes=codes,
+        codes=per_node(launcher.procs, codes),
         failed=failed,
-        respawns={n: r.respawns for n, r in launcher.running.items() if r.respawns},
-        resources={n: {"peak_rss_mb": round(r.peak_rss_mb, 1), "cpu_s": round(r.cpu_s, 2)}
-                   for n, r in launcher.running.items()},
-        dead_at_stop=launcher.dead_at_stop,
-        escalated=launcher.escalated,
+        respawns=per_node(launcher.procs, {n: r.respawns for n, r in launcher.running.items() if r.respawns}),
+        resources=process_resources(launcher),
+        dead_at_stop=per_node(launcher.procs, launcher.dead_at_stop),
+        escalated=per_node(launcher.procs, launcher.escalated),
         kills=supervisor.events if supervisor is not None else [],
         t0_ns=supervisor.t0_ns if supervisor is not None else None,
         recovery=recovery,
