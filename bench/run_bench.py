@@ -94,9 +94,12 @@ def stage_timings(n: int) -> dict:
     truths = [t for t in (scene.truth(k) for k in range(BENCH_FRAMES_SEARCHED)) if t.in_view][:60]
     if len(truths) < 10:
         raise RuntimeError(f"scenario seed 9000: fewer than 10 in-view frames in the first {BENCH_FRAMES_SEARCHED}")
-    setup = scene.flight_setup(truths[0].flight_id)
+    # scene_node's truth: a scene of its own, no renderer attached (a renderer makes the scene draw the sprite's
+    # colour too, for the render to reuse: Scene.share_sprites)
+    truth_scene = Scene(SceneConfig.from_yaml(seed=9000))
+    setup = truth_scene.flight_setup(truths[0].flight_id)
     h = iter(range(10**9))
-    out["scene_truth"] = timeit(lambda: scene._truth_of(setup, next(h) % setup.n_frames), n)  # uncached
+    out["scene_truth"] = timeit(lambda: truth_scene._truth_of(setup, next(h) % setup.n_frames), n)  # uncached
     renderer.render(truths[0])
     i = iter(range(10**9))
     out["render"] = timeit(lambda: renderer.render(truths[next(i) % len(truths)]), n)

@@ -308,6 +308,7 @@ class CameraNode(Node):
         if self._images is not None:
             self._images.close()
         self.detector.close()  # the background full detection's worker
+        self.pipeline.close()  # the worker that prepares the next flight
         if not self.rendered:
             self.player.close()
         return super().destroy_node()

@@ -191,6 +191,25 @@ class FramePipeline:
         self.diag = diag
         self.warn = warn
         self.flight_id = -1
+        # the next flight's sky and setup (~100-200 ms once per flight) built on a worker thread while this flight
+        # runs, so that its first frame does not stall the camera (and queue the frames behind it)
+        self._ahead = InOrderWorker("camera_next_flight", self._ahead_failed) if hasattr(renderer, "prepare") else None
+        self._ahead_of = -1
+
+    def _ahead_failed(self, exc: Exception) -> None:
+        self.diag.count("prepare_errors")
+        self.warn("prepare", f"could not prepare the next flight ahead: {exc!r}; its first frame builds it")
+
+    def _prepare_next(self, flight_id: int) -> None:
+        if self._ahead is None or flight_id == self._ahead_of:
+            return
+        self._ahead_of = flight_id
+        self._ahead.submit(lambda f=flight_id + 1: self.renderer.prepare(f))
+
+    def close(self) -> None:
+        """Stop the worker that prepares the next flight (waits for the one in flight)."""
+        if self._ahead is not None:
+            self._ahead.close()
 
     def retune(self, changes: dict, values: dict) -> None:
         """Apply run-time parameter changes (accepted and validated: ``ccisac_msgs_py.params``) between two
@@ -224,6 +243,7 @@ class FramePipeline:
             return FrameOutput(Detection.none(stamp), None, None)
         t0 = time.perf_counter()
         rgb = self.renderer.render(truth)
+        self._prepare_next(truth.flight_id)
         if truth.in_view and self.faults.occluded(t_s):
             occlude(rgb, truth.box_xywh)
             self.diag.count("fault.occluded_frames")

@@ -401,8 +401,9 @@ class Renderer:
 
     # sky of one flight ----------------------------------------------------------------------------
     def _flight_fields(self, flight_id: int):
-        if flight_id in self._flight_cache:
-            return self._flight_cache[flight_id]
+        cached = self._flight_cache.get(flight_id)  # one lookup: prepare() may fill the cache from another thread
+        if cached is not None:
+            return cached
         setup = self.scene.flight_setup(flight_id)
         sky = setup.sky
         h, w = self.camera.height_px, self.camera.width_px
