@@ -89,21 +89,11 @@ def run_policy(detector, kwargs: dict, track: dict, seqs, fps: float, pace: bool
 
 def row(det, score, box, gt, difficult, truth, shape) -> dict:
     """The evaluation row of one frame (``ccisac_camera.detector.evaluate.summarise``'s fields)."""
-    from ccisac_camera.detector.evaluate import iou
+    from ccisac_camera.detector.evaluate import frame_row
 
     h, w = shape[:2]
-    det_box = None
-    if det.detected:
-        det_box = ((det.x_c - det.w / 2) * w, (det.y_c - det.h / 2) * h, (det.x_c + det.w / 2) * w,
-                   (det.y_c + det.h / 2) * h)
-    ref = gt
-    if ref is None and difficult:
-        xc, yc, bw, bh = truth.box_xywh
-        ref = ((xc - bw / 2) * w, (yc - bh / 2) * h, (xc + bw / 2) * w, (yc + bh / 2) * h)
-    return {"gt": gt is not None, "difficult": bool(difficult), "score": score if box is not None else 0.0,
-            "has_cand": box is not None, "cand_iou": iou(box, ref) if (box is not None and ref is not None) else 0.0,
-            "det": det.detected, "det_iou": iou(det_box, gt) if (det_box and gt) else 0.0, "cats": ["all"],
-            "short_px": None, "visible": None}
+    return {**frame_row(det, score, box, gt, difficult, truth, w, h), "cats": ["all"], "short_px": None,
+            "visible": None}
 
 
 def acquisition_delay(rows: list[dict], frames_per_seq: list[int]) -> float:

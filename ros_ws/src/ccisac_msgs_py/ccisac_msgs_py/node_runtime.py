@@ -577,15 +577,13 @@ def run_nodes(factories: Sequence[Callable[..., object]], argv: Sequence[str] | 
         kind, why = usable_executor(kind, nodes)
         if why:
             print(f"{name}: {why}", file=sys.stderr, flush=True)
-        if kind == DEFAULT_EXECUTOR and len(nodes) == 1:
-            spin_one = rclpy.spin  # one node, the default: rclpy's own spin (its global single-threaded executor)
-        else:
+        if kind != DEFAULT_EXECUTOR or len(nodes) > 1:  # else rclpy's own spin (its global single-threaded executor)
             ex = make_executor(kind, num_threads=max(2, len(nodes)) if kind == "multi" else None)
             for node in nodes:
                 ex.add_node(node)
         try:
             if ex is None:
-                spin_one(nodes[0])
+                rclpy.spin(nodes[0])
             else:
                 spin(ex, kind)
         except (KeyboardInterrupt, ExternalShutdownException):

@@ -29,7 +29,7 @@ from ccisac_msgs_py import cli
 
 from ..render import Renderer
 from ..scene import Scene, SceneConfig, default_config_path, read_node_params
-from .infer import Detector, TrackedDetector
+from .infer import Detector, TrackedDetector, iou
 from .train import MIN_VISIBLE_FRACTION, _parse_seeds, gt_box_px
 
 #: IoU for a true positive (PASCAL VOC, mAP@0.5).
@@ -55,13 +55,21 @@ def _bin_label(value: float, edges, fmt: str = "{:g}") -> str:
     return "other"
 
 
-def iou(a, b) -> float:
-    """IoU of two boxes (x0, y0, x1, y1)."""
-    ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    union = (a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter
-    return inter / union if union > 0 else 0.0
+def frame_row(det, score: float, box, gt, difficult: bool, truth, width_px: int, height_px: int) -> dict:
+    """The evaluation fields of one frame that :func:`summarise` counts: the detection ``det`` (normalised,
+    eq. (9)), the raw candidate ``score``/``box`` [px] before thresholding, the ground-truth box ``gt`` [px] (None:
+    no UAV to find) and whether the frame is ``difficult`` (then the candidate is matched to the truth's box)."""
+    det_box = None
+    if det.detected:
+        det_box = ((det.x_c - det.w / 2) * width_px, (det.y_c - det.h / 2) * height_px,
+                   (det.x_c + det.w / 2) * width_px, (det.y_c + det.h / 2) * height_px)
+    ref = gt
+    if ref is None and difficult:
+        xc, yc, w, h = truth.box_xywh
+        ref = ((xc - w / 2) * width_px, (yc - h / 2) * height_px, (xc + w / 2) * width_px, (yc + h / 2) * height_px)
+    return {"gt": gt is not None, "difficult": bool(difficult), "score": score if box is not None else 0.0,
+            "has_cand": box is not None, "cand_iou": iou(box, ref) if (box is not None and ref is not None) else 0.0,
+            "det": det.detected, "det_iou": iou(det_box, gt) if (det_box and gt) else 0.0}
 
 
 def average_precision(scores, is_tp, n_gt: int) -> float:
@@ -147,23 +155,8 @@ def evaluate(detector: Detector, seeds: range, frames_per_seed: int, scene_confi
                 tracked += mode == "tracked"
             gt = gt_box_px(truth, cam.width_px, cam.height_px)
             difficult = truth.in_view and truth.visible_fraction < MIN_VISIBLE_FRACTION
-            det_box = None
-            if det.detected:
-                W, H = cam.width_px, cam.height_px
-                det_box = ((det.x_c - det.w / 2) * W, (det.y_c - det.h / 2) * H,
-                           (det.x_c + det.w / 2) * W, (det.y_c + det.h / 2) * H)
-            cand_iou = 0.0
-            if box is not None:
-                ref = gt
-                if ref is None and difficult:
-                    xc, yc, w, h = truth.box_xywh
-                    ref = ((xc - w / 2) * cam.width_px, (yc - h / 2) * cam.height_px,
-                           (xc + w / 2) * cam.width_px, (yc + h / 2) * cam.height_px)
-                cand_iou = iou(box, ref) if ref is not None else 0.0
             rows.append({
-                "gt": gt is not None, "difficult": bool(difficult), "score": score if box is not None else 0.0,
-                "has_cand": box is not None, "cand_iou": cand_iou,
-                "det": det.detected, "det_iou": iou(det_box, gt) if (det_box and gt) else 0.0,
+                **frame_row(det, score, box, gt, difficult, truth, cam.width_px, cam.height_px),
                 "cats": frame_categories(truth, setup, cam, gt) if gt is not None else _no_uav_category(truth, setup),
                 "short_px": min(gt[2] - gt[0], gt[3] - gt[1]) if gt is not None else None,
                 "visible": float(truth.visible_fraction) if gt is not None else None,

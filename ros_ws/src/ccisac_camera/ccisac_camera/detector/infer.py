@@ -299,7 +299,7 @@ class TrackedDetector:
             self._history.clear()
             return
         held = next((b for t, b in self._history if t == stamp), None)
-        if held is not None and _iou(held, box) >= SAME_OBJECT_IOU:
+        if held is not None and iou(held, box) >= SAME_OBJECT_IOU:
             return
         self._prev, self._last = None, (stamp, (box[0] + box[2]) / 2, (box[1] + box[3]) / 2)
         self._history.clear()
@@ -333,8 +333,8 @@ class TrackedDetector:
         return det, crop
 
 
-def _iou(a, b) -> float:
-    """IoU of two boxes (x0, y0, x1, y1) [px]."""
+def iou(a, b) -> float:
+    """IoU of two boxes (x0, y0, x1, y1) [px] (the track's same-object test and the evaluation's match)."""
     ix = max(0.0, min(a[2], b[2]) - max(a[0], b[0]))
     iy = max(0.0, min(a[3], b[3]) - max(a[1], b[1]))
     inter = ix * iy
