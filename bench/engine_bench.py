@@ -2,7 +2,7 @@
 """Speed of the offline closed-loop engine (``ccisac-closed-loop``, docs/perf.md section 7), per core.
 
     AMENT_PREFIX_PATH=$PWD/.venv .venv/bin/python bench/engine_bench.py [--flights 2 3] [--level 4]
-        [--method mmfe] [--reps 3] [--reference] [--json]
+        [--method mmfe] [--reps 3] [--full] [--torchscript] [--reference] [--batch-beams] [--json]
 
 One process, one thread (torch, OpenMP, OpenBLAS, MKL pinned to 1), CPU time (``time.process_time``), so a
 loaded machine moves the figures less than wall time would. Per run: the camera part from the engine's cache
@@ -12,12 +12,16 @@ timed apart: it depends on the camera part alone, as the study computes it), the
 Printed: flight seconds / CPU seconds ("x real time per core") of the BS side, split into the dwells
 (``EchoSimulator.dwell``: eq. (1) synthesis, range-Doppler, CFAR, angle gate, MUSIC), the predictor
 (``Predictor.predict_one``) and the rest (tracker, scans, scheduler, records), and of the engine with the
-VSIs computed in the loop (V2EDA + BS). ``--reference``: the same runs, in the same process, interleaved,
-with the pre-change dwell (``radar.EchoSimulator(..., reference=True)``); ``--batch-beams``: with the slot
-core's batches of planned beams (``SlotCore.batch_beams``); both print the slots whose decisions differ
-from the code as it runs (beam, phase, hit, stage, MSI/ESI validity and method) and the largest angle
-difference. ``--study``: the study's closed-loop jobs (``ccisac-paper``'s ``paper.closed_loop_job``) of one
-held-out flight instead, per (case, level), with the same path options (the metrics compared).
+VSIs computed in the loop (V2EDA + BS). The same runs, in the same process, interleaved, on other paths
+(:data:`PATHS`): ``--full``: every dwell synthesised (no noise-only shortcut, ``EchoSimulator.noise_shortcut``)
+and the predictor's frozen TorchScript program (``Predictor.numpy_forward = False``); ``--torchscript``: only
+the latter (the predictor's two forward passes compared: the decisions must agree); ``--reference``: ``--full`` and
+the dwell before the BLAS and batching changes (``radar.EchoSimulator(..., reference=True)``);
+``--batch-beams``: with the slot core's batches of planned beams (``SlotCore.batch_beams``). Each prints the
+slots whose decisions differ from the code as it runs (beam, phase, hit, stage, MSI/ESI validity and method)
+and the largest angle difference, and the share of the dwells drawn as noise only. ``--study``: the study's
+closed-loop jobs (``ccisac-paper``'s ``paper.closed_loop_job``) of one held-out flight instead, per (case,
+level), with the same path options (the metrics compared).
 """
 
 from __future__ import annotations
@@ -57,15 +61,37 @@ def run_bs(params, frames, vsis, clock: StageClock | None, path: str = "vectoris
 
     loop = engine.ClosedLoop(params)
     set_path(loop, path)
+    pred = loop.bs.tracker.predictor
     if clock is not None:
         for sim in {id(s): s for s in [loop.bs.sim, *loop.bs.faults.sims.values()]}.values():
             sim.dwell = clock.wrap("dwell", sim.dwell)
             sim.dwells = clock.wrap("dwell", sim.dwells)
-        pred = loop.bs.tracker.predictor
         loop.bs.tracker.predictor = _Timed(pred, clock)
-    t0 = time.process_time()
-    records = loop.run(frames, None, vsis)
-    return records, time.process_time() - t0
+    try:
+        t0 = time.process_time()
+        records = loop.run(frames, None, vsis)
+        return records, time.process_time() - t0
+    finally:
+        pred.numpy_forward = None  # the predictor is shared by the runs of this process (engine._MODELS)
+
+
+def count_noise_only(params, frames, vsis, path: str) -> tuple[int, int]:
+    """(dwells drawn as noise only, dwells) of one untimed BS-side run on ``path``."""
+    from ccisac_bs import radar
+
+    calls = [0]
+    real = radar.synthesize_noise_only
+
+    def counted(*a, **kw):
+        calls[0] += 1
+        return real(*a, **kw)
+
+    radar.synthesize_noise_only = counted
+    try:
+        records, _ = run_bs(params, frames, vsis, None, path)
+    finally:
+        radar.synthesize_noise_only = real
+    return calls[0], sum(r.beam.beams_scanned for r in records)
 
 
 class _Timed:
@@ -91,16 +117,63 @@ def compare_records(a: list, b: list) -> tuple[int, float]:
 
 
 #: The paths timed side by side: the code as it runs (``vectorised``), with the slot core's batches of
-#: planned beams on (``batched``: ``SlotCore.batch_beams``), and the pre-change reference (``reference``:
-#: ``EchoSimulator(reference=True)``, one dwell per beam).
-PATHS = ("vectorised", "batched", "reference")
+#: planned beams on (``batched``: ``SlotCore.batch_beams``), with the predictor's TorchScript program
+#: (``torchscript``: ``Predictor.numpy_forward`` off), that and every dwell synthesised (``full``:
+#: ``EchoSimulator.noise_shortcut`` off too: the code before the two), and the reference before the BLAS and
+#: batching changes (``reference``: ``full`` with ``EchoSimulator(reference=True)``).
+PATHS = ("vectorised", "batched", "torchscript", "full", "reference")
+#: The paths with the noise-only shortcut, and with the numpy forward pass of the predictor.
+_SHORTCUT_PATHS = ("vectorised", "batched", "torchscript")
+_NUMPY_PATHS = ("vectorised", "batched")
 
 
 def set_path(loop, path: str) -> None:
-    """Switch a ClosedLoop's dwells (every SNR's simulator) and slot core to ``path`` (:data:`PATHS`)."""
+    """Switch a ClosedLoop's dwells (every SNR's simulator), slot core and predictor to ``path`` (:data:`PATHS`)."""
+    if path not in PATHS:
+        raise ValueError(f"path: expected one of {PATHS}, got {path!r}")
     for sim in {id(s): s for s in [loop.bs.sim, *loop.bs.faults.sims.values()]}.values():
         sim.reference = path == "reference"
+        sim.noise_shortcut = path in _SHORTCUT_PATHS
     loop.core.batch_beams = path == "batched"
+    loop.bs.tracker.predictor.numpy_forward = path in _NUMPY_PATHS
+
+
+def selected_paths(args) -> list[str]:
+    """The paths the flags ask for, the code as it runs first."""
+    return ["vectorised"] + [p for p, on in (("batched", args.batch_beams), ("torchscript", args.torchscript),
+                                              ("full", args.full), ("reference", args.reference)) if on]
+
+
+class _StudyPath:
+    """``with _StudyPath(path)``: every simulator, slot core and predictor built or run inside on ``path``
+    (the class defaults ``EchoSimulator.REFERENCE_DEFAULT`` / ``NOISE_SHORTCUT_DEFAULT``,
+    ``SlotCore.batch_beams``, ``Predictor.NUMPY_FORWARD_DEFAULT``), restored after."""
+
+    def __init__(self, path: str):
+        self.path = path
+
+    def __enter__(self):
+        from ccisac_bs import radar
+        from ccisac_bs.models.robust import Predictor
+        from ccisac_bs.slot_physics import SlotCore
+
+        p = self.path
+        self._saved = (radar.EchoSimulator.REFERENCE_DEFAULT, radar.EchoSimulator.NOISE_SHORTCUT_DEFAULT,
+                       SlotCore.batch_beams, Predictor.NUMPY_FORWARD_DEFAULT)
+        radar.EchoSimulator.REFERENCE_DEFAULT = p == "reference"
+        radar.EchoSimulator.NOISE_SHORTCUT_DEFAULT = p in _SHORTCUT_PATHS
+        SlotCore.batch_beams = p == "batched"
+        Predictor.NUMPY_FORWARD_DEFAULT = p in _NUMPY_PATHS
+        return self
+
+    def __exit__(self, *exc):
+        from ccisac_bs import radar
+        from ccisac_bs.models.robust import Predictor
+        from ccisac_bs.slot_physics import SlotCore
+
+        (radar.EchoSimulator.REFERENCE_DEFAULT, radar.EchoSimulator.NOISE_SHORTCUT_DEFAULT, SlotCore.batch_beams,
+         Predictor.NUMPY_FORWARD_DEFAULT) = self._saved
+        return False
 
 
 def study_frames(flight: int, cache_dir: str):
@@ -127,8 +200,6 @@ def study_main(args) -> int:
     on one held-out flight, CPU time per job and the dwells they ran."""
 
     from ccisac_bringup.study import paper
-    from ccisac_bs import radar
-    from ccisac_bs.slot_physics import SlotCore
 
     cfg, r = study_frames(args.study_flight, args.study_cache)
     period = cfg["frame_stride"] / 30.0
@@ -137,24 +208,19 @@ def study_main(args) -> int:
     methods = tuple(args.study_methods or paper.CLOSED_LOOP_METHODS)
     for job in jobs:
         job["methods"] = methods
-    paths = ["vectorised"] + (["batched"] if args.batch_beams else []) + (["reference"] if args.reference else [])
+    paths = selected_paths(args)
     rows = {p: [] for p in paths}
     results = {p: [] for p in paths}
     warm = dict(jobs[-1], frames={f: (fr[0][:10], fr[1][:10]) for f, fr in jobs[-1]["frames"].items()})
     for p in paths:  # warm-up: every method's models loaded and frozen, the caches filled
-        radar.EchoSimulator.REFERENCE_DEFAULT, SlotCore.batch_beams = p == "reference", p == "batched"
-        paper.closed_loop_job(warm)
+        with _StudyPath(p):
+            paper.closed_loop_job(warm)
     for k, job in enumerate(jobs):
         for p in (paths if k % 2 == 0 else paths[::-1]):  # the order alternates from job to job
-            radar.EchoSimulator.REFERENCE_DEFAULT = p == "reference"
-            SlotCore.batch_beams = p == "batched"
-            try:
+            with _StudyPath(p):
                 t0 = time.process_time()
                 results[p].append(paper.closed_loop_job(job))
                 rows[p].append((job["case"], job["level"], time.process_time() - t0))
-            finally:
-                radar.EchoSimulator.REFERENCE_DEFAULT = False
-                SlotCore.batch_beams = False
     n_slots = len(r["table"]) * len(methods)
     flight_s = n_slots * period
     print(f"study closed loop, flight {args.study_flight}: {len(jobs)} (case, level) jobs x {len(methods)} methods "
@@ -202,6 +268,10 @@ def main(argv=None) -> int:
     ap.add_argument("--snr-db", type=float, default=None, help="bs_node echo.snr_db (default: its YAML)")
     ap.add_argument("--latency-ms", type=float, default=0.0)
     ap.add_argument("--reps", type=int, default=3, help="BS-side runs per flight and path (the median is quoted)")
+    ap.add_argument("--full", action="store_true",
+                    help="also time the path with every dwell synthesised and the TorchScript predictor, interleaved")
+    ap.add_argument("--torchscript", action="store_true",
+                    help="also time the code as it runs with the TorchScript predictor, interleaved")
     ap.add_argument("--reference", action="store_true", help="also time the reference path, interleaved")
     ap.add_argument("--batch-beams", action="store_true", help="also time the slot core's beam batches, interleaved")
     ap.add_argument("--json", action="store_true")
@@ -223,10 +293,11 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(1)
     cache = CameraCache(engine.DEFAULT_CACHE_DIR)
-    paths = ["vectorised"] + (["batched"] if args.batch_beams else []) + (["reference"] if args.reference else [])
+    paths = selected_paths(args)
     per_path = {p: defaultdict(list) for p in paths}
     flight_s = v2eda_s = 0.0
-    differing, max_angle = 0, 0.0
+    differing, max_angle = {p: 0 for p in paths[1:]}, {p: 0.0 for p in paths[1:]}
+    noise_only = {p: [0, 0] for p in paths}
     for flight in args.flights:
         bs = {"codebook.level": args.level, "method": args.method, "latency_ms": args.latency_ms}
         if args.snr_db is not None:
@@ -244,8 +315,12 @@ def main(argv=None) -> int:
             records[p], _ = run_bs(params, frames, vsis, None, p)
         for p in paths[1:]:
             d, a = compare_records(records["vectorised"], records[p])
-            differing += d
-            max_angle = max(max_angle, a)
+            differing[p] += d
+            max_angle[p] = max(max_angle[p], a)
+        for p in paths:
+            k, n_dw = count_noise_only(params, frames, vsis, p)
+            noise_only[p][0] += k
+            noise_only[p][1] += n_dw
         for _ in range(args.reps):
             for p in paths:
                 clock = StageClock()
@@ -271,20 +346,23 @@ def main(argv=None) -> int:
                            "rest_x": x(rest), "engine_x": x(med["total"] + v2eda_s),
                            "cpu_s": {"bs": med["total"], "dwell": med["dwell"], "predictor": med["predictor"],
                                      "rest": rest, "v2eda": v2eda_s},
-                           "dwells_per_slot": med["dwells"] / (flight_s * 30.0)}
+                           "dwells_per_slot": med["dwells"] / (flight_s * 30.0),
+                           "noise_only_dwells": noise_only[p][0], "dwells": noise_only[p][1]}
     if args.json:
         print(json.dumps(out, indent=2))
         return 0
     print(f"engine speed, flights {args.flights} ({flight_s:.0f} s of flight), s = {args.level}, {args.method}, "
           f"x real time per core (CPU time, one thread):")
-    print(f"  {'path':<11} {'BS side':>8} {'dwell':>8} {'predictor':>10} {'rest':>8} {'V2EDA+BS':>9}  beams/slot")
+    print(f"  {'path':<11} {'BS side':>8} {'dwell':>8} {'predictor':>10} {'rest':>8} {'V2EDA+BS':>9}  beams/slot"
+          f"  noise-only dwells")
     for p, r in out["paths"].items():
         print(f"  {p:<11} {r['bs_x']:8.1f} {r['dwell_x']:8.1f} {r['predictor_x']:10.1f} {r['rest_x']:8.1f} "
-              f"{r['engine_x']:9.1f}  {r['dwells_per_slot']:.2f}")
+              f"{r['engine_x']:9.1f}  {r['dwells_per_slot']:10.2f}  {r['noise_only_dwells']} of {r['dwells']} "
+              f"({100.0 * r['noise_only_dwells'] / max(r['dwells'], 1):.0f} %)")
     print(f"  V2EDA alone (batch 1, once per flight): {out['v2eda_x']:.1f}x")
-    if len(paths) > 1:
-        print(f"  slots whose decisions differ between the paths: {differing} (beam, phase, hit, stage, MSI and ESI "
-              f"validity and method); largest ESI/MSI angle difference {max_angle:.1e} rad")
+    for p in paths[1:]:
+        print(f"  vectorised vs {p}: {differing[p]} slots whose decisions differ (beam, phase, hit, stage, MSI and "
+              f"ESI validity and method); largest ESI/MSI angle difference {max_angle[p]:.1e} rad")
     return 0
 
 

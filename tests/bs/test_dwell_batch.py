@@ -51,12 +51,16 @@ def test_batch_synthesis_and_cfar_equal_the_per_beam_path_bitwise(seed):
     assert margin > 0
 
 
+@pytest.mark.parametrize("shortcut", [False, True])
 @pytest.mark.parametrize("seed", range(8))
-def test_dwells_equal_consecutive_dwell_calls(seed):
+def test_dwells_equal_consecutive_dwell_calls(seed, shortcut):
     """dwells() returns the results of dwell() called beam after beam, up to the first detection, and leaves the
-    generator where those calls leave it; the decisions are identical and the angles equal to float precision."""
+    generator where those calls leave it; the decisions are identical and the angles equal to float precision.
+    With the noise shortcut the noise-only dwells of a scan are drawn in place, between the batched ones."""
     targets, beams = _scene(100 + seed, 3 + seed % 4)
-    ref, new = EchoSimulator(CFG, reference=True), EchoSimulator(CFG)
+    ref, new = EchoSimulator(CFG, reference=True, noise_shortcut=shortcut), EchoSimulator(CFG, noise_shortcut=shortcut)
+    assert sum(map(new.noise_only, targets, beams)) == (sum(map(EchoSimulator(CFG).noise_only, targets, beams))
+                                                      if shortcut else 0)
     r1, r2 = np.random.default_rng(seed), np.random.default_rng(seed)
     i = 0
     while i < len(beams):
@@ -72,6 +76,13 @@ def test_dwells_equal_consecutive_dwell_calls(seed):
                 assert state == r1.bit_generator.state
             i += 1
         assert r1.bit_generator.state == r2.bit_generator.state
+
+
+def test_the_dwells_scenes_mix_noise_only_and_synthesised_dwells():
+    """The scenes of test_dwells_equal_consecutive_dwell_calls exercise both kinds of dwell in dwells()."""
+    sim = EchoSimulator(CFG)
+    kinds = [sim.noise_only(t, b) for seed in range(8) for t, b in zip(*_scene(100 + seed, 3 + seed % 4))]
+    assert 0 < sum(kinds) < len(kinds)
 
 
 def test_dwells_refuses_the_reference_simulator():

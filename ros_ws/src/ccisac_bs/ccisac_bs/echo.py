@@ -28,6 +28,12 @@ Two synthesis paths produce the same processed data (tests/bs/test_bs_echo.py,
   3-tap kernel [-1/4, 1/2, -1/4] in the DFT domain), the per-element range-bin snapshots
   conditioned on the combined channel, and false alarms of the cells outside the patch as
   a Binomial count (``radar.cfar_pfa`` per cell). ~0.3 ms instead of ~100 ms.
+* :func:`synthesize_noise_only` - a **named simplification** of the fast path for a dwell whose echo is
+  negligible (:func:`is_noise_only`: the expected SNR of its strongest range-Doppler cell, :func:`peak_cell_snr`,
+  below :data:`NOISE_ONLY_CELL_SNR_DB`): the patch is pure noise, so what CFAR does with the dwell is its
+  false-alarm process, drawn as the fast path draws the cells outside its patch (a Binomial count over the whole
+  gate) without the 7424 noise draws and the Doppler FFT. ``radar.EchoSimulator`` takes it on the fast path
+  (``noise_shortcut``); a different random stream, the same statistics (tests/bs/test_noise_only_dwell.py).
 
 Simplifications (docs/physics.md, each tested): constant delay over a dwell (no range
 migration: |v| T_c N_c < 0.2 range bins), non-fluctuating target (Swerling 0), the
@@ -46,7 +52,7 @@ import numpy as np
 from ccisac_msgs_py import frames
 
 from .array import ula_inner, ula_steering
-from .codebook import Beam, array_side
+from .codebook import PSI_MIN_RAD, PSI_SPAN_RAD, Beam, array_side
 from .physics_config import EchoConfig, RadarConfig
 
 #: Speed of light [m/s] (the authors' 1.171875 m range bins imply c = 3e8; we keep the exact value).
@@ -300,6 +306,8 @@ class RangeDopplerData:
     ``outside_false_alarms``: ``(k, l, power)`` false alarms drawn for the cells outside the
     patch (fast path only); ``noise_cell_power``: expected noise power of a map cell.
     ``snapshots(k)``: per-element range-bin outputs at absolute bin k, ``(N_c, N_rh, N_rv)``.
+    ``noise_only``: a dwell drawn as its false-alarm process (:func:`synthesize_noise_only`): no map rows,
+    every in-gate exceedance in ``outside_false_alarms``.
     """
 
     cells: np.ndarray
@@ -309,6 +317,7 @@ class RangeDopplerData:
     noise_cell_power: float
     snapshot_fn: object
     outside_false_alarms: list
+    noise_only: bool = False
 
     def snapshots(self, k: int) -> np.ndarray:
         return self.snapshot_fn(int(k))
@@ -372,8 +381,11 @@ def synthesize_fast(target: EchoTarget, beam: Beam, cfg: EchoConfig, rcfg: Radar
     k_center = int(round(nu_r))
     k0 = k_center - margin
     n_rows = 2 * margin + 1
-    k_abs = np.arange(k0 - 1, k0 + n_rows + 1)  # one extra bin each side for the Hann kernel
-    tone = _hann_dft_of_tone(k_abs[1:-1].astype(float), nu_r, n_s, 1.0)  # (n_rows,)
+    # _hann_dft_of_tone(k, nu_r, n_s, +1) at the rows' bins k: its three Dirichlet sums in one call (elementwise
+    # ufuncs: the same values)
+    x = 1.0 * (np.arange(k0, k0 + n_rows).astype(float) - nu_r)
+    dsum = _dirichlet_sum(np.stack([x, x + 1.0, x - 1.0]), n_s)
+    tone = 0.5 * dsum[0] - 0.25 * dsum[1] - 0.25 * dsum[2]  # (n_rows,)
 
     sigma2 = noise_variance(cfg)
     var_bin = sigma2 * HANN_NOISE_FACTOR * n_s  # per element, per range bin, per chirp
@@ -387,8 +399,9 @@ def synthesize_fast(target: EchoTarget, beam: Beam, cfg: EchoConfig, rcfg: Radar
     white = _cn(rng, (n_c, n_rows + 2), sigma2 * n_s)
     noise_rows = 0.5 * white[:, 1:-1] - 0.25 * white[:, :-2] - 0.25 * white[:, 2:]  # (N_c, n_rows)
     z = alpha * comb * slow[:, None] * tone[None, :] + noise_rows
-    w_d = periodic_hann(n_c)
-    cells = np.fft.fftshift(np.fft.fft(w_d[:, None] * z, axis=0), axes=0).T  # (n_rows, N_c)
+    spec = np.fft.fft(_periodic_hann_ro(n_c)[:, None] * z, axis=0)
+    h = n_c // 2  # fftshift along the Doppler axis (the same rows, by slicing)
+    cells = np.concatenate([spec[n_c - h:], spec[:n_c - h]]).T  # (n_rows, N_c)
     noise_cell = var_bin * HANN_NOISE_FACTOR * n_c
 
     # False alarms of the in-gate cells outside the evaluated rows: Binomial count, exceedance
@@ -407,14 +420,13 @@ def synthesize_fast(target: EchoTarget, beam: Beam, cfg: EchoConfig, rcfg: Radar
         power = noise_cell * (math.log(1.0 / rcfg.cfar_pfa) + rng.exponential())
         fas.append((k, int(rng.integers(0, n_c)), power))
 
-    w_flat = _rx_combiner_flat(beam, cfg)
-    sp = (np.exp(1j * target.psi_h_rad * np.arange(cfg.rx_elements_h))[:, None]
-          * np.exp(1j * target.psi_v_rad * np.arange(cfg.rx_elements_v))[None, :]).reshape(-1)
-
     def snapshot_fn(k: int) -> np.ndarray:
         g = _cn(rng, (n_c, n_r), var_bin)
         row = k - k0
         if 0 <= row < n_rows:
+            w_flat = _rx_combiner_flat(beam, cfg)
+            sp = (np.exp(1j * target.psi_h_rad * np.arange(cfg.rx_elements_h))[:, None]
+                  * np.exp(1j * target.psi_v_rad * np.arange(cfg.rx_elements_v))[None, :]).reshape(-1)
             # Condition on the combined channel: n = w z_noise + (I - w w^H) g (exact). In place: the
             # same sums as g = g + ..., without two (N_c, M) temporaries.
             proj = np.einsum("cm,m->c", g, w_flat.conj())  # no BLAS: see music.dominant_eigenvector
@@ -424,6 +436,84 @@ def synthesize_fast(target: EchoTarget, beam: Beam, cfg: EchoConfig, rcfg: Radar
 
     return RangeDopplerData(cells=cells, k0=k0, eval_rows=slice(half_r, n_rows - half_r), full_map=False,
                             noise_cell_power=noise_cell, snapshot_fn=snapshot_fn, outside_false_alarms=fas)
+
+
+# ---- noise-only dwells: the false-alarm process drawn directly ---------------------------------
+#: Expected post-processing SNR [dB] of the echo's strongest range-Doppler cell (:func:`peak_cell_snr`, an upper
+#: bound) below which the fast path draws a dwell as noise only (:func:`synthesize_noise_only`). Source: the
+#: exceedance probability of a non-fluctuating echo cell at SNR s over the threshold T = ln(1 / Pfa) of
+#: exponential noise (Marcum Q_1(sqrt(2 s), sqrt(2 T))): at -10 dB and Pfa = 1e-7 it is 3.3e-7 (1e-3: 1.8e-3),
+#: i.e. at most ~2.3 Pfa more per cell; the Hann main lobe puts the echo into <= 3 x 3 cells, so the echo adds
+#: at most ~20 Pfa to the dwell's expected false-alarm count, against Pfa times the range gate's cells (930 x 128
+#: by default: a relative change of ~2e-4 of the dwell's detection probability). Below it the patch is
+#: indistinguishable from noise (docs/physics.md section 5, "Noise-only dwells"; tests/bs/test_noise_only_dwell.py).
+NOISE_ONLY_CELL_SNR_DB = -10.0
+
+
+def _ula_gain_sq(x: float, n: int) -> float:
+    """``|ula_inner(0, x, n)|^2 = (sin(n x / 2) / (n sin(x / 2)))^2`` for a scalar x [rad] (1 at x = 0 mod 2 pi)."""
+    s = math.sin(0.5 * x)
+    if abs(s) < 1e-9:
+        return 1.0
+    r = math.sin(0.5 * n * x) / (n * s)
+    return r * r
+
+
+@functools.lru_cache(maxsize=64)
+def _peak_cell_snr_constant(cfg: EchoConfig) -> float:
+    """``N_t p eps^2 / sigma^2 (2/3 N_s) (2/3 N_c)``: :func:`peak_cell_snr` times ``(2 d)^4`` over the two gains."""
+    n_t = cfg.tx_elements_h * cfg.tx_elements_v
+    proc = (HANN_PROCESSING_GAIN_PER_SAMPLE * cfg.samples_per_chirp) * (
+        HANN_PROCESSING_GAIN_PER_SAMPLE * cfg.chirps_per_dwell)
+    return n_t * transmit_power(cfg) * cfg.rcs_coefficient**2 / noise_variance(cfg) * proc
+
+
+def peak_cell_snr(target: EchoTarget, beam: Beam, cfg: EchoConfig) -> float:
+    """Upper bound (linear) of the expected post-processing SNR of every range-Doppler cell of ``beam``'s dwell on
+    ``target``: :func:`link_budget`'s ``post_snr`` (the echo at an exact bin, no scalloping) with the transmit gain
+    ``|a^H f|^2`` and the detection combiner's gain ``|w^H b|^2`` toward the target (scalar arithmetic)."""
+    side = array_side(beam.level)
+    width = PSI_SPAN_RAD / 2**beam.level  # codebook.beamwidth; the centre (m - 1/2) width + PSI_MIN_RAD (eq. (12))
+    x_h = target.psi_h_rad - (PSI_MIN_RAD + (beam.m_h - 0.5) * width)
+    x_v = target.psi_v_rad - (PSI_MIN_RAD + (beam.m_v - 0.5) * width)
+    tx = _ula_gain_sq(x_h, side) * _ula_gain_sq(x_v, side)
+    n_h, n_v = min(cfg.rx_elements_h, side), min(cfg.rx_elements_v, side)
+    rx = n_h * n_v * _ula_gain_sq(x_h, n_h) * _ula_gain_sq(x_v, n_v)
+    return _peak_cell_snr_constant(cfg) * tx * rx / (2.0 * target.range_m) ** 4
+
+
+def is_noise_only(target: EchoTarget, beam: Beam, cfg: EchoConfig,
+                  threshold_db: float = NOISE_ONLY_CELL_SNR_DB) -> bool:
+    """Whether the dwell's echo is negligible: :func:`peak_cell_snr` below ``threshold_db``."""
+    return peak_cell_snr(target, beam, cfg) < 10.0 ** (threshold_db / 10.0)
+
+
+def synthesize_noise_only(cfg: EchoConfig, rcfg: RadarConfig, rng: np.random.Generator) -> RangeDopplerData:
+    """A dwell whose echo is negligible (:func:`is_noise_only`), drawn as its false-alarm process: what CFAR does
+    with pure noise, without the noise. Every in-gate cell is treated as :func:`synthesize_fast` treats those
+    outside its patch: a Binomial(gate cells, Pfa) count of exceedances at uniform cells, exceedance power =
+    threshold + Exp(noise) (``threshold = noise ln(1 / Pfa)``). No map (``cells`` has no rows, ``noise_only``);
+    the snapshots of a detection are pure noise, as for a false alarm outside the patch. The draws: the count,
+    then per exceedance its range bin, power and Doppler bin (synthesize_fast's order for the outside cells)."""
+    fm = FmcwParams(cfg)
+    n_c = cfg.chirps_per_dwell
+    var_bin = noise_variance(cfg) * HANN_NOISE_FACTOR * cfg.samples_per_chirp
+    noise_cell = var_bin * HANN_NOISE_FACTOR * n_c
+    k_lo, k_hi = gate_bins(fm, rcfg)
+    n_fa = int(rng.binomial((k_hi - k_lo + 1) * n_c, rcfg.cfar_pfa)) if k_hi >= k_lo else 0
+    fas = []
+    for _ in range(n_fa):
+        k = int(rng.integers(k_lo, k_hi + 1))
+        power = noise_cell * (math.log(1.0 / rcfg.cfar_pfa) + rng.exponential())
+        fas.append((k, int(rng.integers(0, n_c)), power))
+    n_r = cfg.rx_elements_h * cfg.rx_elements_v
+
+    def snapshot_fn(k: int) -> np.ndarray:
+        return _cn(rng, (n_c, n_r), var_bin).reshape(n_c, cfg.rx_elements_h, cfg.rx_elements_v)
+
+    return RangeDopplerData(cells=np.zeros((0, n_c), np.complex128), k0=k_lo, eval_rows=slice(0, 0), full_map=False,
+                            noise_cell_power=noise_cell, snapshot_fn=snapshot_fn, outside_false_alarms=fas,
+                            noise_only=True)
 
 
 def snapshot_post_snr(target: EchoTarget, beam: Beam, cfg: EchoConfig) -> float:

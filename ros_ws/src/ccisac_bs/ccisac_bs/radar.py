@@ -53,12 +53,14 @@ from .echo import (
     RangeDopplerData,
     cfar_half_extent,
     gate_bins,
+    is_noise_only,
     noise_variance,
     periodic_hann,
     rx_combiner,
     synthesize_fast,
     synthesize_fast_batch,
     synthesize_if,
+    synthesize_noise_only,
 )
 from .music import Music2D, MusicResult, disagreement_sigma, stacked_vecmat
 from .physics_config import PhysicsConfig, RadarConfig
@@ -117,11 +119,21 @@ def _n_eff_cached(guard_r: int, train_r: int, guard_d: int, train_d: int) -> flo
 
 
 def cfar_geometry(rcfg: RadarConfig) -> tuple[int, int, np.ndarray]:
-    """Half extents (range, Doppler) and the boolean training mask of the 2-D window."""
+    """Half extents (range, Doppler) and the boolean training mask of the 2-D window (a read-only array, cached
+    per window geometry)."""
+    return _cfar_geometry(rcfg.cfar_guard_range, rcfg.cfar_train_range, rcfg.cfar_guard_doppler,
+                          rcfg.cfar_train_doppler)
+
+
+@functools.lru_cache(maxsize=16)
+def _cfar_geometry(guard_r: int, train_r: int, guard_d: int, train_d: int) -> tuple[int, int, np.ndarray]:
+    rcfg = RadarConfig(cfar_guard_range=guard_r, cfar_train_range=train_r, cfar_guard_doppler=guard_d,
+                       cfar_train_doppler=train_d)
     hr, hd = cfar_half_extent(rcfg)
     mask = np.ones((2 * hr + 1, 2 * hd + 1), bool)
     gr, gd = rcfg.cfar_guard_range, rcfg.cfar_guard_doppler
     mask[hr - gr:hr + gr + 1, hd - gd:hd + gd + 1] = False
+    mask.flags.writeable = False
     return hr, hd, mask
 
 
@@ -218,6 +230,17 @@ def _parabolic(lm: float, l0: float, lp: float) -> float:
 
 def cfar_detect(rd: RangeDopplerData, cfg: PhysicsConfig) -> Peak | None:
     """Step 5-6: strongest CFAR detection in the range gate (patch and outside false alarms), or None."""
+    best: Peak | None = None
+    if not rd.noise_only:  # a noise-only dwell (echo.synthesize_noise_only) has no map: its exceedances are listed
+        best = _map_peak(rd, cfg)
+    for k, col, p in rd.outside_false_alarms:
+        if best is None or p > best.power:
+            best = Peak(int(k), int(col), float(p), float(rd.noise_cell_power))
+    return best
+
+
+def _map_peak(rd: RangeDopplerData, cfg: PhysicsConfig) -> Peak | None:
+    """The strongest CFAR detection of ``rd``'s map in the range gate, or None (:func:`cfar_detect`)."""
     rcfg = cfg.radar
     fm = FmcwParams(cfg.echo)
     n_s = cfg.echo.samples_per_chirp
@@ -245,9 +268,6 @@ def cfar_detect(rd: RangeDopplerData, cfg: PhysicsConfig) -> Peak | None:
             elif rd.full_map:
                 dk = _parabolic(lg(power[row - 1, col]), lg(power[row, col]), lg(power[(row + 1) % n_s, col]))
             best = Peak(best.k, best.col, best.power, best.noise, dk, dcol)
-    for k, col, p in rd.outside_false_alarms:
-        if best is None or p > best.power:
-            best = Peak(int(k), int(col), float(p), float(rd.noise_cell_power))
     return best
 
 
@@ -365,22 +385,37 @@ class EchoSimulator:
     :func:`cfar_detect`); :meth:`dwells` several consecutive ones as a batch (fast path, CA-CFAR), with the same
     draws and the same values. After a detection, MUSIC's power iteration and the Doppler focus run as BLAS
     matrix-vector products (the same sums in another order: equal to float precision, docs/perf.md section 7);
-    ``reference``: as before these changes (einsum products; :meth:`dwells` refused), the benchmark's baseline."""
+    ``reference``: as before these changes (einsum products; :meth:`dwells` refused; no noise shortcut), the
+    benchmark's baseline. ``noise_shortcut`` (default :attr:`NOISE_SHORTCUT_DEFAULT`, off with ``reference``): on
+    the fast path a dwell whose echo is negligible (``echo.is_noise_only``) is drawn as its false-alarm process
+    (``echo.synthesize_noise_only``, a named simplification: docs/physics.md section 5); the other dwells are
+    unchanged, bit for bit."""
 
     #: The default of ``reference`` (a benchmark switches every simulator of a process with it).
     REFERENCE_DEFAULT = False
+    #: The default of ``noise_shortcut`` (likewise).
+    NOISE_SHORTCUT_DEFAULT = True
 
-    def __init__(self, cfg: PhysicsConfig, reference: bool | None = None) -> None:
+    def __init__(self, cfg: PhysicsConfig, reference: bool | None = None, noise_shortcut: bool | None = None) -> None:
         self.cfg = cfg
         self.fm = FmcwParams(cfg.echo)
         self.music = Music2D(cfg.echo.rx_elements_h, cfg.echo.rx_elements_v, cfg.music)
         self.reference = bool(self.REFERENCE_DEFAULT if reference is None else reference)
+        self.noise_shortcut = bool(self.NOISE_SHORTCUT_DEFAULT and not self.reference
+                                   if noise_shortcut is None else noise_shortcut)
+
+    def noise_only(self, target: EchoTarget, beam: Beam, fast: bool | None = None) -> bool:
+        """Whether :meth:`dwell` draws this dwell as noise only (fast path, ``noise_shortcut``, echo negligible)."""
+        fast = self.cfg.echo.fast_path if fast is None else fast
+        return fast and self.noise_shortcut and is_noise_only(target, beam, self.cfg.echo)
 
     def rd_data(self, target: EchoTarget, beam: Beam, rng: np.random.Generator,
                 fast: bool | None = None) -> RangeDopplerData:
         """Synthesis + steps 1-4: the range-Doppler data of one dwell."""
         fast = self.cfg.echo.fast_path if fast is None else fast
         if fast:
+            if self.noise_shortcut and is_noise_only(target, beam, self.cfg.echo):
+                return synthesize_noise_only(self.cfg.echo, self.cfg.radar, rng)
             return synthesize_fast(target, beam, self.cfg.echo, self.cfg.radar, rng)
         return process_cube(synthesize_if(target, beam, self.cfg.echo, rng), beam, self.cfg)
 
@@ -413,21 +448,39 @@ class EchoSimulator:
         that stops early can give back the draws of the rest."""
         if not self.batched:
             raise ValueError("dwells: the batched path needs the fast path, CA-CFAR and reference=False")
-        batch = synthesize_fast_batch(targets, beams, self.cfg.echo, self.cfg.radar, rng,
-                                      keep_states=len(beams) > 1)
-        peaks = cfar_detect_batch(batch, self.cfg)
-        last = len(peaks) - 1
+        targets, beams = list(targets), list(beams)
+        n = len(beams)
+        if n == 0 or len(targets) != n:
+            raise ValueError(f"dwells: expected as many targets as beams (>= 1), got {len(targets)}, {n}")
         out: list[tuple[DwellResult, object]] = []
-        for i, peak in enumerate(peaks):
-            beam = batch.beams[i]
-            if peak is None:
-                out.append((DwellResult(beam, False, False, types.ESI(stamp_ns=stamp_ns, valid=False), float("-inf")),
-                            batch.states[i] if i < last else None))
+        miss = lambda beam: DwellResult(beam, False, False, types.ESI(stamp_ns=stamp_ns, valid=False),  # noqa: E731
+                                        float("-inf"))
+        i = 0
+        while i < n:
+            if self.noise_shortcut and is_noise_only(targets[i], beams[i], self.cfg.echo):
+                rd = synthesize_noise_only(self.cfg.echo, self.cfg.radar, rng)
+                peak = cfar_detect(rd, self.cfg)
+                if peak is not None:
+                    out.append((self._from_peak(beams[i], peak, rd, stamp_ns), None))
+                    return out
+                out.append((miss(beams[i]), rng.bit_generator.state if i < n - 1 else None))
+                i += 1
                 continue
-            if i < last:  # give back the draws of the dwells after this one
-                rng.bit_generator.state = batch.states[i]
-            out.append((self._from_peak(beam, peak, batch.rd_data(i, self.cfg.echo, rng), stamp_ns), None))
-            break
+            j = i + 1  # the run of consecutive dwells that are synthesised, as one batch
+            while j < n and not (self.noise_shortcut and is_noise_only(targets[j], beams[j], self.cfg.echo)):
+                j += 1
+            batch = synthesize_fast_batch(targets[i:j], beams[i:j], self.cfg.echo, self.cfg.radar, rng,
+                                          keep_states=n > 1)
+            for m, peak in enumerate(cfar_detect_batch(batch, self.cfg)):
+                if peak is None:
+                    out.append((miss(batch.beams[m]), batch.states[m] if i + m < n - 1 else None))
+                    continue
+                if m < len(batch) - 1:  # give back the draws of the dwells after this one
+                    rng.bit_generator.state = batch.states[m]
+                out.append((self._from_peak(batch.beams[m], peak, batch.rd_data(m, self.cfg.echo, rng), stamp_ns),
+                            None))
+                return out
+            i = j
         return out
 
     def _from_peak(self, beam: Beam, peak: Peak, rd: RangeDopplerData, stamp_ns: int,
@@ -454,7 +507,10 @@ class EchoSimulator:
         hit = bool(beam.contains_psi(gate_h, gate_v, self.cfg.scan.angle_gate_cells))
         # Detection SNR: peak over the map's noise floor (median of exponential powers = ln 2 x mean);
         # robust to the target's own leakage, unlike the CFAR training mean.
-        floor = (float(np.median(rd.power)) if reference else _median(rd.power)) / math.log(2.0)
+        if rd.noise_only:  # no map: its expected noise power (the median's expectation over ln 2)
+            floor = rd.noise_cell_power
+        else:
+            floor = (float(np.median(rd.power)) if reference else _median(rd.power)) / math.log(2.0)
         snr_db = 10.0 * math.log10(max(peak.power / max(floor, 1e-300), 1e-10))
         esi_snr_db = float(np.clip(snr_db, -99, 199))
         focused = _visible(gate_h, gate_v)
@@ -535,7 +591,7 @@ def echo_check(cfg: PhysicsConfig, snr_db: float | None = None, range_m: float =
         cfg = pc.replace(cfg, echo={"snr_db": float(snr_db)})
     if trials < 1:
         raise ValueError(f"trials: expected >= 1, got {trials}")
-    sim = EchoSimulator(cfg)
+    sim = EchoSimulator(cfg, noise_shortcut=False)  # every dwell synthesised: the check measures the chain itself
     rng = np.random.default_rng(seed)
     level = cfg.codebook.level
     win = frames.FOV_WINDOW

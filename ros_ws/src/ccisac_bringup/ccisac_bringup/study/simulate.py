@@ -60,7 +60,7 @@ def simulate_table(flights: int, frame_stride: int, seed: int, snr_db: float, *,
     renderer = Renderer(scene)
     detector = Detector()
     phys = load_physics_config(echo__snr_db=float(snr_db))
-    echo = EchoSimulator(phys)
+    echo = EchoSimulator(phys, noise_shortcut=False)  # the paper protocol: every dwell synthesised (docs/physics.md 5)
     level = phys.codebook.level
     per_flight = range(0, scene.frames_per_flight, frame_stride)
     n = flights * len(per_flight)
@@ -117,7 +117,7 @@ def resimulate_echo(table: FrameTable, snr_db: float, frame_stride: int, seed: i
 
     scene = Scene(SceneConfig.from_yaml(seed=seed))
     phys = load_physics_config(echo__snr_db=float(snr_db))
-    echo = EchoSimulator(phys)
+    echo = EchoSimulator(phys, noise_shortcut=False)  # the paper protocol: every dwell synthesised (docs/physics.md 5)
     out = table.select(np.ones(len(table), bool))
     out.esi[:] = 0.0
     out.esi_valid[:] = False

@@ -34,6 +34,7 @@ from ccisac_msgs_py.types import ESI, VSI, Method
 from .baselines import KFSettings
 from .inference import freeze_for_inference
 from .mmfe import HISTORY_P, esi_features, vsi_features
+from .numpy_forward import numpy_forward
 from .weights import load_kf_settings, load_weights
 
 #: Detection score below which the current VSI is "unreliable" (a documented choice: half of the
@@ -147,7 +148,14 @@ class Predictor:
     :class:`~.baselines.KFSettings` of the KF method (default: the authors'). Use
     :meth:`from_weights` for the shipped weights (and the tuned KF). ``predict(window)`` -> :class:`Predictions`;
     ``predict_one(vsi_hist, esi_hist, vsi_now)`` -> ``(theta, phi, method, fallback, valid)``.
+
+    Batch 1 runs the models' numpy forward pass (:mod:`.numpy_forward`) or, with ``numpy_forward = False``, their
+    frozen TorchScript form (:mod:`.inference`): equal to float32 rounding. Larger batches run the eager model.
     """
+
+    #: What batch 1 runs while a predictor's ``numpy_forward`` is None (the default): True = the numpy forward pass
+    #: (a benchmark switches every predictor of a process with it, or one predictor by its ``numpy_forward``).
+    NUMPY_FORWARD_DEFAULT = True
 
     def __init__(self, method: Method, models: dict, *, min_vision_score: float = DEFAULT_MIN_VISION_SCORE,
                  fov_margin_rad: float = DEFAULT_FOV_MARGIN_RAD, history: int = HISTORY_P,
@@ -161,6 +169,8 @@ class Predictor:
             raise ValueError(f"min_vision_score: expected a value in [0, 1], got {min_vision_score}")
         self.models = {k: models[k].eval() for k in needed}
         self._fast: dict = {}
+        self._numpy: dict = {}
+        self.numpy_forward: bool | None = None
         self.kf_settings = kf or KFSettings.authors()
         self.kf = self.kf_settings.filter()
         self.min_vision_score = float(min_vision_score)
@@ -183,6 +193,12 @@ class Predictor:
 
     # --- model calls ------------------------------------------------------------------------
     def _run(self, name: str, inputs: tuple[np.ndarray, ...]) -> np.ndarray:
+        use_numpy = self.NUMPY_FORWARD_DEFAULT if self.numpy_forward is None else self.numpy_forward
+        if use_numpy and inputs[0].shape[0] == 1:  # batch 1: the numpy forward pass
+            fn = self._numpy.get(name)
+            if fn is None:
+                fn = self._numpy[name] = numpy_forward(self.models[name])
+            return fn(*inputs).astype(float)
         tensors = tuple(torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32)) for x in inputs)
         with torch.inference_mode():
             if tensors[0].shape[0] == 1:  # batch 1: the frozen TorchScript form (see .inference)
