@@ -192,6 +192,20 @@ def test_every_case_maps_to_the_engines_parameters():
     assert o["bs_node"]["echo_loss_rate"] == 0.2
     assert o["bs_node"]["latency_ms"] == paper.load_config()["closed_loop_latency_ms"]
     assert "method" not in paper.engine_overrides(p["snr0"], 5, paper.HIERARCHICAL_ONLY, 11, 80, 0.1)["bs_node"]
+    assert "scan_mode" not in o["bs_node"]  # bs_node.yaml's default: the paper's I1 -> I4 scan
+    post = paper.engine_overrides(p["snr0"], 5, paper.POSTERIOR_METHOD, 11, 80, 0.1)["bs_node"]
+    assert (post["method"], post["scan_mode"]) == ("mmfe", "posterior") and post["seed"] == 11
+
+
+def test_mmfe_posterior_runs_the_engine_with_the_posterior_scan():
+    from ccisac_bringup.engine import closed_loop as engine
+    from ccisac_bringup.study import paper
+
+    p = paper.case_parameters(paper.parse_case("snr0"), 0.5 / 30)
+    for method, mode in (("mmfe", "diffusive"), (paper.POSTERIOR_METHOD, "posterior")):
+        loop = engine.ClosedLoop(engine.engine_parameters(paper.engine_overrides(p, 4, method, 0, 12, 0.1)))
+        assert loop.bs.tracker.cfg.scan_mode == mode and loop.bs.method.cli_name == "mmfe"
+        assert (loop.bs.tracker.posteriors is None) == (mode == "diffusive")
 
 
 def test_hierarchical_only_searches_every_slot_and_tracks_while_it_finds():
@@ -229,7 +243,8 @@ def test_the_aggregation_orders_levels_and_methods():
     res = paper.closed_loop_results(cells)
     assert list(res) == ["snr0", "snr-1"] and list(res["snr0"]) == ["s2", "s6"]
     assert list(res["snr0"]["s6"]) == ["kf", "mmfe", "hierarchical-only"]
-    assert paper.CLOSED_LOOP_METHODS == ("vision-only", "echo-only", "kf", "mmfe", "mmfe-nofuse", "hierarchical-only")
+    assert paper.CLOSED_LOOP_METHODS == ("vision-only", "echo-only", "kf", "mmfe", "mmfe-nofuse", "hierarchical-only",
+                                         "mmfe-posterior")
 
 
 def test_the_report_puts_the_closed_loop_beside_the_protocol():
@@ -246,6 +261,12 @@ def test_the_report_puts_the_closed_loop_beside_the_protocol():
     row = next(x for x in lines if x.startswith("| 4 | mmfe |"))
     assert "| 10 | 0.500 | 120.0 | 200 / 290 | 4.00 (3.50) | 12.40 (1.24) | 0.500 / 0.200 (0.250 / 0.100) |" in row
     assert "(4.300)" in row
+    # mmfe-posterior: MMFE's RMSE, the posterior-ordered steering and tracking of the protocol
+    post = {**proto, "tracking_overhead_posterior": {"mmfe": {"s4": 1.11}},
+            "steering_overhead": {"s4": {"v2eda": 3.5, "v2eda_posterior": 2.5, "hierarchical": 10.0}}}
+    prow = next(x for x in closed_loop_section(post, {"s4": {"mmfe-posterior": c}})
+                if x.startswith("| 4 | mmfe-posterior |"))
+    assert "| 4.00 (2.50) | 12.40 (1.11) | 0.500 / 0.200 (0.250 / 0.100) |" in prow
     hrow = next(x for x in lines if x.startswith("| 4 | hierarchical-only |"))
     assert "4.00 (–)" in hrow and "12.40 (10.00)" in hrow
     txt = closed_loop_text(proto, cl, "W")

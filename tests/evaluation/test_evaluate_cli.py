@@ -98,8 +98,11 @@ def test_writes_every_key_the_report_and_the_figures(evaluated):
         assert set(m["rmse_deg"][method]) >= {"az", "el"}
     for key in ("steering_overhead",):
         assert list(m[key]) == LEVEL_KEYS
-        # the paper's keys, plus the posterior-ordered scan and the VSI validity rule (docs/models.md)
-        assert all(set(v) == {"hierarchical", "v2eda", "v2eda_posterior", "v2eda_rule"} for v in m[key].values())
+        # the paper's keys, plus the posterior-ordered scans and the VSI validity rule (docs/models.md)
+        assert all(set(v) == {"hierarchical", "v2eda", "v2eda_posterior", "v2eda_rule", "v2eda_posterior_sigma"}
+                   for v in m[key].values())
+    assert list(m["steering_posterior_sigma"]) == LEVEL_KEYS
+    assert list(m["tracking_overhead_posterior"]["mmfe"]) == LEVEL_KEYS
     for method in evaluate.TRACKERS:  # the contract's methods and the KF with the authors' settings
         assert set(m["rmse_deg"][method]) >= {"az", "el"}
     t = m["vsi_tail"]
@@ -126,6 +129,7 @@ def test_a_perfect_vsi_steers_with_one_beam_and_hits_i1_at_every_level(evaluated
         assert so["hierarchical"] == 2.5 * s and so["v2eda"] == 1.0
         assert m["vsi_tail"][key]["beyond_1_cell"] == 0.0  # a perfect VSI has no tail
         assert 1.0 <= so["v2eda_posterior"] <= 2.0  # the most probable cell, or (a biased posterior) the next
+        assert 1.0 <= so["v2eda_posterior_sigma"] <= so["hierarchical"]
         assert m["v2eda_paper_eq"][key] == 1.0 and m["v2eda_authors_eq"][key] == 1.0
         assert m["hit_rates"][key] == {"I1": 1.0, "I2": 0.0, "I3": 0.0, "I4": 0.0, "miss": 0.0}
     assert m["rmse_deg"]["vision-only"]["az"] == pytest.approx(0.0, abs=1e-4)  # float32 model units

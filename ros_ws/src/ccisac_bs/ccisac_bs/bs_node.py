@@ -62,7 +62,7 @@ from .slot_physics import (
     bs_from_parameters,
 )
 from .slots import Slot, SlotConfig, SlotScheduler
-from .tracker import SYNC_OFFSET_MODES
+from .tracker import SCAN_MODES, SYNC_OFFSET_MODES
 
 NODE_PARAMS = (
     Param("method", "tracking predictor", choices=tuple(m.cli_name for m in Method), dynamic=True),
@@ -79,6 +79,8 @@ NODE_PARAMS = (
     Param("beam_timing", "instant of the j-th beam in a slot: SSB positions of a numerology (none = slot start)",
           choices=BEAM_TIMINGS),
     Param("min_vision_score", "detection score below which the VSI is unreliable", lo=0.0, hi=1.0, dynamic=True),
+    Param("scan_mode", "beam scan of a slot: diffusive (eq. (13) I1 -> I4, the paper's) or posterior (beyond the "
+          "paper: posterior-ordered, docs/models.md)", choices=SCAN_MODES),
     Param("seed", "seed of the echo noise and the fault injection", lo=0, hi=2**31 - 1),
     Param("weights_dir", "directory of the model weights ('' = the shipped ones)"),
     Param("truth_buffer", "frames of truth kept while waiting for their VSI", lo=2, hi=10_000),

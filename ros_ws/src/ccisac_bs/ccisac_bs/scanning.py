@@ -26,7 +26,8 @@ Overhead accountings of one slot, side by side (:func:`overheads`):
 
 Beyond the paper, :func:`posterior_scan` illuminates beams in the order of a VSI posterior's mass per
 cell (``vsi.VsiPosterior``), stops at the first hit and falls back to the hierarchical search once the
-mass tried passes a bound; the I1 -> I4 diffusion stays the default everywhere.
+mass tried passes a bound; the I1 -> I4 diffusion stays the default everywhere (the tracker runs the posterior scan
+with bs_node.yaml ``scan_mode: posterior``, ``tracker.SCAN_MODES``).
 
 The mean of (b) over slots is eq. (over)'s ``sum p_i q_i``. A perfect VSI costs exactly one
 beam in every accounting.
@@ -189,11 +190,14 @@ DEFAULT_POSTERIOR_MASS_BOUND = 0.9
 
 
 def posterior_scan(cells, masses, level: int, illuminate: Callable, mass_bound: float = DEFAULT_POSTERIOR_MASS_BOUND,
-                   hierarchical: bool = True, max_beams: int | None = None) -> ScanResult:
+                   hierarchical: bool = True, max_beams: int | None = None, then_diffusive: bool = False) -> ScanResult:
     """Posterior-ordered scan (beyond the paper; docs/models.md "Posterior-ordered scanning"): illuminate the beams
     of ``cells`` ((K, 2) indices (m_h, m_v) at ``level``, most probable first, e.g. ``vsi.VsiPosterior.cell_masses``)
     one by one and stop at the first hit; once the mass ``masses`` (K,) of the beams tried reaches ``mass_bound``
     (or ``max_beams`` were tried, or the cells run out) without a hit, fall back to the hierarchical search.
+    ``then_diffusive``: before that fallback, the beams of eq. (13)'s I1 -> I4 around the first cell not yet
+    illuminated, in eq. (13)'s order (the posterior then only reorders and extends the paper's neighbourhood: what
+    the closed loop's tracking posterior does, ``vsi.ScanPosteriors``).
 
     The result's ``stage`` is the eq. (13) set of the hit beam around the first (most probable) cell, ``I4`` for
     a posterior hit outside those sets, ``HIERARCHICAL`` for the fallback's; ``set_sizes`` are eq. (13)'s around
@@ -222,6 +226,17 @@ def posterior_scan(cells, masses, level: int, illuminate: Callable, mass_bound: 
         tried += p
         if tried >= mass_bound or (max_beams is not None and len(illuminated) >= max_beams):
             break
+    if then_diffusive:
+        lit = set((b.m_h, b.m_v) for b in illuminated)
+        for i, cand in enumerate(sets):
+            for beam in cand:
+                if (beam.m_h, beam.m_v) in lit:
+                    continue
+                illuminated.append(beam)
+                res = illuminate(beam)
+                if _is_hit(res):
+                    return ScanResult(level, True, beam, types.ScanStage(i + 1), tuple(illuminated), sizes,
+                                      len(illuminated), 0, res)
     n_post = len(illuminated)
     if not hierarchical:
         return ScanResult(level, False, None, types.ScanStage.NONE, tuple(illuminated), sizes, n_post)
@@ -232,7 +247,7 @@ def posterior_scan(cells, masses, level: int, illuminate: Callable, mass_bound: 
 
 
 def geometric_posterior_scans(pred_theta, pred_phi, true_theta, true_phi, level: int, posterior, mass_bound: float,
-                              max_beams: int | None = None) -> list[ScanResult]:
+                              max_beams: int | None = None, then_diffusive: bool = False) -> list[ScanResult]:
     """One :func:`posterior_scan` per sample with the geometric hit (the truth's cell): the cells of ``posterior``
     (``vsi.VsiPosterior``) around the predicted ``(theta, phi)``. Angles [rad], (N,) each."""
     import numpy as np
@@ -247,7 +262,7 @@ def geometric_posterior_scans(pred_theta, pred_phi, true_theta, true_phi, level:
     for a, b, h, v in zip(pt, pp, psi_h, psi_v):
         cells, mass = posterior.cell_masses(float(a), float(b), level)
         out.append(posterior_scan(cells, mass, level, geometric_illuminator(float(h), float(v)), mass_bound,
-                                  max_beams=max_beams))
+                                  max_beams=max_beams, then_diffusive=then_diffusive))
     return out
 
 

@@ -34,6 +34,7 @@ import math
 from collections import Counter
 from collections.abc import Callable, Mapping, MutableMapping
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -224,6 +225,29 @@ def load_predictor(p: Mapping):
         raise BsParameterError(f"parameter 'weights_dir': cannot load the {p['method']} weights: {exc}") from None
 
 
+def load_scan_posteriors(p: Mapping):
+    """The ``vsi.ScanPosteriors`` of ``scan_mode: posterior`` from ``weights_dir`` ('' = the shipped weights):
+    ``vsi_posterior.json`` (SEARCH) and ``vsi_posterior_track.json`` (TRACK / LOST), checked for the level and the
+    method; :class:`BsParameterError` naming what cannot be loaded."""
+    from .models.weights import default_weights_dir
+    from .training.vsi_posterior import POSTERIOR_NAME, TRACK_POSTERIOR_NAME, load_posterior, load_track_posteriors
+    from .vsi import ScanPosteriors
+
+    def path(name):
+        return Path(p["weights_dir"]) / f"{name}.json" if p["weights_dir"] else (
+            default_weights_dir(name) / f"{name}.json")
+
+    try:
+        search = load_posterior(path(POSTERIOR_NAME))
+        track = load_track_posteriors(path(TRACK_POSTERIOR_NAME))
+        post = ScanPosteriors(search["posterior"], search["mass_bound"],
+                              {m: (v["posterior"], v["mass_bound"]) for m, v in track.items()})
+        post.check(int(p["codebook.level"]), str(p["method"]))
+    except (FileNotFoundError, ValueError) as exc:
+        raise BsParameterError(f"parameter 'scan_mode' posterior: {exc}") from None
+    return post
+
+
 def bs_from_parameters(p: Mapping, predictor=None) -> BsSide:
     """bs_node's BS from its parameter values ``p`` (every bs_node.yaml key), in bs_node's construction order;
     :class:`BsParameterError` naming a bad parameter. ``predictor``: one :func:`load_predictor` built for the
@@ -234,7 +258,7 @@ def bs_from_parameters(p: Mapping, predictor=None) -> BsSide:
     from .bs_faults import BsFaults
     from .physics_config import physics_config_from_parameters
     from .radar import EchoSimulator
-    from .tracker import CcIsacTracker, TrackerConfig
+    from .tracker import DEFAULT_SCAN_MODE, SCAN_MODES, CcIsacTracker, TrackerConfig
 
     try:
         physics = physics_config_from_parameters({k: v for k, v in p.items() if k.startswith(PHYSICS_PREFIXES)})
@@ -253,7 +277,12 @@ def bs_from_parameters(p: Mapping, predictor=None) -> BsSide:
         config = SlotPhysicsConfig.from_parameters(p)
     except ValueError as exc:
         raise BsParameterError(str(exc)) from None
-    tracker = CcIsacTracker(TrackerConfig(level=physics.codebook.level, method=method), predictor)
+    scan_mode = str(p.get("scan_mode", DEFAULT_SCAN_MODE))
+    if scan_mode not in SCAN_MODES:
+        raise BsParameterError(f"parameter 'scan_mode': expected one of {SCAN_MODES}, got {scan_mode!r}")
+    posteriors = load_scan_posteriors(p) if scan_mode == "posterior" else None
+    tracker = CcIsacTracker(TrackerConfig(level=physics.codebook.level, method=method, scan_mode=scan_mode),
+                            predictor, posteriors)
     return BsSide(physics, method, predictor, sim, faults, tracker, np.random.default_rng(int(p["seed"])), config)
 
 
@@ -323,6 +352,8 @@ class SlotCore:
         v = slot.truth.velocity_enu_mps
         v0 = np.asarray(v, dtype=float)
         rng = bs.rng
+        # planned_beams follows eq. (13)'s order: no batches for a posterior scan (a tracker without cfg: diffusive)
+        diffusive = getattr(getattr(bs.tracker, "cfg", None), "scan_mode", "diffusive") == "diffusive"
         lit: list = []
         cache: list = [None, None]  # (instant [s], EchoTarget) of the last beam: equal instants share the target
         # Batched results of the beams predicted to come next: (beam, result, the generator's state after the
@@ -343,7 +374,7 @@ class SlotCore:
                 if b == beam:
                     return res
                 give_back(state_before)
-            if j == 0 or not (self.batch_beams and getattr(sim, "batched", False)):  # a first beam: the likeliest hit
+            if j == 0 or not (self.batch_beams and getattr(sim, "batched", False) and diffusive):  # a first beam
                 return sim.dwell(target_at(t), beam, rng, stamp_ns=stamp)
             plan = planned_beams(beam, lit[0][0], j)[:MAX_BATCH_BEAMS]
             if len(plan) == 1:

@@ -8,6 +8,8 @@ Phases (``ccisac_msgs_py.types.Phase``) and what a slot does in each::
            illuminated (vision is the airspace monitor; the BS spends no beams).
     SEARCH diffusive scan I1 -> I4 around the VSI's beam (eq. (12)-(13)), then the adaptive
            hierarchical fallback (``scanning.scan``). Found -> TRACK, else back to IDLE.
+           (``scan_mode: posterior``, beyond the paper: every scan is ``scanning.posterior_scan``
+           instead, see :data:`SCAN_MODES`.)
     TRACK  Task C: the predictor (MMFE by default, or a baseline) turns the last P (VSI, ESI)
            pairs and the current VSI into the predicted angle; the same scan runs around its
            beam. Missing or unreliable vision -> the predictor falls back to Echo-only from the
@@ -33,11 +35,20 @@ from ccisac_msgs_py.types import ESI, MSI, VSI, BeamDecision, Method, Phase, Sca
 
 from .codebook import Beam
 from .resources import slot_resources
-from .scanning import ScanResult, scan_around_angles
+from .scanning import ScanResult, posterior_scan, scan_around_angles
 
 #: Slots a lost track keeps predicting from the echo history before giving up (documented
 #: choice: 3 frames = 0.1 s at 30 fps, shorter than the coherence time of s <= 5 at 100 m).
 DEFAULT_LOST_SLOTS_BEFORE_IDLE = 3
+
+
+#: How a slot scans (bs_node.yaml ``scan_mode``): ``diffusive``: eq. (13)'s I1 -> I4 around the beam of the VSI /
+#: predicted MSI, then the hierarchical fallback (the paper's scan, the default); ``posterior``: beyond the paper,
+#: ``scanning.posterior_scan`` in the order of a posterior's mass per cell (``vsi.ScanPosteriors``: the VSI's in a
+#: SEARCH slot, the predictor's in a TRACK / LOST slot; docs/models.md "Posterior-ordered scanning").
+SCAN_MODES = ("diffusive", "posterior")
+#: The default scan mode: the paper's.
+DEFAULT_SCAN_MODE = "diffusive"
 
 
 #: VSI/ESI synchronisation offsets of the robustness study (paper Sec. VI-B, docs/reference.md section 2).
@@ -72,12 +83,14 @@ def resources_of_slot(beams: int, stamp_ns: int) -> SlotResources:
 
 @dataclass(frozen=True)
 class TrackerConfig:
-    """Level s of the codebook, history length P, and the tracking predictor's method."""
+    """Level s of the codebook, history length P, the tracking predictor's method, and the scan mode
+    (:data:`SCAN_MODES`)."""
 
     level: int = 4
     history: int = 6
     method: Method = Method.MMFE
     lost_slots_before_idle: int = DEFAULT_LOST_SLOTS_BEFORE_IDLE
+    scan_mode: str = DEFAULT_SCAN_MODE
 
     def __post_init__(self) -> None:
         if not 2 <= self.level <= 6:
@@ -86,6 +99,8 @@ class TrackerConfig:
             raise ValueError(f"TrackerConfig.history: expected >= 1, got {self.history}")
         if self.lost_slots_before_idle < 0:
             raise ValueError(f"TrackerConfig.lost_slots_before_idle: expected >= 0, got {self.lost_slots_before_idle}")
+        if self.scan_mode not in SCAN_MODES:
+            raise ValueError(f"scan_mode: expected one of {SCAN_MODES}, got {self.scan_mode!r}")
 
 
 @dataclass(frozen=True)
@@ -104,12 +119,16 @@ class CcIsacTracker:
     """Search / track / lost state machine over a codebook level, with a pluggable predictor.
 
     ``predictor``: an object with ``predict_one(vsi_hist, esi_hist, vsi_now) ->
-    (theta, phi, Method, fallback, valid)`` (``ccisac_bs.models.robust.Predictor``).
+    (theta, phi, Method, fallback, valid)`` (``ccisac_bs.models.robust.Predictor``). ``posteriors``: the
+    ``vsi.ScanPosteriors`` of ``scan_mode: posterior`` (required there, unused by the default ``diffusive``).
     """
 
-    def __init__(self, cfg: TrackerConfig, predictor) -> None:
+    def __init__(self, cfg: TrackerConfig, predictor, posteriors=None) -> None:
+        if cfg.scan_mode == "posterior" and posteriors is None:
+            raise ValueError("scan_mode 'posterior': expected the scan posteriors (vsi.ScanPosteriors), got None")
         self.cfg = cfg
         self.predictor = predictor
+        self.posteriors = posteriors
         self.phase = Phase.IDLE
         self.history: deque[tuple[VSI, ESI]] = deque(maxlen=cfg.history)
         self.lost_slots = 0
@@ -130,6 +149,18 @@ class CcIsacTracker:
         pairs = [blank] * pad + pairs
         return [v for v, _ in pairs], [e for _, e in pairs]
 
+    def _scan(self, theta: float, phi: float, illuminate: Callable, msi: MSI | None = None) -> ScanResult:
+        """The slot's scan around ``(theta, phi)`` [rad]: the VSI's (``msi`` None, SEARCH) or the predicted MSI's."""
+        level = self.cfg.level
+        if self.cfg.scan_mode == "diffusive":
+            return scan_around_angles(theta, phi, level, illuminate)
+        if msi is None:
+            cells, mass, bound = self.posteriors.search_cells(theta, phi, level)
+            return posterior_scan(cells, mass, level, illuminate, bound)
+        cells, mass, bound = self.posteriors.track_cells(theta, phi, level, self.cfg.method.cli_name, msi.fallback)
+        return posterior_scan(cells, mass, level, illuminate, bound,
+                              then_diffusive=self.posteriors.track_then_diffusive)
+
     def step(self, stamp_ns: int, vsi: VSI | None, illuminate: Callable, *, echo_lost: bool = False) -> SlotOutcome:
         """Run one sensing slot at frame ``stamp_ns``.
 
@@ -145,14 +176,14 @@ class CcIsacTracker:
         if self.phase in (Phase.IDLE, Phase.LOST) and vsi.valid:
             slot_phase = Phase.SEARCH
             msi = MSI(stamp_ns, True, Method.VISION_ONLY, vsi.theta_rad, vsi.phi_rad)
-            result = scan_around_angles(vsi.theta_rad, vsi.phi_rad, self.cfg.level, illuminate)
+            result = self._scan(vsi.theta_rad, vsi.phi_rad, illuminate)
         elif self.phase in (Phase.TRACK, Phase.LOST) and self.history:
             vh, eh = self._padded_history()
             theta, phi, method, fallback, valid = self.predictor.predict_one(vh, eh, vsi)
             if valid:  # an extrapolation past the zenith still names a beam: as a real direction (eq. (6))
                 theta, phi = frames.physical_direction(theta, phi)
                 msi = MSI(stamp_ns, True, method, theta, phi, fallback)
-                result = scan_around_angles(theta, phi, self.cfg.level, illuminate)
+                result = self._scan(theta, phi, illuminate, msi)
 
         found = result is not None and result.found
         esi = ESI(stamp_ns, False)

@@ -11,7 +11,10 @@ offline closed-loop engine's.
 
 :class:`VsiPosterior`: where the UAV is given a VSI (a Gaussian of per-axis sigma, or the errors measured on
 validation flights), and the probability mass of every codebook cell around a VSI: the order in which
-``scanning.posterior_scan`` illuminates beams (docs/models.md "Posterior-ordered scanning").
+``scanning.posterior_scan`` illuminates beams (docs/models.md "Posterior-ordered scanning"); :meth:`VsiPosterior.scaled`
+makes a posterior in units of a predicted sigma the posterior of one VSI. :class:`ScanPosteriors`: the posteriors of
+the tracker's posterior scan (bs_node.yaml ``scan_mode: posterior``): the VSI's in a SEARCH slot, the predictor's in
+a TRACK / LOST slot.
 """
 
 from __future__ import annotations
@@ -94,6 +97,21 @@ class VsiPosterior:
             e[:, 0] = np.angle(np.exp(1j * e[:, 0]))
         return cls(e, None, "empirical", info)
 
+    def scaled(self, sigma_theta_rad: float, sigma_phi_rad: float, info: dict | None = None) -> VsiPosterior:
+        """This posterior with its offsets multiplied per axis by ``sigma_theta_rad``, ``sigma_phi_rad`` [rad]: a
+        posterior in units of a sigma (``gaussian(1, 1)``, or measured errors over their predicted sigma) made
+        the posterior of one VSI of that predicted sigma (docs/models.md "Posterior-ordered scanning")."""
+        for name, v in (("sigma_theta_rad", sigma_theta_rad), ("sigma_phi_rad", sigma_phi_rad)):
+            if not (np.isfinite(v) and v > 0):
+                raise ValueError(f"VsiPosterior.scaled: {name} expected > 0, got {v}")
+        out = VsiPosterior.__new__(VsiPosterior)
+        out.offsets = self.offsets * np.array([sigma_theta_rad, sigma_phi_rad])
+        out.weights, out.kind, out.info = self.weights, self.kind, dict(info or self.info)
+        if self.kind == "gaussian":  # its sigma scales with it (to_dict writes it)
+            st, sp = self.info.get("sigma_rad", (1.0, 1.0))
+            out.info["sigma_rad"] = [float(st * sigma_theta_rad), float(sp * sigma_phi_rad)]
+        return out
+
     def cell_masses(self, theta_rad: float, phi_rad: float, level: int) -> tuple[np.ndarray, np.ndarray]:
         """Cells of ``level`` with mass > 0 around the VSI ``(theta, phi)`` [rad]: ``(cells (K, 2) int (m_h, m_v),
         mass (K,))``, most probable first; ties by distance from the VSI's own cell, then by index
@@ -125,3 +143,49 @@ class VsiPosterior:
         if d.get("kind") == "gaussian":
             return cls.gaussian(*d["sigma_rad"], info=d.get("info"))
         return cls(d["offsets_rad"], d.get("weights"), d.get("kind", "points"), d.get("info"))
+
+
+class ScanPosteriors:
+    """The posteriors of the BS's posterior-ordered scan (bs_node.yaml ``scan_mode: posterior``; docs/models.md
+    "Posterior-ordered scanning"): around the VSI in a SEARCH slot, around the predicted MSI in a TRACK / LOST slot.
+
+    ``search``: the VSI's posterior (``weights/vsi_posterior.json``: one measured error distribution; the VSI
+    message carries no box, so the predicted-sigma posterior of the paper's protocol cannot run here) and
+    ``search_bounds`` ``{"s<k>": mass bound}``; ``track``: ``{method cli name: (VsiPosterior, {"s<k>": bound})}``
+    (``weights/vsi_posterior_track.json``: a Gaussian per axis of the method's RMSE on the validation flights'
+    windows). A slot whose MSI fell back to Echo-only (``MSI.fallback``) uses ``echo-only``'s.
+    """
+
+    #: TRACK / LOST scans with ``scanning.posterior_scan(..., then_diffusive=track_then_diffusive)``: False, the
+    #: posterior's cells then the hierarchical search (the scan the bounds were chosen for). True (eq. (13)'s
+    #: remaining beams before the hierarchical search) was measured in the closed loop and scans more beams per
+    #: TRACK slot at s = 3..6 (docs/models.md "Posterior-ordered scanning"); it stays an option of the scanner.
+    track_then_diffusive = False
+
+    def __init__(self, search: VsiPosterior, search_bounds: dict, track: dict):
+        self.search, self.search_bounds, self.track = search, dict(search_bounds), dict(track)
+
+    def check(self, level: int, method_name: str) -> None:
+        """``ValueError`` naming what is missing for a tracker at ``level`` running ``method_name``."""
+        key = f"s{int(level)}"
+        if key not in self.search_bounds:
+            raise ValueError(f"scan posteriors: the VSI posterior has no mass bound for {key} "
+                             f"(has {sorted(self.search_bounds)})")
+        for name in dict.fromkeys((method_name, "echo-only")):
+            if name not in self.track:
+                raise ValueError(f"scan posteriors: no tracking posterior for method {name!r} "
+                                 f"(has {sorted(self.track)})")
+            if key not in self.track[name][1]:
+                raise ValueError(f"scan posteriors: the {name} tracking posterior has no mass bound for {key}")
+
+    def search_cells(self, theta_rad: float, phi_rad: float, level: int):
+        """``(cells, masses, mass_bound)`` of a SEARCH slot around the VSI ``(theta, phi)`` [rad]."""
+        cells, mass = self.search.cell_masses(theta_rad, phi_rad, level)
+        return cells, mass, float(self.search_bounds[f"s{level}"])
+
+    def track_cells(self, theta_rad: float, phi_rad: float, level: int, method_name: str, fallback: bool):
+        """``(cells, masses, mass_bound)`` of a TRACK / LOST slot around the predicted ``(theta, phi)`` [rad] of
+        ``method_name`` (``echo-only``'s when the prediction fell back to it)."""
+        post, bounds = self.track["echo-only" if fallback else method_name]
+        cells, mass = post.cell_masses(theta_rad, phi_rad, level)
+        return cells, mass, float(bounds[f"s{level}"])

@@ -52,6 +52,8 @@ bs_node:
                                          # (docs/physics.md section 12); -1 = measured (node clock now - stamp: wall mode), >= 0 = fixed (lockstep, offline)
     beam_timing: "paper"                 # paper (4 symbols of 1/15 ms per beam, Sec. III-E) | fr2 (SSB case D positions) | none (all at the slot start)
     min_vision_score: 0.5                # detection score below which the VSI is "unreliable" (Sec. V-B)
+    scan_mode: "diffusive"               # diffusive (eq. (13) I1 -> I4 then hierarchical: the paper's) | posterior (beyond the paper:
+                                         # beams in the order of a posterior's mass per cell, weights/vsi_posterior*.json; docs/models.md)
     seed: 0                              # echo noise and fault injection
     weights_dir: ""                      # "" = the shipped weights (share/ccisac_bs/weights)
     truth_buffer: 64                     # frames of truth kept while waiting for their VSI

@@ -222,9 +222,10 @@ def vsi_tail(vsi: np.ndarray, truth: np.ndarray, cause: np.ndarray, levels, *, o
 
 
 def posterior_scans(pred_theta, pred_phi, true_theta, true_phi, level: int, posterior, mass_bound: float,
-                    max_beams: int | None = None) -> list[ScanResult]:
+                    max_beams: int | None = None, then_diffusive: bool = False) -> list[ScanResult]:
     """:func:`geometric_scans` with the posterior-ordered scan: ``scanning.geometric_posterior_scans`` (per sample
     the cells of ``posterior``, a ``ccisac_bs.vsi.VsiPosterior``, around the prediction, most probable first,
-    until the truth's cell or ``mass_bound`` of the mass, then the hierarchical fallback). Angles [rad], (N,)."""
+    until the truth's cell or ``mass_bound`` of the mass, then (``then_diffusive``) eq. (13)'s remaining beams, then
+    the hierarchical fallback). Angles [rad], (N,)."""
     return geometric_posterior_scans(pred_theta, pred_phi, true_theta, true_phi, level, posterior, mass_bound,
-                                     max_beams)
+                                     max_beams, then_diffusive)

@@ -29,8 +29,9 @@ section ``ccisac_paper``):
    plus ``case`` (the condition), ``windows``, ``imputed_echo_fraction`` (history echoes the windows
    lack, after the case's losses), and over the frames of the windows' histories ``esi_valid_fraction``
    and ``esi_rmse_deg`` (ESI vs truth at the frame instant: an offset case's error includes the offset).
-   **The closed loop** (docs/paper.md, "Two protocols"): every case, level and method (the five trackers and
-   hierarchical-only: :class:`HierarchicalOnlyTracker`) also runs as a system, through the offline closed-loop
+   **The closed loop** (docs/paper.md, "Two protocols"): every case, level and method (the five trackers,
+   hierarchical-only: :class:`HierarchicalOnlyTracker`, and mmfe-posterior: MMFE with bs_node's posterior-ordered
+   scan, :data:`CLOSED_LOOP_VARIANTS`) also runs as a system, through the offline closed-loop
    engine (``ccisac_bringup.engine.closed_loop``) on the same camera part and VSI (:func:`closed_loop_frames`),
    the case as bs_node's parameters (:func:`case_parameters`); ``closed_loop.closed_loop_metrics`` of the runs
    pooled over the flights is ``paper.json[case]["closed_loop"]["s<level>"][method]``. ``--quick``: on the
@@ -76,6 +77,7 @@ from .recording import METHODS
 from .report import (
     HIERARCHICAL_ONLY,
     MISSING,
+    POSTERIOR_METHOD,
     closed_loop_section,
     closed_loop_text,
     comm_section,
@@ -285,8 +287,12 @@ def evaluate_case(job: dict) -> tuple[str, dict, dict]:
 # --- the closed loop (docs/paper.md, "Two protocols") ----------------------------------------------------
 
 #: The closed-loop methods: every tracker of the paper's protocol, then hierarchical search in every slot
-#: without vision (the baseline of Table 2 run as a system).
-CLOSED_LOOP_METHODS = (*METHODS, HIERARCHICAL_ONLY)
+#: without vision (the baseline of Table 2 run as a system), then MMFE with the posterior-ordered scan (beyond the
+#: paper: :data:`CLOSED_LOOP_VARIANTS`).
+CLOSED_LOOP_METHODS = (*METHODS, HIERARCHICAL_ONLY, POSTERIOR_METHOD)
+#: Closed-loop methods that are another bs_node configuration of a tracker: ``mmfe-posterior`` is MMFE with
+#: ``scan_mode: posterior`` (bs_node.yaml; docs/models.md "Posterior-ordered scanning").
+CLOSED_LOOP_VARIANTS = {POSTERIOR_METHOD: {"method": "mmfe", "scan_mode": "posterior"}}
 
 
 def case_parameters(case: Case, max_offset_s: float) -> dict:
@@ -393,12 +399,15 @@ def engine_overrides(case_params: dict, level: int, method: str, seed: int, n_fr
                      frame_period_s: float, latency_ms: float | None = None) -> dict:
     """The engine's overrides of one run (``engine.closed_loop.engine_parameters``): scene_node's frame rate and
     duration of the given frames (1 / ``frame_period_s``, ``n_frames`` of them), bs_node's case parameters,
-    level, method (hierarchical-only: bs_node's default, its tracker is replaced), seed and latency [ms] (None:
+    level, method (hierarchical-only: bs_node's default, its tracker is replaced; :data:`CLOSED_LOOP_VARIANTS`: their
+    bs_node parameters), seed and latency [ms] (None:
     ``closed_loop_latency_ms`` of config/study.yaml)."""
     if latency_ms is None:
         latency_ms = float(load_config()["closed_loop_latency_ms"])
     bs = {**case_params, "codebook.level": int(level), "seed": int(seed), "latency_ms": float(latency_ms)}
-    if method != HIERARCHICAL_ONLY:
+    if method in CLOSED_LOOP_VARIANTS:
+        bs.update(CLOSED_LOOP_VARIANTS[method])
+    elif method != HIERARCHICAL_ONLY:
         bs["method"] = method
     return {"scene_node": {"fps": 1.0 / frame_period_s, "duration_s": n_frames * frame_period_s}, "bs_node": bs}
 

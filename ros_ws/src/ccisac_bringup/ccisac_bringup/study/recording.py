@@ -279,6 +279,7 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
     # steering (recorded VSI) and tracking scans per level
     sv = np.flatnonzero(table.vsi_valid)
     posterior = shipped_vsi_posterior()
+    track_post = shipped_track_posteriors()
     m.update({"steering_overhead": {}, "v2eda_paper_eq": {}, "v2eda_authors_eq": {}, "hit_rates": {}, "top_k": {},
               "comm_time_ms": {}})
     for s in levels:
@@ -315,6 +316,16 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
             m["tracking_overhead"][name][key] = metrics.scan_statistics(res)["overhead"]["simulation"]
             if name == "mmfe":
                 comm["tracking_mmfe"] = metrics.comm_time_ms([x.beams_scanned for x in res])
+            if name == "mmfe" and track_post is not None and key in track_post.get(name, {}).get("mass_bound", {}):
+                # beyond the paper: the closed loop's posterior-ordered tracking scan (docs/models.md), simulation
+                from ccisac_bs.vsi import ScanPosteriors
+
+                tp_ = track_post[name]
+                pres = metrics.posterior_scans(th[ok], ph[ok], tt[r], tp[r], s, tp_["posterior"],
+                                               tp_["mass_bound"][key],
+                                               then_diffusive=ScanPosteriors.track_then_diffusive)  # as the tracker
+                m.setdefault("tracking_overhead_posterior", {}).setdefault(name, {})[key] = float(
+                    np.mean([x.beams_scanned for x in pres]))
         m["comm_time_ms"][key] = comm
 
     # where the VSI's large errors come from (metrics.vsi_tail; docs/models.md "The VSI tail")
@@ -325,6 +336,12 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
         m.update(vsi_uncertainty_metrics(unc, table, sv, levels))
         for key, r in m["vsi_rule"].items():
             m["steering_overhead"][key]["v2eda_rule"] = r["beams"]
+        # beyond the paper: the posterior of each VSI's predicted sigma (docs/models.md "Posterior-ordered scanning")
+        sigma_post = shipped_vsi_sigma_posterior()
+        if sigma_post is not None:
+            for key, r in sigma_posterior_metrics(sigma_post, unc, table, sv, levels).items():
+                m["steering_overhead"][key]["v2eda_posterior_sigma"] = r.pop("beams")
+                m.setdefault("steering_posterior_sigma", {})[key] = r
 
     # live beams, latency, detection quality
     beams = data["beams"]
@@ -361,6 +378,71 @@ def shipped_vsi_posterior() -> dict | None:
         return load_posterior(default_weights_dir(POSTERIOR_NAME) / f"{POSTERIOR_NAME}.json")
     except FileNotFoundError:
         return None
+
+
+def shipped_track_posteriors() -> dict | None:
+    """The shipped tracking posteriors of the closed loop's posterior scan
+    (``ccisac_bs.training.vsi_posterior.load_track_posteriors`` of ``weights/vsi_posterior_track.json``), None when
+    none is shipped (then no ``tracking_overhead_posterior``)."""
+    from ccisac_bs.models.weights import default_weights_dir
+    from ccisac_bs.training.vsi_posterior import TRACK_POSTERIOR_NAME, load_track_posteriors
+
+    try:
+        return load_track_posteriors(default_weights_dir(TRACK_POSTERIOR_NAME) / f"{TRACK_POSTERIOR_NAME}.json")
+    except FileNotFoundError:
+        return None
+
+
+def shipped_vsi_sigma_posterior() -> dict | None:
+    """The shipped predicted-sigma posterior (``ccisac_bs.training.vsi_posterior.load_sigma_posterior`` of
+    ``weights/vsi_posterior_sigma.json``), None when none is shipped (then no ``v2eda_posterior_sigma``)."""
+    from ccisac_bs.models.weights import default_weights_dir
+    from ccisac_bs.training.vsi_posterior import SIGMA_POSTERIOR_NAME, load_sigma_posterior
+
+    try:
+        return load_sigma_posterior(default_weights_dir(SIGMA_POSTERIOR_NAME) / f"{SIGMA_POSTERIOR_NAME}.json")
+    except FileNotFoundError:
+        return None
+
+
+def sigma_posterior_metrics(post: dict, unc, table, rows: np.ndarray, levels) -> dict:
+    """Per level ``s<k>`` present in ``post`` (:func:`shipped_vsi_sigma_posterior`), over the frames ``rows`` (with a
+    VSI): ``beams``, the mean beams (geometric hit, simulation accounting) of the posterior scan with the unit
+    posterior scaled by each VSI's scale from its predicted sigma (``unc``; ``vsi_posterior.sigma_scale``), a VSI
+    rejected by the sigma rule costing the hierarchical search; ``mass_bound``, ``max_sigma_cells``,
+    ``rejected_fraction``, ``hierarchical_fraction`` (rejected or fallen back) and ``first_beam_hit``."""
+    from ccisac_bs import scanning
+    from ccisac_bs.training.vsi_calibration import sigma_cells
+    from ccisac_bs.training.vsi_posterior import predicted_sigma_rad, sigma_scale
+    from ccisac_msgs_py import frames as fr
+
+    sig = predicted_sigma_rad(unc, table, rows)
+    scale = sigma_scale(sig, post["power"], post["reference_rad"])
+    sig_norm = sig / np.array([fr.FOV_WINDOW.theta_span_rad, fr.FOV_WINDOW.phi_span_rad])
+    vsi, truth = table.vsi[rows], table.truth[rows, :2]
+    psi_h, psi_v = fr.spatial_frequencies(truth[:, 0], truth[:, 1])
+    out = {}
+    for s in levels:
+        key = f"s{s}"
+        if key not in post["mass_bound"]:
+            continue
+        t = post["max_sigma_cells"].get(key)
+        reject = sigma_cells(sig_norm, vsi[:, 0], vsi[:, 1], s) > (np.inf if t is None else float(t))
+        beams, hier = np.zeros(len(rows)), np.ones(len(rows), bool)  # a rejected VSI: the hierarchical search
+        for j in range(len(rows)):
+            ill = scanning.geometric_illuminator(float(psi_h[j]), float(psi_v[j]))
+            if reject[j]:
+                beams[j] = len(scanning.hierarchical_search(s, ill)[1])
+                continue
+            cells, mass = post["unit"].scaled(*scale[j]).cell_masses(float(vsi[j, 0]), float(vsi[j, 1]), s)
+            r = scanning.posterior_scan(cells, mass, s, ill, post["mass_bound"][key])
+            beams[j], hier[j] = r.beams_scanned, r.hierarchical_beams > 0
+        first = (beams == 1) & ~reject
+        out[key] = {"beams": float(np.mean(beams)), "kind": post["info"].get("kind"),
+                    "mass_bound": post["mass_bound"][key], "max_sigma_cells": t,
+                    "rejected_fraction": float(np.mean(reject)), "hierarchical_fraction": float(np.mean(hier)),
+                    "first_beam_hit": float(np.mean(first))}
+    return out
 
 
 def shipped_vsi_uncertainty():

@@ -39,23 +39,32 @@ def delta(ours, paper) -> str:
 def steering_section(m: dict, title: str = "## Beam steering (Table 2): mean beams scanned") -> list[str]:
     levels = list(m["steering_overhead"])
     post = any("v2eda_posterior" in m["steering_overhead"][k] for k in levels)
+    sig = any("v2eda_posterior_sigma" in m["steering_overhead"][k] for k in levels)
     L = [title, "",
          "| s | hierarchical | paper V2EDA | ours (simulation) | delta | ours eq.(over) | ours authors' eq. |"
-         + (" posterior-ordered (simulation; bound, fallback share) |" if post else ""),
-         "|---|---|---|---|---|---|---|" + ("---|" if post else "")]
+         + (" posterior-ordered (simulation; bound, fallback share) |" if post else "")
+         + (" predicted-sigma posterior (simulation; bound, rejected, fallback share) |" if sig else ""),
+         "|---|---|---|---|---|---|---|" + ("---|" if post else "") + ("---|" if sig else "")]
     for k in levels:
         s, so = int(k[1:]), m["steering_overhead"][k]
         sp = m.get("steering_posterior", {}).get(k, {})
+        ss = m.get("steering_posterior_sigma", {}).get(k, {})
         L.append(f"| {s} | {so['hierarchical']:.1f} | {fmt(PAPER_STEERING.get(s))} | {fmt(so['v2eda'])} | "
                  f"{delta(so['v2eda'], PAPER_STEERING.get(s))} | {fmt(m['v2eda_paper_eq'][k])} | "
                  f"{fmt(m['v2eda_authors_eq'][k])} |"
                  + (f" {fmt(so.get('v2eda_posterior'))} ({fmt(sp.get('mass_bound'), 2)}, "
-                    f"{fmt(sp.get('hierarchical_fraction'), 3)}) |" if post else ""))
+                    f"{fmt(sp.get('hierarchical_fraction'), 3)}) |" if post else "")
+                 + (f" {fmt(so.get('v2eda_posterior_sigma'))} ({fmt(ss.get('mass_bound'), 2)}, "
+                    f"{fmt(ss.get('rejected_fraction'), 3)}, {fmt(ss.get('hierarchical_fraction'), 3)}) |"
+                    if sig else ""))
     if post:
         L += ["", "Posterior-ordered scanning (beyond the paper; docs/models.md): beams in the order of the VSI "
               "posterior's mass per cell, the first hit ends the scan, the hierarchical search once the mass tried "
               "passes the bound (chosen per level on the validation flights); the I1 -> I4 columns are the paper's "
-              "scan, the default."]
+              "scan, the default."
+              + (" The predicted-sigma posterior scales one error shape by each VSI's predicted sigma (the "
+                 "calibrated uncertainty head); a VSI whose sigma exceeds the level's rule is rejected and pays "
+                 "the hierarchical search (the fallback share counts it)." if sig else "")]
     return L
 
 
@@ -169,14 +178,33 @@ def comm_section(m: dict) -> list[str]:
 
 #: The closed-loop method without vision: hierarchical search in every slot (docs/paper.md, "Two protocols").
 HIERARCHICAL_ONLY = "hierarchical-only"
+#: The closed-loop method of MMFE with bs_node's posterior-ordered scan (``scan_mode: posterior``; beyond the paper,
+#: docs/models.md "Posterior-ordered scanning"). Its protocol figures: MMFE's RMSE, the posterior-ordered steering
+#: (``v2eda_posterior``) and tracking (``tracking_overhead_posterior``).
+POSTERIOR_METHOD = "mmfe-posterior"
 
 
 def _protocol_track_beams(m: dict, level_key: str, method: str):
     """The paper protocol's beams per tracking slot of ``method`` at ``level_key`` (hierarchical-only: the
-    hierarchical baseline of Table 2)."""
+    hierarchical baseline of Table 2; mmfe-posterior: MMFE's posterior-ordered tracking scan)."""
     if method == HIERARCHICAL_ONLY:
         return (m.get("steering_overhead", {}).get(level_key) or {}).get("hierarchical")
+    if method == POSTERIOR_METHOD:
+        return (m.get("tracking_overhead_posterior", {}).get("mmfe") or {}).get(level_key)
     return (m.get("tracking_overhead", {}).get(method) or {}).get(level_key)
+
+
+def _protocol_steer(m: dict, level_key: str, method: str):
+    """The paper protocol's steering beams of the SEARCH slots of ``method`` (the posterior-ordered one for
+    mmfe-posterior; none for hierarchical-only)."""
+    if method == HIERARCHICAL_ONLY:
+        return None
+    so = m.get("steering_overhead", {}).get(level_key) or {}
+    return so.get("v2eda_posterior") if method == POSTERIOR_METHOD else so.get("v2eda")
+
+
+def _protocol_rmse(m: dict, method: str) -> dict:
+    return m.get("rmse_deg", {}).get("mmfe" if method == POSTERIOR_METHOD else method, {})
 
 
 def _protocol_t_comm(m: dict, level_key: str, method: str):
@@ -197,13 +225,12 @@ def closed_loop_section(m: dict, cl: dict, title: str = "## Closed loop beside t
           "T_comm [ms] (protocol) | Echo-only fallback |",
           "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for key, by_method in cl.items():
-        steer = (m.get("steering_overhead", {}).get(key) or {}).get("v2eda")
         for method, c in by_method.items():
-            r, ra, pr = c["rmse_deg_fov"], c["rmse_deg"], m.get("rmse_deg", {}).get(method, {})
+            r, ra, pr = c["rmse_deg_fov"], c["rmse_deg"], _protocol_rmse(m, method)
             L.append(f"| {key[1:]} | {method} | {c['counts']['slots']} | {fmt(c['track_fraction'], 3)} | "
                      f"{fmt(c['losses_per_min'], 1)} | "
                      f"{fmt(c['reacquire_ms_p50'], 0)} / {fmt(c['reacquire_ms_p95'], 0)} | "
-                     f"{fmt(c['search_beams'], 2)} ({fmt(None if method == HIERARCHICAL_ONLY else steer, 2)}) | "
+                     f"{fmt(c['search_beams'], 2)} ({fmt(_protocol_steer(m, key, method), 2)}) | "
                      f"{fmt(c['track_beams'], 2)} ({fmt(_protocol_track_beams(m, key, method), 2)}) | "
                      f"{fmt(r['az'], 3)} / {fmt(r['el'], 3)} ({fmt(pr.get('az'), 3)} / {fmt(pr.get('el'), 3)}) | "
                      f"{fmt(ra['az'], 3)} / {fmt(ra['el'], 3)} | "
@@ -232,7 +259,7 @@ def closed_loop_text(m: dict, cl: dict, protocol_windows: str = "the complete wi
     tracked = [(method, c) for _, method, c in cells if method != HIERARCHICAL_ONLY]
     hier = [c["counts"]["hierarchical_slots"] / c["counts"]["slots"] for _, c in tracked if c["counts"]["slots"]]
     rmse = [(c["rmse_deg_fov"]["az"], pr["az"]) for method, c in tracked
-            if c["rmse_deg_fov"].get("az") is not None and (pr := m.get("rmse_deg", {}).get(method, {})).get("az")]
+            if c["rmse_deg_fov"].get("az") is not None and (pr := _protocol_rmse(m, method)).get("az")]
     outside = [1.0 - c["counts"]["track_slots_in_fov"] / c["rmse_deg"]["n"] for _, c in tracked if c["rmse_deg"]["n"]]
     grow = [c["rmse_deg"]["az"] / c["rmse_deg_fov"]["az"] for _, c in tracked
             if c["rmse_deg"].get("az") is not None and c["rmse_deg_fov"].get("az")]
@@ -263,4 +290,5 @@ def closed_loop_text(m: dict, cl: dict, protocol_windows: str = "the complete wi
 
 
 __all__ = ["MISSING", "fmt", "delta", "steering_section", "hit_rate_section", "tracking_section", "rmse_section",
-           "vsi_tail_section", "comm_section", "HIERARCHICAL_ONLY", "closed_loop_section", "closed_loop_text"]
+           "vsi_tail_section", "comm_section", "HIERARCHICAL_ONLY", "POSTERIOR_METHOD", "closed_loop_section",
+           "closed_loop_text"]
