@@ -24,6 +24,12 @@ Also printed: the CPU time [ms] of one tracked pass (``TwoStageDetector.detect_a
 ``track.passes``) and of one full detection, median of blocks, on frames with the UAV in view.
 Default policies: ``old`` (full_every 10, synchronous, a full pass on every frame with no track),
 ``new`` (camera_node.yaml's ``track.*``), ``full`` (a full detection on every frame: the evaluation protocol).
+
+``--base REV``: instead of the policies, the detector's ``model.py`` of git revision REV against this tree's, on the
+same weights, side by side: CPU [ms] of the tracked pass (folded and unfolded stage 2) per call, median of
+interleaved blocks, over the frames with the UAV in view (the tracked pass at the box centre moved by a few
+pixels, as a track predicts it); and how many tracked passes (1 and 2 passes) and full detections give other
+outputs than REV's (exact equality of the score and box floats).
 """
 
 from __future__ import annotations
@@ -151,6 +157,71 @@ def pass_cpu_ms(detector, frames, passes: int, blocks: int = 7, reps: int = 20) 
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+#: Offset [px] of the tracked pass's centre from the truth box centre in ``--base`` (a track's prediction error).
+BASE_CENTRE_OFFSET_PX = (3.3, -2.1)
+
+
+def load_model_at(rev: str):
+    """``ccisac_camera.detector.model`` as of git revision ``rev`` (its source run as a module of the installed
+    package, so that its relative imports resolve); SystemExit naming ``rev`` if git cannot show it."""
+    import importlib.util
+    import subprocess
+    from pathlib import Path
+
+    rel = "ros_ws/src/ccisac_camera/ccisac_camera/detector/model.py"
+    repo = Path(__file__).resolve().parents[1]
+    try:
+        src = subprocess.run(["git", "-C", str(repo), "show", f"{rev}:{rel}"], check=True, capture_output=True,
+                             text=True).stdout
+    except subprocess.CalledProcessError as exc:
+        raise SystemExit(f"--base: git cannot show {rel} at {rev!r}: {exc.stderr.strip()}") from None
+    spec = importlib.util.spec_from_loader("ccisac_camera.detector._model_at_base", loader=None)
+    mod = importlib.util.module_from_spec(spec)
+    mod.__package__ = "ccisac_camera.detector"
+    exec(compile(src, f"{rev}:{rel}", "exec"), mod.__dict__)
+    return mod
+
+
+def base_comparison(rev: str, detector, seqs, blocks: int = 7) -> dict:
+    """``--base`` (module docstring)."""
+    import torch
+
+    old_mod = load_model_at(rev)
+    models = {}
+    for tag, cls in (("base", old_mod.TwoStageDetector), ("this tree", type(detector.model))):
+        for folded in (True, False):
+            m = cls()
+            m.load_state_dict(torch.load(detector.weights_path, map_location="cpu", weights_only=True))
+            m.eval()
+            if folded:
+                m.fold_tracked_pass()
+            models[(tag, folded)] = m
+    dx, dy = BASE_CENTRE_OFFSET_PX
+    sample = [(rgb, ((gt[0] + gt[2]) / 2 + dx, (gt[1] + gt[3]) / 2 + dy)) for seq in seqs for _t, rgb, gt, _d in seq
+              if gt is not None]
+    differ = {}
+    for folded in (True, False):
+        a, b = models[("base", folded)], models[("this tree", folded)]
+        for passes in (1, 2):
+            differ[f"tracked_{passes}pass{'_folded' if folded else ''}"] = sum(
+                a.detect_at(rgb, cx, cy, passes, detector.flips) != b.detect_at(rgb, cx, cy, passes, detector.flips)
+                for rgb, (cx, cy) in sample)
+    full = sample[::5]
+    a, b = models[("base", False)], models[("this tree", False)]
+    differ["full_detection"] = sum(a.detect_boxes(rgb, detector.top_k, flips=detector.flips)
+                                   != b.detect_boxes(rgb, detector.top_k, flips=detector.flips) for rgb, _ in full)
+    times = {key: [] for key in models}
+    for _ in range(blocks):
+        for key, m in models.items():
+            t0 = time.process_time()
+            for rgb, (cx, cy) in sample:
+                m.detect_at(rgb, cx, cy, 1, detector.flips)
+            times[key].append(1e3 * (time.process_time() - t0) / len(sample))
+    return {"base": rev, "tracked_calls": len(sample), "full_calls": len(full), "differ": differ,
+            "tracked_pass_ms": {f"{tag}{' folded' if folded else ' unfolded'}": statistics.median(v)
+                                for (tag, folded), v in times.items()}}
+
+
 def main(argv: list[str] | None = None) -> int:
     import cv2
     import torch
@@ -174,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--policy", type=parse_policy, action="append", default=None,
                     help=f"NAME=FULL_EVERY,SEARCH_EVERY,BACKGROUND (default: old=10,1,0 {new} full=1,1,0)")
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--base", help="compare the tracked pass with model.py of this git revision (no policies)")
     args = ap.parse_args(argv)
     try:
         first, last = _parse_seeds(args.seeds)
@@ -197,6 +269,20 @@ def main(argv: list[str] | None = None) -> int:
             frames.append((truth, renderer.render(truth), gt,
                            truth.in_view and truth.visible_fraction < MIN_VISIBLE_FRACTION))
         seqs.append(frames)
+    if args.base:
+        load0 = os.getloadavg()[0]
+        res = base_comparison(args.base, detector, seqs)
+        res["load"] = [load0, os.getloadavg()[0]]
+        if args.json:
+            print(json.dumps(res, indent=2))
+            return 0
+        print(f"seeds {first}:{last}, {args.frames} frames each; model.py of {args.base} vs this tree; load "
+              f"{res['load'][0]:.1f} -> {res['load'][1]:.1f}")
+        print("tracked pass (1 pass), CPU ms per call, median of blocks: " + ", ".join(
+            f"{k} {v:.3f}" for k, v in res["tracked_pass_ms"].items()))
+        print(f"outputs that differ ({res['tracked_calls']} tracked calls, {res['full_calls']} full detections): "
+              + ", ".join(f"{k} {v}" for k, v in res["differ"].items()))
+        return 0
     passes = int(p["track.passes"])
     track = {"passes": passes, "max_gap_s": float(p["track.max_gap_s"]), "merge_after": int(p["track.merge_after"])}
     out = {"seeds": f"{first}:{last}", "frames_per_seed": args.frames, "fps": args.fps, "paced": not args.no_pace,

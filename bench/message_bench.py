@@ -17,6 +17,15 @@ Rows ``<kind>.cdr`` (where ``ccisac_msgs_py.convert`` has them): the serialised 
 
 Usage: ``python bench/message_bench.py [--reps N] [--json OUT]``; set ``ROS_DOMAIN_ID`` (and
 ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) so the benchmark's topics stay off other graphs.
+
+``--recorder``: instead, recorder_node's CPU per message [us, ``time.process_time`` of the process that spins it:
+its executor and its take thread] with its own take thread (``RecorderNode.TAKE_THREAD``, every ready message per
+wake-up) and without (the executor takes each message), in alternating rounds (``--rounds``, the median
+reported). Each round: a new recorder (a file under a temporary directory, on the single-threaded executor, as
+ccisac-launch runs it) and ``--frames`` frames at ``--fps`` from a publisher process, one message per contract topic
+per frame, spread over the frame's first milliseconds (``RECORDER_SPREAD_S`` apart) as several nodes publish them;
+the CPU from the first message of the round to its last one taken, over the messages. It checks that every
+message was written, in order per topic. On the contract topics: use a ROS_DOMAIN_ID of your own.
 """
 
 from __future__ import annotations
@@ -204,14 +213,133 @@ def run(reps: int) -> dict[str, dict[str, float]]:
     return results
 
 
+#: Gap [s] between two messages of one frame in ``--recorder`` (the frame's messages then arrive spread over about
+#: 19 x 0.5 ms, as the nodes of a graph publish them in turn, not as one burst).
+RECORDER_SPREAD_S = 0.0005
+
+
+def _frame_publisher(ready, go, done, frames: int, fps: float) -> None:
+    """``--recorder``'s publisher process: one message per contract topic per frame (its index in a float64 field
+    where it has one: a header stamp), ``frames`` frames at ``fps`` each time ``go`` is set."""
+    import rclpy
+
+    from ccisac_msgs_py import topics
+
+    rclpy.init()
+    node = rclpy.create_node("message_bench_frames")
+    pubs = [(node.create_publisher(t.msg_class, t.name, t.qos.to_rclpy()), t.msg_class) for t in topics.ALL_TOPICS]
+    ready.set()
+    while True:  # until the parent terminates it
+        go.wait()
+        go.clear()
+        t0 = time.monotonic()
+        for k in range(frames):
+            for pub, cls in pubs:
+                msg = cls()
+                if hasattr(msg, "header"):
+                    msg.header.stamp.sec = k + 1
+                pub.publish(msg)
+                time.sleep(RECORDER_SPREAD_S)
+            time.sleep(max(0.0, t0 + (k + 1) / fps - time.monotonic()))
+        done.set()
+
+
+def recorder_cost(frames: int, fps: float, rounds: int) -> dict[str, list[float]]:
+    """``--recorder`` (module docstring): CPU us per message per round, by arm."""
+    ctx_mp = mp.get_context("spawn")
+    ready, go, done = ctx_mp.Event(), ctx_mp.Event(), ctx_mp.Event()
+    proc = ctx_mp.Process(target=_frame_publisher, args=(ready, go, done, frames, fps), daemon=True)
+    proc.start()
+    ready.wait(60)
+    try:
+        return _recorder_rounds(done, go, frames, rounds)
+    finally:
+        proc.kill()  # rclpy's SIGTERM handler only shuts its context down, and the process waits on ``go``
+        proc.join(10)
+
+
+def _recorder_rounds(done, go, frames: int, rounds: int) -> dict[str, list[float]]:
+    import tempfile
+    import threading
+    from pathlib import Path
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    from ccisac_msgs_py import mcap_io, topics
+    from ccisac_msgs_py.recorder_node import RecorderNode
+
+    expected = frames * len(topics.ALL_TOPICS)
+    arms = {"executor takes": False, "take thread": True}
+    out: dict[str, list[float]] = {arm: [] for arm in arms}
+    with tempfile.TemporaryDirectory(prefix="message_bench_recorder_") as tmp:
+        for r in range(rounds):
+            for arm, own in arms.items():
+                RecorderNode.TAKE_THREAD = own
+                ctx = Context()
+                rclpy.init(context=ctx)
+                path = Path(tmp) / f"{r}_{own}.mcap"
+                node = RecorderNode({"output": str(path)}, context=ctx)
+                ex = SingleThreadedExecutor(context=ctx)
+                ex.add_node(node)
+                spinner = threading.Thread(target=ex.spin, daemon=True)
+                spinner.start()
+                deadline = time.monotonic() + 30
+                while time.monotonic() < deadline and any(
+                        node.count_publishers(t.name) < 1 for t in topics.ALL_TOPICS):
+                    time.sleep(0.05)  # discovery (not measured)
+                time.sleep(1.0)
+                base = node.diag.counters.get("received", 0)
+                done.clear()
+                t0 = time.process_time()
+                go.set()
+                done.wait(600)
+                deadline = time.monotonic() + 30
+                while node.diag.counters.get("received", 0) - base < expected and time.monotonic() < deadline:
+                    time.sleep(0.001)
+                cpu = time.process_time() - t0
+                got = node.diag.counters.get("received", 0) - base
+                node.close()
+                ex.shutdown(timeout_sec=1.0)
+                node.destroy_node()
+                ctx.try_shutdown()
+                # every frame's message on every topic, in order (the recorder's own /diagnostics aside; a
+                # transient-local topic also has the publisher's history of earlier rounds, before these)
+                stamps: dict[str, list[int]] = {}
+                for rec in mcap_io.read_messages(path, [t.name for t in topics.ALL_TOPICS if hasattr(
+                        t.msg_class(), "header") and t.name != topics.DIAGNOSTICS_TOPIC.name]):
+                    stamps.setdefault(rec.topic, []).append(int(rec.deserialize().header.stamp.sec))
+                bad = [tp for tp, st in stamps.items() if st[-frames:] != list(range(1, frames + 1))]
+                if got < expected or bad or not stamps:
+                    raise SystemExit(f"message_bench --recorder: {arm}: {got} of {expected} messages taken; "
+                                     f"lost or out of order on {bad}")
+                out[arm].append(cpu / got * 1e6)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--reps", type=int, default=2000, help="messages per measurement (default 2000)")
     parser.add_argument("--json", help="also write the table to this JSON file")
+    parser.add_argument("--recorder", action="store_true", help="recorder_node's CPU per message, take thread or not")
+    parser.add_argument("--frames", type=int, default=150, help="--recorder: frames per round (default 150)")
+    parser.add_argument("--fps", type=float, default=30.0, help="--recorder: frame rate (default 30)")
+    parser.add_argument("--rounds", type=int, default=3, help="--recorder: rounds of each arm (default 3)")
     args = parser.parse_args(argv)
     if args.reps < 1:
         print(f"--reps: expected >= 1, got {args.reps}", file=sys.stderr)
         return 2
+    if args.recorder:
+        if args.frames < 1 or args.rounds < 1 or not args.fps > 0:
+            print("--frames, --rounds: expected >= 1; --fps: expected > 0", file=sys.stderr)
+            return 2
+        res = recorder_cost(args.frames, args.fps, args.rounds)
+        print(f"recorder_node: {args.frames} frames x 1 message per contract topic at {args.fps:g} fps per round, "
+              f"CPU us per message (rounds; median)")
+        for arm, vals in res.items():
+            print(f"  {arm:15s} {' '.join(f'{v:7.1f}' for v in vals)}   median {float(np.median(vals)):7.1f}")
+        return 0
     res = run(args.reps)
     print(f"{'kind':<20}{'build':>9}{'ser':>9}{'pub0':>9}{'pub1':>9}{'total1':>9}{'bytes':>8}   [CPU us/message]")
     for name, r in res.items():

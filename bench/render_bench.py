@@ -12,6 +12,14 @@ What it measures (docs/camera.md, "Render and truth cost")
     on the uint8 frames, ``==`` on the truths).
 
 Usage: ``.venv/bin/python bench/render_bench.py [--base REV] [--seed 9000] [--frames 240] [--rounds 3]``.
+
+``--camera-host``: instead, the camera host's per-frame work of this tree (scene_node's truth, its messages,
+camera_node's decoding of them and its render) with two scenes (one per node: the per-node layout, and the
+host layout before ``scene.shared_scene``) against one shared scene (camera_node and scene_node in one process:
+the host layout), over frames ``0 .. --frames - 1``, the two arms taking turns frame by frame: process CPU ms per
+frame, the UAV rasterisations per frame (``render_uav_sprite`` calls counted), and the frames and truth messages
+that differ between the two (uint8 frames ``np.array_equal``, truth CDR bytes ``==``). The flights' setups and
+skies are built before the timing in both (two scenes draw each flight's setup twice: not counted here).
 """
 
 from __future__ import annotations
@@ -75,17 +83,83 @@ def cpu_ms_per_call(fn, items) -> float:
     return (time.process_time() - t0) / len(items) * 1e3
 
 
+def camera_host(seed: int, frames: int, rounds: int) -> int:
+    """``--camera-host`` (module docstring): two scenes against one shared scene, this tree only."""
+    from rclpy.serialization import deserialize_message
+
+    from ccisac_camera import render, scene
+    from ccisac_msgs_py import convert, topics
+
+    cfg = scene.SceneConfig.from_yaml(seed=seed)
+    ks = list(range(frames))  # consecutive frames, as the nodes see them
+    calls = [0]
+    draw = render.render_uav_sprite
+
+    def counted(*a, **kw):
+        calls[0] += 1
+        return draw(*a, **kw)
+
+    render.render_uav_sprite = counted  # the renderer's calls
+    scene.render_uav_sprite = counted  # the truth's calls
+
+    def arm(shared: bool):
+        node_scene = scene.Scene(cfg)
+        renderer = render.Renderer(node_scene if shared else scene.Scene(cfg))
+        for f in sorted({k // cfg.frames_per_flight for k in ks}):  # the flights' setups and skies, untimed
+            renderer.prepare(f)
+            node_scene.flight_setup(f)
+        return node_scene, renderer
+
+    def frame(node_scene, renderer, k):
+        odom, cam = convert.truth_to_cdr(node_scene.truth(k))  # scene_node
+        truth = convert.truth_from_msgs(deserialize_message(odom, topics.TRUTH.msg_class),
+                                        deserialize_message(cam, topics.TRUTH_CAMERA.msg_class))  # camera_node
+        return odom + cam, renderer.render(truth)
+
+    # the two arms frame by frame in turn (a load that changes during the run moves both alike)
+    times = {"two scenes": [], "one scene": []}
+    draws = {}
+    outputs = {}
+    for _ in range(rounds):
+        arms = {tag: arm(tag == "one scene") for tag in times}
+        cpu = dict.fromkeys(times, 0.0)
+        n_draws = dict.fromkeys(times, 0)
+        out = {tag: [] for tag in times}
+        for k in ks:
+            for tag, (node_scene, renderer) in arms.items():
+                calls[0] = 0
+                t0 = time.process_time()
+                out[tag].append(frame(node_scene, renderer, k))
+                cpu[tag] += time.process_time() - t0
+                n_draws[tag] += calls[0]
+        for tag in times:
+            times[tag].append(cpu[tag] / len(ks) * 1e3)
+            draws[tag], outputs[tag] = n_draws[tag] / len(ks), out[tag]
+    a, b = outputs["two scenes"], outputs["one scene"]
+    print(f"render_bench --camera-host: seed {seed}, frames 0..{frames - 1}, process CPU ms per frame (truth + its "
+          f"messages + decode + render), median of {rounds} rounds, cv2 threads {cv2.getNumThreads()}")
+    for tag in times:
+        print(f"  {tag:10s} {float(np.median(times[tag])):7.3f} ms   UAV rasterisations per frame {draws[tag]:.3f}")
+    print(f"  frames that differ: {sum(not np.array_equal(x[1], y[1]) for x, y in zip(a, b))} of {len(ks)}; "
+          f"truth messages that differ: {sum(x[0] != y[0] for x, y in zip(a, b))} of {len(ks)}")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--base", default=DEFAULT_BASE, help="git revision to compare against (default %(default)s)")
     ap.add_argument("--seed", type=int, default=9000)
     ap.add_argument("--frames", type=int, default=240, help="in-view frames timed (>= 1)")
     ap.add_argument("--rounds", type=int, default=3, help="alternating rounds (>= 1); the median is reported")
+    ap.add_argument("--camera-host", action="store_true",
+                    help="the camera host's truth + render with two scenes against one shared scene (this tree)")
     args = ap.parse_args(argv)
     if args.frames < 1 or args.rounds < 1:
         print("render_bench: --frames and --rounds: expected >= 1", file=sys.stderr)
         return 2
     cv2.setNumThreads(1)
+    if args.camera_host:
+        return camera_host(args.seed, args.frames, args.rounds)
     from ccisac_camera import render as new_render
     from ccisac_camera import scene as new_scene
 

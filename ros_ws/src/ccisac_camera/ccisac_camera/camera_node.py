@@ -127,14 +127,16 @@ class CameraNode(Node):
         except ValueError as exc:
             raise ParameterError(str(exc)) from None
         from .render import Renderer
-        from .scene import Scene, SceneConfig
+        from .scene import SceneConfig, shared_scene
 
         self.rendered = p["source"] == "render"
         try:
             source = None if self.rendered else open_source(p["source"], p["source.path"], float(p["source.fps"]),
                                                             p["source.topic"])
             self.detector = fp.build_detector(p)
-            self.scene = Scene(SceneConfig.from_yaml(seed=int(p["seed"]))) if self.rendered else None
+            # one scene with scene_node where both run in one process (scene.shared_scene: the UAV sprite drawn
+            # once per frame); a scene of its own otherwise
+            self.scene = shared_scene(SceneConfig.from_yaml(seed=int(p["seed"]))) if self.rendered else None
         except (ValueError, FileNotFoundError) as exc:
             raise ParameterError(str(exc)) from None
         self.renderer = Renderer(self.scene) if self.rendered else None

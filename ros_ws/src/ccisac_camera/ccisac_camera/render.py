@@ -177,6 +177,38 @@ class Sprite:
         return float(self.alpha.sum())
 
 
+def sprite_rotation(attitude_xyzw) -> np.ndarray:
+    """The (3, 3) rotation matrix (body -> ``bs_enu``) :func:`render_uav_sprite` draws an attitude (x, y, z, w) with:
+    all the sprite reads of the attitude (two quaternions of the same matrix give the same sprite)."""
+    return Rotation.from_quat(attitude_xyzw).as_matrix()
+
+
+def motion_blur_plan(camera: PinholeCamera, position_enu_m, velocity_enu_mps, exposure_s: float):
+    """Everything of the motion blur that :func:`render_uav_sprite` uses: ``(margin, line)``, the sprite's margin
+    [px] around the projected vertices and the blur kernel's line ``(k, start, end)`` (a k x k kernel, integer end
+    points [px]), None when the blur is shorter than a pixel. The blur vector is the image velocity of the UAV
+    centre (``velocity_enu_mps`` [m/s] projected over 10 ms) times ``exposure_s`` [s]. Two velocities with the
+    same plan give the same sprite bit for bit (the sprite reads the velocity through this alone), which lets a
+    renderer reuse the scene's sprite for a truth whose velocity came back from a message a rounding apart
+    (``Scene.sprite_for``)."""
+    p = np.asarray(position_enu_m, dtype=float)
+    blur = np.zeros(2)
+    if exposure_s > 0:
+        step = 0.01
+        uv0, _ = camera.project(p)
+        uv1, _ = camera.project(p + step * np.asarray(velocity_enu_mps, dtype=float))
+        if np.all(np.isfinite(uv1)):
+            blur = (uv1 - uv0) / step * exposure_s
+    margin = 2 + int(math.ceil(np.abs(blur).max()))
+    length = float(np.hypot(*blur))
+    if not length >= 1.0:
+        return margin, None
+    k = int(math.ceil(length)) | 1
+    c = k // 2
+    d = blur / length * (length / 2.0)
+    return margin, (k, (int(round(c - d[0])), int(round(c - d[1]))), (int(round(c + d[0])), int(round(c + d[1]))))
+
+
 def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, attitude_xyzw,
                       velocity_enu_mps=(0.0, 0.0, 0.0), exposure_s: float = 0.0,
                       sun_dir_enu=(0.0, 0.0, 1.0), ambient: float = 0.35, with_color: bool = True) -> Sprite | None:
@@ -188,7 +220,7 @@ def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, a
     ``with_color=False``: the alpha alone (the same values as with the colour; ``Sprite.color`` is None).
     """
     p = np.asarray(position_enu_m, dtype=float)
-    rot = Rotation.from_quat(attitude_xyzw).as_matrix()
+    rot = sprite_rotation(attitude_xyzw)
     faces = _stacked_faces(model)
     depth_c = camera.to_camera(p)[2]
     if depth_c <= max(2.0, model.span_m):
@@ -203,15 +235,7 @@ def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, a
         sun = np.asarray(sun_dir_enu, dtype=float)
         shaded = {i: faces.rgb[i] * (ambient + (1.0 - ambient) * max(0.0, float(rot @ faces.normals[i] @ sun)))
                   for i in order}
-    # motion blur vector [px] over the exposure
-    blur = np.zeros(2)
-    if exposure_s > 0:
-        step = 0.01
-        uv0, _ = camera.project(p)
-        uv1, _ = camera.project(p + step * np.asarray(velocity_enu_mps, dtype=float))
-        if np.all(np.isfinite(uv1)):
-            blur = (uv1 - uv0) / step * exposure_s
-    margin = 2 + int(math.ceil(np.abs(blur).max()))
+    margin, line = motion_blur_plan(camera, p, velocity_enu_mps, exposure_s)
     x0 = int(math.floor(allv[:, 0].min())) - margin
     y0 = int(math.floor(allv[:, 1].min())) - margin
     x1 = int(math.ceil(allv[:, 0].max())) + margin
@@ -248,14 +272,10 @@ def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, a
     alpha = cv2.resize(alpha, (w_px, h_px), interpolation=cv2.INTER_AREA)
     if with_color:
         color = cv2.resize(color, (w_px, h_px), interpolation=cv2.INTER_AREA)
-    length = float(np.hypot(*blur))
-    if length >= 1.0:
-        k = int(math.ceil(length)) | 1
+    if line is not None:
+        k, start, end = line
         kernel = np.zeros((k, k), np.float32)
-        c = k // 2
-        d = blur / length * (length / 2.0)
-        cv2.line(kernel, (int(round(c - d[0])), int(round(c - d[1]))), (int(round(c + d[0])), int(round(c + d[1]))),
-                 1.0, 1, cv2.LINE_AA)
+        cv2.line(kernel, start, end, 1.0, 1, cv2.LINE_AA)
         kernel /= kernel.sum()
         if with_color:
             color = cv2.filter2D(color, -1, kernel, borderType=cv2.BORDER_CONSTANT)

@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import functools
 import math
+import threading
+import weakref
 from collections import OrderedDict
 from dataclasses import dataclass, field, fields
 from pathlib import Path
@@ -33,7 +35,17 @@ import numpy as np
 from ccisac_msgs_py.types import UAVTruth
 
 from . import trajectories as tr
-from .render import Bird, Occluder, Quadrotor, SkyParams, Sprite, render_uav_sprite, sprite_visibility
+from .render import (
+    Bird,
+    Occluder,
+    Quadrotor,
+    SkyParams,
+    Sprite,
+    motion_blur_plan,
+    render_uav_sprite,
+    sprite_rotation,
+    sprite_visibility,
+)
 from .world import PinholeCamera, design_camera
 
 NS_PER_S = 1_000_000_000
@@ -45,8 +57,10 @@ NS_PER_S = 1_000_000_000
 DEFAULT_SPANS_M = (0.9,)
 MIXED_SPANS_M = (0.5, 0.7, 0.9, 1.2)
 #: Sprites of the most recent truth frames the scene keeps for a renderer of the same scene: a process that
-#: draws frame k's truth and then renders frame k (the offline tools) rasterises the UAV once, not twice.
-SPRITE_CACHE_FRAMES = 2
+#: draws frame k's truth and then renders frame k (the offline tools; camera_node beside scene_node in one
+#: process, :func:`shared_scene`) rasterises the UAV once, not twice. 8: camera_node renders a frame at most
+#: ``max_frame_age_s`` (0.1 s, camera_node.yaml) after its truth, 6 frames at 60 fps, and 2 more to spare.
+SPRITE_CACHE_FRAMES = 8
 #: Body colours: white, grey, black and red shells.
 BODY_COLOURS = ((0.9, 0.9, 0.9), (0.45, 0.46, 0.48), (0.12, 0.12, 0.13), (0.75, 0.15, 0.12))
 
@@ -184,18 +198,34 @@ class Scene:
         only: the box and the visible fraction need no more, and the alpha is the same either way."""
         self._sprite_colour = True
 
+    @property
+    def shares_sprites(self) -> bool:
+        """Whether :meth:`share_sprites` was called (a renderer of this scene reuses the truth's sprites)."""
+        return self._sprite_colour
+
     def sprite_for(self, truth) -> tuple[bool, Sprite | None]:
         """``(True, sprite)`` if the UAV sprite of ``truth`` was drawn with its colour by :meth:`truth` moments
-        ago for exactly this pose (flight, frame, position, attitude, velocity), else ``(False, None)``. The
-        sprite may be None (UAV behind the camera); its arrays are shared, read them only."""
+        ago for this pose: flight, frame and position bit for bit, an attitude of the same rotation matrix
+        (``render.sprite_rotation``) and a velocity of the same motion blur (``render.motion_blur_plan``), what
+        the sprite reads of them; so the truth camera_node decodes from its messages (the attitude normalised
+        again, the velocity taken to the body frame and back: a rounding apart) finds it too. Else
+        ``(False, None)``. Either way the sprite is the one ``render_uav_sprite`` draws for ``truth``. It may be
+        None (UAV behind the camera); its arrays are shared, read them only."""
         key = (int(truth.flight_id), int(truth.frame_index))
         hit = self._sprites.get(key)
         if hit is None:
             return False, None
-        p, q, v, sprite = hit
-        same = (tuple(truth.position_enu_m) == p and tuple(truth.attitude_xyzw) == q
-                and tuple(truth.velocity_enu_mps) == v and (sprite is None or sprite.color is not None))
-        return (True, sprite) if same else (False, None)
+        p, q, v, rot, blur, sprite = hit
+        if tuple(truth.position_enu_m) != p or (sprite is not None and sprite.color is None):
+            return False, None
+        if tuple(truth.attitude_xyzw) != q and (rot is None or not np.array_equal(sprite_rotation(truth.attitude_xyzw),
+                                                                                  rot)):
+            return False, None
+        if tuple(truth.velocity_enu_mps) != v:
+            exposure_s = self.flight_setup(key[0]).sky.exposure_s
+            if motion_blur_plan(self.camera, p, truth.velocity_enu_mps, exposure_s) != blur:
+                return False, None
+        return True, sprite
 
     def __iter__(self):
         k = 0
@@ -256,8 +286,12 @@ class Scene:
         p, v, q = fl.position_enu_m[i], fl.velocity_enu_mps[i], fl.attitude_xyzw[i]
         sprite = render_uav_sprite(self.camera, setup.model, p, q, v, setup.sky.exposure_s, setup.sky.sun_dir_enu,
                                    with_color=self._sprite_colour)
-        self._sprites[(setup.flight_id, i)] = (tuple(float(c) for c in p), tuple(float(c) for c in q),
-                                               tuple(float(c) for c in v), sprite)
+        # what the sprite depends on, for sprite_for: the pose, and (for a renderer) the rotation and the blur
+        share = self._sprite_colour
+        self._sprites[(setup.flight_id, i)] = (
+            tuple(float(c) for c in p), tuple(float(c) for c in q), tuple(float(c) for c in v),
+            sprite_rotation(q) if share else None,
+            motion_blur_plan(self.camera, p, v, setup.sky.exposure_s) if share else None, sprite)
         while len(self._sprites) > SPRITE_CACHE_FRAMES:
             self._sprites.popitem(last=False)
         frac, box = sprite_visibility(sprite, setup.occluder_alpha, self.camera.width_px, self.camera.height_px)
@@ -270,6 +304,28 @@ class Scene:
                       visible_fraction=frac)
         return UAVTruth(stamp_ns=self.stamp_ns(k), position_enu_m=p, velocity_enu_mps=v, attitude_xyzw=q,
                         flight_id=setup.flight_id, frame_index=i, **kw)
+
+
+#: The scenes of this process by configuration (:func:`shared_scene`); an entry lives while a user holds its scene.
+_SHARED_SCENES: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+_SHARED_LOCK = threading.Lock()
+
+
+def shared_scene(config: SceneConfig) -> Scene:
+    """The process's :class:`Scene` of ``config`` (default camera): one object for every caller asking for an equal
+    configuration while one of them holds it, else a new one. camera_node and scene_node call this, so where
+    ``ccisac-launch --layout hosts`` puts them in one process (the camera host) they share one scene: the flight
+    setups are drawn once, and the UAV sprite scene_node's truth draws is the one camera_node's renderer composes
+    (``Scene.share_sprites``, ``Scene.sprite_for``) instead of a second rasterisation of the same pose (docs/perf.md
+    section 8). Every value is the same as with two scenes: a scene is a function of its configuration, and the
+    sprite is reused only where it is the one the renderer would draw. In a process of its own each node gets a
+    scene of its own, as before."""
+    with _SHARED_LOCK:
+        scene = _SHARED_SCENES.get(config)
+        if scene is None:
+            scene = Scene(config)
+            _SHARED_SCENES[config] = scene
+        return scene
 
 
 #: Colours of foreground occluders (RGB in [0, 1]): dark foliage, bark, a grey pole.

@@ -50,7 +50,7 @@ from ccisac_msgs_py.node_runtime import (
 from ccisac_msgs_py.timing import NS_PER_S, lockstep_stamp_ns
 from ccisac_msgs_py.types import ContractError
 
-from .scene import Scene, SceneConfig
+from .scene import SceneConfig, shared_scene
 
 #: OpenCV worker threads of the scene process (the truth box rasterises the UAV sprite each frame): one,
 #: as in camera_node (CV2_THREADS there).
@@ -87,7 +87,7 @@ class SceneNode(Node):
             cfg = SceneConfig(**{k: (tuple(p[k]) if isinstance(p[k], list) else p[k]) for k in scene_keys})
         except (ValueError, TypeError) as exc:
             raise ParameterError(str(exc)) from None
-        self.scene = Scene(cfg)
+        self.scene = shared_scene(cfg)  # camera_node's too where both run in one process (scene.shared_scene)
         self.k = int(p["start_frame"])
         self.n_frames = int(round(float(p["duration_s"]) * cfg.fps)) or None
         self.published = 0
@@ -129,6 +129,8 @@ class SceneNode(Node):
             self.create_timer(1.0 / cfg.fps, self._tick)  # the node's clock: follows /clock with use_sim_time
         self.get_logger().info(
             f"scene seed {cfg.seed}, {cfg.fps} fps, {self.n_frames or 'unbounded'} frames, clock {p['clock']}"
+            + ("; one scene with this process's camera_node (its render reuses the truth's UAV sprite)"
+               if self.scene.shares_sprites else "")
         )
 
     # --- both clocks ----------------------------------------------------------------------------------

@@ -275,7 +275,8 @@ class InputGuard:
 
 class Diagnostics:
     """Counters and stage latencies of one node, published on ``/diagnostics`` at 1 Hz of host time (steady),
-    stamped with the node's ROS clock (simulated time under ``use_sim_time``)."""
+    stamped with the node's ROS clock (simulated time under ``use_sim_time``). Thread-safe: a node may count from a
+    thread of its own (recorder_node's take thread) while the executor's timer publishes."""
 
     WINDOW = 512  # latency samples kept per stage
 
@@ -285,20 +286,24 @@ class Diagnostics:
         self._node = node
         self.counters: dict[str, int] = defaultdict(int)
         self._lat: dict[str, deque] = defaultdict(lambda: deque(maxlen=self.WINDOW))
+        self._lock = threading.Lock()
         self._pub = node.create_publisher(DiagnosticArray, topics.DIAGNOSTICS_TOPIC.name, topics.DIAGNOSTICS.to_rclpy())
         self._timer = node.create_timer(period_s, self.publish, clock=steady_clock())  # a heartbeat: host time
         self.level_override: int | None = None
         self.message = "ok"
 
     def count(self, name: str, n: int = 1) -> None:
-        self.counters[name] += n
+        with self._lock:
+            self.counters[name] += n
 
     def latency(self, stage: str, seconds: float) -> None:
-        self._lat[stage].append(seconds * 1e3)
+        with self._lock:
+            self._lat[stage].append(seconds * 1e3)
 
     def stage_ms(self, stage: str) -> tuple[float, float]:
         """(median, p99) [ms] of the recent latencies of ``stage``; NaN if none."""
-        vals = sorted(self._lat.get(stage, ()))
+        with self._lock:
+            vals = sorted(self._lat.get(stage, ()))
         if not vals:
             return math.nan, math.nan
         return vals[len(vals) // 2], vals[min(len(vals) - 1, int(0.99 * len(vals)))]
@@ -313,8 +318,10 @@ class Diagnostics:
         if self.level_override is None and self.counters.get("rejected", 0):
             st.level = DiagnosticStatus.WARN
         st.message = self.message
-        st.values = [KeyValue(key=k, value=str(v)) for k, v in sorted(self.counters.items())]
-        for stage in sorted(self._lat):
+        with self._lock:
+            counters, stages = sorted(self.counters.items()), sorted(self._lat)
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in counters]
+        for stage in stages:
             med, p99 = self.stage_ms(stage)
             st.values.append(KeyValue(key=f"latency_ms.{stage}.p50", value=f"{med:.3f}"))
             st.values.append(KeyValue(key=f"latency_ms.{stage}.p99", value=f"{p99:.3f}"))

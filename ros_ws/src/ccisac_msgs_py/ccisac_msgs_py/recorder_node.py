@@ -22,11 +22,18 @@ Losing nothing:
   ``ccisac-mcap-recover`` (``ccisac_msgs_py.mcap_recover``; ccisac-launch runs it by itself);
 * a write error (disk full) is logged once with the file and the OS error, recording
   stops, the node exits non-zero, and what was flushed before stays readable.
+
+Taking the messages (docs/perf.md section 8): a thread of the node's own waits on the raw subscriptions and, at
+each wake-up, takes every message that is ready, topic by topic in the order of ``topics``, each topic's in the
+order received (``RecorderNode.TAKE_THREAD``). The executor spins the rest (the flush timer, diagnostics,
+parameter services) and never sees the subscriptions: rclpy's executor rebuilt its wait set of every entity and
+ran a task per message, about 3/4 of the recorder's CPU. Writes to the file are serialised by a lock.
 """
 
 from __future__ import annotations
 
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -54,8 +61,35 @@ PARAMS = (
 )
 
 
+#: Longest wait [s] of the take thread's wait set between two checks of its stop flag (a stop also wakes it at once).
+TAKE_WAIT_S = 1.0
+
+
+def _taken_by_own_thread():
+    """A callback group no executor ever runs (``can_execute`` is False): its subscriptions stay out of the executor's
+    wait set, for the recorder's take thread (module docstring)."""
+    from rclpy.callback_groups import CallbackGroup
+
+    class TakenByOwnThread(CallbackGroup):
+        def can_execute(self, entity) -> bool:
+            return False
+
+        def beginning_execution(self, entity) -> bool:
+            return False
+
+        def ending_execution(self, entity) -> None:
+            pass
+
+    return TakenByOwnThread()
+
+
 class RecorderNode(Node):
     """Raw subscriptions to the contract topics, written to one MCAP file."""
+
+    #: True: the node's own thread takes every ready message per wake-up (module docstring); False: the executor
+    #: takes them one per callback (the recorder before docs/perf.md section 8; ``bench/message_bench.py
+    #: --recorder`` measures the two side by side). The same messages are written either way.
+    TAKE_THREAD = True
 
     def __init__(self, overrides: dict | None = None, **node_kwargs):
         super().__init__("recorder_node", **node_kwargs)
@@ -74,17 +108,74 @@ class RecorderNode(Node):
         self.clock = RosClock(self)  # log times: the node's clock (simulated time with use_sim_time)
         from rclpy.event_handler import SubscriptionEventCallbacks
 
+        self._lock = threading.Lock()  # the writer: the take thread writes, the executor's timer flushes
+        group = _taken_by_own_thread() if self.TAKE_THREAD else None
+        self._subs = []
         for t in self.topics:
             # no QoS event handlers: rclpy's default ones are two waitables per subscription that every spin puts
             # in the wait set (38 for the contract's topics, about 2/3 of the recorder's CPU per message;
             # docs/graph.md, "Per-message cost"); an incompatible publisher is still reported by its own
             # publisher's default handler, on the publishing node
-            self.create_subscription(
+            sub = self.create_subscription(
                 t.msg_class, t.name, lambda data, info, t=t: self._on_raw(t, data, info), t.qos.to_rclpy(), raw=True,
-                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False),
+                event_callbacks=SubscriptionEventCallbacks(use_default_callbacks=False), callback_group=group,
             )
+            self._subs.append((sub, t))
         self.create_timer(float(p["flush_period_s"]), self._flush, clock=steady_clock())
+        # a write error on the take thread ends the process from the executor's thread (SystemExit there)
+        self._failed_gc = self.create_guard_condition(self._exit_failed)
+        self._taker = None
+        if self.TAKE_THREAD:
+            from rclpy.guard_condition import GuardCondition
+
+            self._stop_taking = threading.Event()
+            self._wake_taker = GuardCondition(None, None, self.context)  # no node's: the take thread's alone
+            self._taker = threading.Thread(target=self._take_loop, name="recorder_take", daemon=True)
+            self._taker.start()
         self.get_logger().info(f"recording {len(self.topics)} topics to {self.path}")
+
+    def _take_loop(self) -> None:
+        """The take thread: wait on the subscriptions, take every ready message of each (module docstring)."""
+        from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
+
+        subs = [(sub.handle, sub.msg_type, t) for sub, t in self._subs]
+        timeout_ns = int(TAKE_WAIT_S * 1e9)
+        ws = None
+        while not self._stop_taking.is_set() and self.context.ok():
+            try:
+                with self.context.handle:  # the executor's guard around its wait: the context outlives it
+                    if ws is None:
+                        ws = _rclpy.WaitSet(len(subs), 1, 0, 0, 0, 0, self.context.handle)
+                    ws.clear_entities()
+                    for handle, _, _ in subs:
+                        ws.add_subscription(handle)
+                    ws.add_guard_condition(self._wake_taker.handle)
+                    ws.wait(timeout_ns)
+                    ready = ws.get_ready_entities("subscription")
+                    for handle, msg_type, t in subs:
+                        if handle.pointer not in ready:
+                            continue
+                        while not self._stop_taking.is_set():
+                            taken = handle.take_message(msg_type, True)
+                            if taken is None:
+                                break
+                            try:
+                                self._on_raw(t, *taken)
+                            except Exception as exc:  # one bad message must not stop the recording: log, count, go on
+                                self.diag.count("record_errors")
+                                self.get_logger().error(f"cannot record a message of {t.name}: {exc!r}")
+            except Exception:
+                if self._stop_taking.is_set() or not self.context.ok():  # shut down while waiting or taking
+                    return
+                raise
+
+    def _stop_take_thread(self) -> None:
+        """Stop the take thread and wait for it (its message in hand is written first)."""
+        if self._taker is not None:
+            self._stop_taking.set()
+            self._wake_taker.trigger()
+            self._taker.join()
+            self._taker = None
 
     def _on_raw(self, topic: topics.Topic, data: bytes, info) -> None:
         if self.failed is not None:
@@ -94,7 +185,8 @@ class RecorderNode(Node):
         sent = info.get("source_timestamp", recv) if isinstance(info, dict) else recv
         t0 = time.perf_counter()
         try:
-            self.writer.write_cdr(topic, data, recv, sent)
+            with self._lock:
+                self.writer.write_cdr(topic, data, recv, sent)
         except OSError as exc:
             self._fail(exc)
             return
@@ -114,18 +206,24 @@ class RecorderNode(Node):
             self.diag.count("tf_errors")
             return
         try:
-            self.writer.write_cdr(tf_topic, cdr, recv, sent)
+            with self._lock:
+                self.writer.write_cdr(tf_topic, cdr, recv, sent)
         except OSError as exc:
             self._fail(exc)
 
     def _flush(self) -> None:
         if self.failed is None:
             try:
-                self.writer.flush()
+                with self._lock:
+                    self.writer.flush()
             except OSError as exc:
                 self._fail(exc)
 
     def _fail(self, exc: OSError) -> None:
+        """Stop recording after a write error: logged once, exit code 3 (from the executor's thread: on the take
+        thread the exit is handed to it through a guard condition)."""
+        if self.failed is not None:
+            return
         self.failed = exc
         self.diag.count("write_errors")
         self.diag.message = f"recording stopped: {exc}"
@@ -133,10 +231,18 @@ class RecorderNode(Node):
             f"cannot write {self.path}: {exc.strerror or exc} (errno {exc.errno}); recording stopped, "
             "the file is readable up to its last flushed chunk"
         )
+        if threading.current_thread() is self._taker:
+            self._stop_taking.set()
+            self._failed_gc.trigger()
+            return
+        raise SystemExit(3)
+
+    def _exit_failed(self) -> None:
         raise SystemExit(3)
 
     def close(self) -> None:
         """Finish the file (summary and index); a complete MCAP after SIGINT/SIGTERM."""
+        self._stop_take_thread()
         if self.failed is None:
             try:
                 self.writer.close()
@@ -145,6 +251,10 @@ class RecorderNode(Node):
                 return
             counts = ", ".join(f"{k}={v}" for k, v in sorted(self.writer.counts.items()))
             print(f"recorder_node: wrote {self.path}: {counts or 'no messages'}", flush=True)
+
+    def destroy_node(self):
+        self._stop_take_thread()  # before its subscriptions go
+        return super().destroy_node()
 
 
 #: The node class, for running several nodes in one process (ccisac-launch --single-process).

@@ -98,10 +98,33 @@ class EdgeHead(nn.Module):
         return self.net(nn.functional.pad(profile, (EDGE_MARGIN_BINS, EDGE_MARGIN_BINS)))
 
 
-def _upsample(x: torch.Tensor, s: int) -> torch.Tensor:
-    """Nearest-neighbour upsampling of (B, C, H, W) by an integer factor (cheaper than interpolate on the CPU)."""
-    b, c, h, w = x.shape
-    return x[:, :, :, None, :, None].expand(b, c, h, s, w, s).reshape(b, c, h * s, w * s)
+def add_upsampled(a: torch.Tensor, b: torch.Tensor, s: int) -> torch.Tensor:
+    """``a`` (B, C, H, W) plus ``b`` (B, C, H / s, W / s) upsampled by the integer factor ``s`` (nearest neighbour:
+    each value of ``b`` over an s x s block), without the upsampled copy of ``b``: ``a`` viewed as
+    (B, C, H / s, s, W / s, s) plus ``b`` broadcast over the two s axes (docs/camera.md, "The full detection off
+    the critical path"). With a gradient to compute (training), the sum with the copy, as before."""
+    bb, c, h, w = b.shape
+    if a.requires_grad or b.requires_grad:  # training: the upsampled copy, whose gradient sums as it always did
+        return a + b[:, :, :, None, :, None].expand(bb, c, h, s, w, s).reshape(bb, c, h * s, w * s)
+    return (a.reshape(bb, c, h, s, w, s) + b[:, :, :, None, :, None]).reshape(bb, c, h * s, w * s)
+
+
+def max_over(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """``x.amax(dim=dim)`` as a tree of elementwise maxima (halves, then halves of those): the same values (a
+    maximum does not round, and an element taken twice changes nothing), a few times less CPU than ``amax`` on the
+    (1, 32, 48, 48) maps of the box head in this torch (docs/camera.md, "The full detection off the critical
+    path"). With a gradient to compute (training) it is ``amax`` itself, whose gradient splits ties evenly (the
+    tree's would split them by halves)."""
+    if x.requires_grad:
+        return x.amax(dim=dim)
+    while x.shape[dim] > 1:
+        n = x.shape[dim]
+        half = n // 2
+        y = torch.maximum(x.narrow(dim, 0, half), x.narrow(dim, half, half))
+        if n % 2:
+            y = torch.maximum(y, x.narrow(dim, n - 1, 1))  # the odd one out, into every slice (all meet at the end)
+        x = y
+    return x.squeeze(dim)
 
 
 def edge_positions_px() -> torch.Tensor:
@@ -149,13 +172,13 @@ class RefineNet(nn.Module):
         """Box head on the maps of :meth:`score_and_maps`: ``box`` (B, 4) [BOX_UNIT_PX], ``edge_logits``
         (B, 4, EDGE_BINS) in the order left, right, top, bottom, ``mask_logits`` (B, 48, 48)."""
         f2, f3, f4, f5 = maps[1:5]
-        d = self.lat3(f3) + _upsample(self.lat4(f4), 2) + _upsample(self.lat5(f5), 4)
+        d = add_upsampled(add_upsampled(self.lat3(f3), self.lat4(f4), 2), self.lat5(f5), 4)
         d = self.fuse(torch.relu(d))
-        d = torch.relu(self.lat2(f2) + _upsample(d, 2))
+        d = torch.relu(add_upsampled(self.lat2(f2), d, 2))
         mask = self.mask(d)
         m = torch.sigmoid(mask)
-        prof_x = torch.cat([d.amax(dim=2), d.mean(dim=2), m.amax(dim=2)], dim=1)
-        prof_y = torch.cat([d.amax(dim=3), d.mean(dim=3), m.amax(dim=3)], dim=1)
+        prof_x = torch.cat([max_over(d, 2), d.mean(dim=2), max_over(m, 2)], dim=1)
+        prof_y = torch.cat([max_over(d, 3), d.mean(dim=3), max_over(m, 3)], dim=1)
         logits = torch.cat([self.edge_x(prof_x), self.edge_y(prof_y)], dim=1)
         e = (torch.softmax(logits, dim=2) * self.positions).sum(dim=2)
         box = torch.stack([(e[:, 0] + e[:, 1]) / 2, (e[:, 2] + e[:, 3]) / 2, e[:, 1] - e[:, 0], e[:, 3] - e[:, 2]], 1)
