@@ -27,5 +27,5 @@ ccisac_paper:
     # first flights of the study. A run of 80 slots costs ~0.4 s of CPU (mostly the physical dwells), so all
     # 58 flights would add ~50 min to the full study on this 2-core machine; 8 flights take ~7 min.
     closed_loop_flights: 8       # full study (--closed-loop-flights N)
-    quick_closed_loop_flights: 1 # --quick: every case, level and method on the first quick flight (240 runs)
+    quick_closed_loop_flights: 1 # --quick: every case, level and method on the first quick flight (280 runs)
     closed_loop_latency_ms: 0.0  # bs_node latency_ms of the closed loop: beam j lit at capture + t_ssb(j)
