@@ -24,18 +24,24 @@ from ccisac_bs.vsi import VsiPosterior
 from ccisac_msgs_py import frames
 
 
-def test_the_fast_beam_count_equals_the_posterior_scan():
-    rng = np.random.default_rng(0)
-    post = VsiPosterior.gaussian(math.radians(0.8), math.radians(2.5))
-    for _ in range(40):
+def _random_scan_cases(seed: int, n: int, post: VsiPosterior, sigma_deg: tuple[float, float]):
+    """``n`` seeded (level, cells, mass, illuminator, hierarchical beams, truth cell): a VSI in the window, the truth
+    off it by Gaussian errors of ``sigma_deg`` (az, el) [deg], the posterior's cells around the VSI."""
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
         a, b = frames.denormalise_angles(*rng.uniform(0.1, 0.9, 2))
-        ta, tb = a + rng.normal(0, math.radians(1.5)), b + rng.normal(0, math.radians(4.0))
+        ta, tb = a + rng.normal(0, math.radians(sigma_deg[0])), b + rng.normal(0, math.radians(sigma_deg[1]))
         level = int(rng.integers(2, 7))
         cells, mass = post.cell_masses(a, b, level)
         psi = frames.spatial_frequencies(ta, tb)
         ill = scanning.geometric_illuminator(*psi)
         h = len(scanning.hierarchical_search(level, ill)[1])
-        truth_cell = (int(beam_index(psi[0], level)[0]), int(beam_index(psi[1], level)[0]))
+        yield level, cells, mass, ill, h, (int(beam_index(psi[0], level)[0]), int(beam_index(psi[1], level)[0]))
+
+
+def test_the_fast_beam_count_equals_the_posterior_scan():
+    post = VsiPosterior.gaussian(math.radians(0.8), math.radians(2.5))
+    for level, cells, mass, ill, h, truth_cell in _random_scan_cases(0, 40, post, (1.5, 4.0)):
         fast = posterior_beams(cells, mass, truth_cell, h, BOUND_GRID)
         slow = [scanning.posterior_scan(cells, mass, level, ill, bound).beams_scanned for bound in BOUND_GRID]
         assert fast.tolist() == slow
@@ -173,17 +179,8 @@ def test_track_posteriors_on_the_validation_windows_round_trip(make_table, tmp_p
 
 
 def test_the_fast_beam_count_then_diffusive_equals_the_posterior_scan():
-    rng = np.random.default_rng(2)
     post = VsiPosterior.gaussian(math.radians(0.3), math.radians(0.2))
-    for _ in range(60):
-        a, b = frames.denormalise_angles(*rng.uniform(0.1, 0.9, 2))
-        ta, tb = a + rng.normal(0, math.radians(2.0)), b + rng.normal(0, math.radians(2.0))  # often past the core
-        level = int(rng.integers(2, 7))
-        cells, mass = post.cell_masses(a, b, level)
-        psi = frames.spatial_frequencies(ta, tb)
-        ill = scanning.geometric_illuminator(*psi)
-        h = len(scanning.hierarchical_search(level, ill)[1])
-        truth_cell = (int(beam_index(psi[0], level)[0]), int(beam_index(psi[1], level)[0]))
+    for level, cells, mass, ill, h, truth_cell in _random_scan_cases(2, 60, post, (2.0, 2.0)):  # often past the core
         fast = vp.posterior_then_diffusive_beams(cells, mass, truth_cell, h, BOUND_GRID, level)
         slow = [scanning.posterior_scan(cells, mass, level, ill, bound, then_diffusive=True).beams_scanned
                 for bound in BOUND_GRID]

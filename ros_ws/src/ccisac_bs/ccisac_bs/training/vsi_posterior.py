@@ -325,20 +325,27 @@ def save_sigma_posterior(choice: dict, directory: str | Path) -> Path:
     return path
 
 
-def load_sigma_posterior(path: str | Path) -> dict:
-    """:func:`choose_sigma_posterior`'s dict from ``path`` (``FileNotFoundError`` / ``ValueError`` naming it)."""
+def _load_named(path: str | Path, name: str, what: str, parse):
+    """``parse(d)`` of the JSON file ``path`` whose ``name`` is ``name``; ``FileNotFoundError`` / ``ValueError``
+    naming ``what`` and the file (a missing key, a wrong type or name)."""
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"VSI sigma posterior: no file {path}")
+        raise FileNotFoundError(f"{what}: no file {path}")
     try:
         d = json.loads(path.read_text())
-        if d.get("name") != SIGMA_POSTERIOR_NAME:
-            raise ValueError(f"expected name {SIGMA_POSTERIOR_NAME!r}, got {d.get('name')!r}")
-        return {"unit": VsiPosterior.from_dict(d["unit_posterior"]), "power": float(d["power"]),
-                "reference_rad": [float(x) for x in d["reference_rad"]], "mass_bound": dict(d["mass_bound"]),
-                "max_sigma_cells": dict(d["max_sigma_cells"]), "info": d.get("info", {})}
+        if d.get("name") != name:
+            raise ValueError(f"expected name {name!r}, got {d.get('name')!r}")
+        return parse(d)
     except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"VSI sigma posterior {path}: {exc}") from None
+        raise ValueError(f"{what} {path}: {exc}") from None
+
+
+def load_sigma_posterior(path: str | Path) -> dict:
+    """:func:`choose_sigma_posterior`'s dict from ``path`` (``FileNotFoundError`` / ``ValueError`` naming it)."""
+    return _load_named(path, SIGMA_POSTERIOR_NAME, "VSI sigma posterior", lambda d: {
+        "unit": VsiPosterior.from_dict(d["unit_posterior"]), "power": float(d["power"]),
+        "reference_rad": [float(x) for x in d["reference_rad"]], "mass_bound": dict(d["mass_bound"]),
+        "max_sigma_cells": dict(d["max_sigma_cells"]), "info": d.get("info", {})})
 
 
 # --- the tracking posterior of the closed loop's posterior scan (docs/models.md "Posterior-ordered scanning") ---
@@ -404,17 +411,9 @@ def save_track_posteriors(choice: dict, directory: str | Path, info: dict | None
 def load_track_posteriors(path: str | Path) -> dict:
     """``{method: {"posterior": VsiPosterior (Gaussian), "mass_bound": {"s<k>": b}}}`` from ``path``
     (``FileNotFoundError`` / ``ValueError`` naming it)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"tracking posterior: no file {path}")
-    try:
-        d = json.loads(path.read_text())
-        if d.get("name") != TRACK_POSTERIOR_NAME:
-            raise ValueError(f"expected name {TRACK_POSTERIOR_NAME!r}, got {d.get('name')!r}")
-        return {m: {"posterior": VsiPosterior.gaussian(*v["sigma_rad"], info={"method": m}),
-                    "mass_bound": dict(v["mass_bound"])} for m, v in d["methods"].items()}
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"tracking posterior {path}: {exc}") from None
+    return _load_named(path, TRACK_POSTERIOR_NAME, "tracking posterior", lambda d: {
+        m: {"posterior": VsiPosterior.gaussian(*v["sigma_rad"], info={"method": m}),
+            "mass_bound": dict(v["mass_bound"])} for m, v in d["methods"].items()})
 
 
 def _folds(flight_id: np.ndarray, split_seed: int) -> np.ndarray:
@@ -437,17 +436,9 @@ def save_posterior(choice: dict, directory: str | Path) -> Path:
 def load_posterior(path: str | Path) -> dict:
     """``{"posterior": VsiPosterior, "mass_bound": {"s<k>": bound}, "info": ...}`` from ``path``
     (``FileNotFoundError`` / ``ValueError`` naming the file)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"VSI posterior: no file {path}")
-    try:
-        d = json.loads(path.read_text())
-        if d.get("name") != POSTERIOR_NAME:
-            raise ValueError(f"expected name {POSTERIOR_NAME!r}, got {d.get('name')!r}")
-        return {"posterior": VsiPosterior.from_dict(d["posterior"]), "mass_bound": dict(d["mass_bound"]),
-                "info": d.get("info", {})}
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"VSI posterior {path}: {exc}") from None
+    return _load_named(path, POSTERIOR_NAME, "VSI posterior", lambda d: {
+        "posterior": VsiPosterior.from_dict(d["posterior"]), "mass_bound": dict(d["mass_bound"]),
+        "info": d.get("info", {})})
 
 
 #: What the CLI chooses (``--what``).
