@@ -52,7 +52,7 @@ import numpy as np
 from ccisac_msgs_py import frames
 
 from .array import ula_inner, ula_steering
-from .codebook import PSI_MIN_RAD, PSI_SPAN_RAD, Beam, array_side
+from .codebook import Beam, array_side
 from .physics_config import EchoConfig, RadarConfig
 
 #: Speed of light [m/s] (the authors' 1.171875 m range bins imply c = 3e8; we keep the exact value).
@@ -368,6 +368,30 @@ def gate_bins(fm: FmcwParams, rcfg: RadarConfig) -> tuple[int, int]:
     return k_lo, k_hi
 
 
+def gate_false_alarms(rng: np.random.Generator, fm: FmcwParams, rcfg: RadarConfig, noise_cell: float,
+                      evaluated: tuple[int, int] | None = None) -> list[tuple[int, int, float]]:
+    """False alarms of the range gate's cells that no map evaluates: those outside the bins ``evaluated``
+    ``(lo, hi)`` (inclusive; None: the whole gate). A Binomial(cells, Pfa) count, then per exceedance its range
+    bin (uniform over the unevaluated bins), power = threshold + Exp(noise) (``noise_cell`` ln(1 / Pfa) + ...:
+    memoryless exponential; exact for a known noise level, an approximation for CA-CFAR) and Doppler bin, in that
+    order of draws. ``(range bin, Doppler bin, power)`` per false alarm."""
+    n_c = fm.cfg.chirps_per_dwell
+    k_lo, k_hi = gate_bins(fm, rcfg)
+    ev_lo, ev_hi = evaluated if evaluated is not None else (k_hi + 1, k_hi)  # an empty interval
+    inside = max(0, min(k_hi, ev_hi) - max(k_lo, ev_lo) + 1)
+    outside_rows = max(0, k_hi - k_lo + 1 - inside)
+    n_fa = int(rng.binomial(outside_rows * n_c, rcfg.cfar_pfa)) if outside_rows else 0
+    fas = []
+    for _ in range(n_fa):
+        while True:
+            k = int(rng.integers(k_lo, k_hi + 1))
+            if not ev_lo <= k <= ev_hi:
+                break
+        power = noise_cell * (math.log(1.0 / rcfg.cfar_pfa) + rng.exponential())
+        fas.append((k, int(rng.integers(0, n_c)), power))
+    return fas
+
+
 def synthesize_fast(target: EchoTarget, beam: Beam, cfg: EchoConfig, rcfg: RadarConfig,
                     rng: np.random.Generator) -> RangeDopplerData:
     """The processed data of :func:`synthesize_if` + range/Doppler FFT, drawn directly (module docstring)."""
@@ -404,21 +428,8 @@ def synthesize_fast(target: EchoTarget, beam: Beam, cfg: EchoConfig, rcfg: Radar
     cells = np.concatenate([spec[n_c - h:], spec[:n_c - h]]).T  # (n_rows, N_c)
     noise_cell = var_bin * HANN_NOISE_FACTOR * n_c
 
-    # False alarms of the in-gate cells outside the evaluated rows: Binomial count, exceedance
-    # power ~ threshold + Exp(noise) (memoryless exponential; an approximation for CA-CFAR).
-    k_lo, k_hi = gate_bins(fm, rcfg)
-    ev_lo, ev_hi = k0 + half_r, k0 + n_rows - 1 - half_r
-    inside = max(0, min(k_hi, ev_hi) - max(k_lo, ev_lo) + 1)
-    outside_rows = max(0, k_hi - k_lo + 1 - inside)
-    n_fa = int(rng.binomial(outside_rows * n_c, rcfg.cfar_pfa)) if outside_rows else 0
-    fas = []
-    for _ in range(n_fa):
-        while True:
-            k = int(rng.integers(k_lo, k_hi + 1))
-            if not ev_lo <= k <= ev_hi:
-                break
-        power = noise_cell * (math.log(1.0 / rcfg.cfar_pfa) + rng.exponential())
-        fas.append((k, int(rng.integers(0, n_c)), power))
+    # False alarms of the in-gate cells outside the evaluated rows
+    fas = gate_false_alarms(rng, fm, rcfg, noise_cell, (k0 + half_r, k0 + n_rows - 1 - half_r))
 
     def snapshot_fn(k: int) -> np.ndarray:
         g = _cn(rng, (n_c, n_r), var_bin)
@@ -473,9 +484,8 @@ def peak_cell_snr(target: EchoTarget, beam: Beam, cfg: EchoConfig) -> float:
     ``target``: :func:`link_budget`'s ``post_snr`` (the echo at an exact bin, no scalloping) with the transmit gain
     ``|a^H f|^2`` and the detection combiner's gain ``|w^H b|^2`` toward the target (scalar arithmetic)."""
     side = array_side(beam.level)
-    width = PSI_SPAN_RAD / 2**beam.level  # codebook.beamwidth; the centre (m - 1/2) width + PSI_MIN_RAD (eq. (12))
-    x_h = target.psi_h_rad - (PSI_MIN_RAD + (beam.m_h - 0.5) * width)
-    x_v = target.psi_v_rad - (PSI_MIN_RAD + (beam.m_v - 0.5) * width)
+    c_h, c_v = beam.center_psi
+    x_h, x_v = target.psi_h_rad - c_h, target.psi_v_rad - c_v
     tx = _ula_gain_sq(x_h, side) * _ula_gain_sq(x_v, side)
     n_h, n_v = min(cfg.rx_elements_h, side), min(cfg.rx_elements_v, side)
     rx = n_h * n_v * _ula_gain_sq(x_h, n_h) * _ula_gain_sq(x_v, n_v)
@@ -499,13 +509,8 @@ def synthesize_noise_only(cfg: EchoConfig, rcfg: RadarConfig, rng: np.random.Gen
     n_c = cfg.chirps_per_dwell
     var_bin = noise_variance(cfg) * HANN_NOISE_FACTOR * cfg.samples_per_chirp
     noise_cell = var_bin * HANN_NOISE_FACTOR * n_c
-    k_lo, k_hi = gate_bins(fm, rcfg)
-    n_fa = int(rng.binomial((k_hi - k_lo + 1) * n_c, rcfg.cfar_pfa)) if k_hi >= k_lo else 0
-    fas = []
-    for _ in range(n_fa):
-        k = int(rng.integers(k_lo, k_hi + 1))
-        power = noise_cell * (math.log(1.0 / rcfg.cfar_pfa) + rng.exponential())
-        fas.append((k, int(rng.integers(0, n_c)), power))
+    k_lo, _ = gate_bins(fm, rcfg)
+    fas = gate_false_alarms(rng, fm, rcfg, noise_cell)
     n_r = cfg.rx_elements_h * cfg.rx_elements_v
 
     def snapshot_fn(k: int) -> np.ndarray:
@@ -643,7 +648,6 @@ def synthesize_fast_batch(targets, beams, cfg: EchoConfig, rcfg: RadarConfig, rn
     sqrt_sub, sqrt_nr = math.sqrt(n_h * n_v / n_r), math.sqrt(n_r)
 
     # The draws, dwell by dwell, in synthesize_fast's order.
-    k_lo, k_hi = gate_bins(fm, rcfg)
     alpha = np.empty(b, np.complex128)
     ac = np.empty(b, np.complex128)
     white = np.empty((b, n_c, n_rows + 2), np.complex128)
@@ -654,20 +658,8 @@ def synthesize_fast_batch(targets, beams, cfg: EchoConfig, rcfg: RadarConfig, rn
         alpha[i] = a
         ac[i] = a * (complex(sqrt_sub * r_h[i] * r_v[i]) * sqrt_nr)  # alpha * comb
         white[i] = _cn(rng, (n_c, n_rows + 2), sigma2 * n_s)
-        ev_lo, ev_hi = int(k0[i]) + half_r, int(k0[i]) + n_rows - 1 - half_r
-        inside = max(0, min(k_hi, ev_hi) - max(k_lo, ev_lo) + 1)
-        outside_rows = max(0, k_hi - k_lo + 1 - inside)
-        n_fa = int(rng.binomial(outside_rows * n_c, rcfg.cfar_pfa)) if outside_rows else 0
-        fas = []
-        noise_cell = var_bin * HANN_NOISE_FACTOR * n_c
-        for _ in range(n_fa):
-            while True:
-                kk = int(rng.integers(k_lo, k_hi + 1))
-                if not ev_lo <= kk <= ev_hi:
-                    break
-            power = noise_cell * (math.log(1.0 / rcfg.cfar_pfa) + rng.exponential())
-            fas.append((kk, int(rng.integers(0, n_c)), power))
-        fas_all.append(fas)
+        fas_all.append(gate_false_alarms(rng, fm, rcfg, var_bin * HANN_NOISE_FACTOR * n_c,
+                                         (int(k0[i]) + half_r, int(k0[i]) + n_rows - 1 - half_r)))
         if keep_states:
             states.append(rng.bit_generator.state)
     slow = np.exp((2j * np.pi * mu * cfg.chirp_period_s)[:, None] * np.arange(n_c)[None, :])  # (B, N_c)

@@ -118,17 +118,10 @@ def _n_eff_cached(guard_r: int, train_r: int, guard_d: int, train_d: int) -> flo
     return effective_training_cells(cfar_geometry(rc)[2])
 
 
+@functools.lru_cache(maxsize=16)
 def cfar_geometry(rcfg: RadarConfig) -> tuple[int, int, np.ndarray]:
     """Half extents (range, Doppler) and the boolean training mask of the 2-D window (a read-only array, cached
-    per window geometry)."""
-    return _cfar_geometry(rcfg.cfar_guard_range, rcfg.cfar_train_range, rcfg.cfar_guard_doppler,
-                          rcfg.cfar_train_doppler)
-
-
-@functools.lru_cache(maxsize=16)
-def _cfar_geometry(guard_r: int, train_r: int, guard_d: int, train_d: int) -> tuple[int, int, np.ndarray]:
-    rcfg = RadarConfig(cfar_guard_range=guard_r, cfar_train_range=train_r, cfar_guard_doppler=guard_d,
-                       cfar_train_doppler=train_d)
+    per configuration: ``RadarConfig`` is frozen)."""
     hr, hd = cfar_half_extent(rcfg)
     mask = np.ones((2 * hr + 1, 2 * hd + 1), bool)
     gr, gd = rcfg.cfar_guard_range, rcfg.cfar_guard_doppler
@@ -414,7 +407,7 @@ class EchoSimulator:
         """Synthesis + steps 1-4: the range-Doppler data of one dwell."""
         fast = self.cfg.echo.fast_path if fast is None else fast
         if fast:
-            if self.noise_shortcut and is_noise_only(target, beam, self.cfg.echo):
+            if self.noise_only(target, beam, fast=True):
                 return synthesize_noise_only(self.cfg.echo, self.cfg.radar, rng)
             return synthesize_fast(target, beam, self.cfg.echo, self.cfg.radar, rng)
         return process_cube(synthesize_if(target, beam, self.cfg.echo, rng), beam, self.cfg)
@@ -457,7 +450,7 @@ class EchoSimulator:
                                         float("-inf"))
         i = 0
         while i < n:
-            if self.noise_shortcut and is_noise_only(targets[i], beams[i], self.cfg.echo):
+            if self.noise_only(targets[i], beams[i]):
                 rd = synthesize_noise_only(self.cfg.echo, self.cfg.radar, rng)
                 peak = cfar_detect(rd, self.cfg)
                 if peak is not None:
@@ -467,7 +460,7 @@ class EchoSimulator:
                 i += 1
                 continue
             j = i + 1  # the run of consecutive dwells that are synthesised, as one batch
-            while j < n and not (self.noise_shortcut and is_noise_only(targets[j], beams[j], self.cfg.echo)):
+            while j < n and not self.noise_only(targets[j], beams[j]):
                 j += 1
             batch = synthesize_fast_batch(targets[i:j], beams[i:j], self.cfg.echo, self.cfg.radar, rng,
                                           keep_states=n > 1)

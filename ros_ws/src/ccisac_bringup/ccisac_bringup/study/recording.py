@@ -368,41 +368,39 @@ def evaluate(data: dict, levels: tuple[int, ...], windows: dict | None = None) -
     return m, raw
 
 
+def _shipped(name: str, load):
+    """``load(<shipped weights>/<name>.json)``, None when no such file is shipped (``models.weights``)."""
+    from ccisac_bs.models.weights import default_weights_dir
+
+    try:
+        return load(default_weights_dir(name) / f"{name}.json")
+    except FileNotFoundError:
+        return None
+
+
 def shipped_vsi_posterior() -> dict | None:
     """The shipped VSI posterior and its mass bounds (``ccisac_bs.training.vsi_posterior.load_posterior`` of
     ``weights/vsi_posterior.json``), None when no such file is shipped (then no ``v2eda_posterior``)."""
-    from ccisac_bs.models.weights import default_weights_dir
     from ccisac_bs.training.vsi_posterior import POSTERIOR_NAME, load_posterior
 
-    try:
-        return load_posterior(default_weights_dir(POSTERIOR_NAME) / f"{POSTERIOR_NAME}.json")
-    except FileNotFoundError:
-        return None
+    return _shipped(POSTERIOR_NAME, load_posterior)
 
 
 def shipped_track_posteriors() -> dict | None:
     """The shipped tracking posteriors of the closed loop's posterior scan
     (``ccisac_bs.training.vsi_posterior.load_track_posteriors`` of ``weights/vsi_posterior_track.json``), None when
     none is shipped (then no ``tracking_overhead_posterior``)."""
-    from ccisac_bs.models.weights import default_weights_dir
     from ccisac_bs.training.vsi_posterior import TRACK_POSTERIOR_NAME, load_track_posteriors
 
-    try:
-        return load_track_posteriors(default_weights_dir(TRACK_POSTERIOR_NAME) / f"{TRACK_POSTERIOR_NAME}.json")
-    except FileNotFoundError:
-        return None
+    return _shipped(TRACK_POSTERIOR_NAME, load_track_posteriors)
 
 
 def shipped_vsi_sigma_posterior() -> dict | None:
     """The shipped predicted-sigma posterior (``ccisac_bs.training.vsi_posterior.load_sigma_posterior`` of
     ``weights/vsi_posterior_sigma.json``), None when none is shipped (then no ``v2eda_posterior_sigma``)."""
-    from ccisac_bs.models.weights import default_weights_dir
     from ccisac_bs.training.vsi_posterior import SIGMA_POSTERIOR_NAME, load_sigma_posterior
 
-    try:
-        return load_sigma_posterior(default_weights_dir(SIGMA_POSTERIOR_NAME) / f"{SIGMA_POSTERIOR_NAME}.json")
-    except FileNotFoundError:
-        return None
+    return _shipped(SIGMA_POSTERIOR_NAME, load_sigma_posterior)
 
 
 def sigma_posterior_metrics(post: dict, unc, table, rows: np.ndarray, levels) -> dict:
@@ -449,12 +447,8 @@ def shipped_vsi_uncertainty():
     """The shipped VSI uncertainty head (``ccisac_bs.models.vsi_uncertainty``; ``weights/vsi_uncertainty.json``),
     None when none is shipped."""
     from ccisac_bs.models.vsi_uncertainty import UNCERTAINTY_NAME, VsiUncertainty
-    from ccisac_bs.models.weights import default_weights_dir
 
-    try:
-        return VsiUncertainty.load(default_weights_dir(UNCERTAINTY_NAME) / f"{UNCERTAINTY_NAME}.json")
-    except FileNotFoundError:
-        return None
+    return _shipped(UNCERTAINTY_NAME, VsiUncertainty.load)
 
 
 def vsi_uncertainty_metrics(unc, table, rows: np.ndarray, levels) -> dict:

@@ -123,6 +123,13 @@ def _angle_output(out: np.ndarray, ref: np.ndarray | None) -> np.ndarray:
     return _sigmoid(np.log(r / one_minus) + out / (_F32(RELATIVE_SCALE) * r * one_minus))
 
 
+def _relative_esi(eh: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``mmfe.relative_inputs`` of one echo history (P, 4): the newest echo's angles ``ref`` (2,) and the history
+    with its angles taken relative to them, times ``RELATIVE_SCALE``."""
+    ref = eh[-1, :2]
+    return ref, np.concatenate([(eh[:, :2] - ref) * _F32(RELATIVE_SCALE), eh[:, 2:]], axis=1)
+
+
 class NumpyMMFE:
     """MMFE (or MMFE w/o Fuse) for one window: ``(vsi_hist, esi_hist, vsi_now)`` of shapes (1, P, 2), (1, P, 4),
     (1, 2) in model units (float32) -> normalised ``(a, b)`` (1, 2) float32, as ``MMFE.forward``."""
@@ -154,11 +161,9 @@ class NumpyMMFE:
         vh, eh, now = vsi_hist[0], esi_hist[0], vsi_now[0]
         ref = None
         if self.residual:
-            ref = eh[-1, :2]
-            scale = _F32(RELATIVE_SCALE)
-            eh = np.concatenate([(eh[:, :2] - ref) * scale, eh[:, 2:]], axis=1)
-            vh = (vh - ref) * scale
-            now = (now - ref) * scale
+            ref, eh = _relative_esi(eh)
+            vh = (vh - ref) * _F32(RELATIVE_SCALE)
+            now = (now - ref) * _F32(RELATIVE_SCALE)
         if self.fusion == "grif":
             fused = np.stack([self._grif(self.g_theta, vh[:, 0], eh[:, 0]),
                               self._grif(self.g_phi, vh[:, 1], eh[:, 1])], axis=1)
@@ -185,8 +190,7 @@ class NumpyEchoOnly:
         eh = esi_hist[0]
         ref = None
         if self.residual:
-            ref = eh[-1, :2]
-            eh = np.concatenate([(eh[:, :2] - ref) * _F32(RELATIVE_SCALE), eh[:, 2:]], axis=1)
+            ref, eh = _relative_esi(eh)
         return _angle_output(self.head(self.encoder(eh)), ref)[None, :]
 
 

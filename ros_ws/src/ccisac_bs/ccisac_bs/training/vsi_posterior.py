@@ -143,16 +143,11 @@ def choose_posterior(table: datasets.FrameTable, fractions=datasets.SPLIT_FRACTI
     """The posterior and the mass bound per level chosen on the validation flights (module docstring):
     ``{"posterior": VsiPosterior, "mass_bound": {"s<k>": bound}, "info": validation figures}``. ``flights``: every
     flight id of the split (default: the table's; pass them for a table of some flights only)."""
-    all_flights = np.unique(table.flight_id) if flights is None else np.asarray(flights)
-    val = datasets.split_by_flight(table.flight_id, fractions, split_seed, all_flights)[1]
+    val = _validation_mask(table, fractions, split_seed, flights)
     rows, err = vsi_errors(table, val)
     if len(rows) < 4:
         raise ValueError(f"choose_posterior: {len(rows)} validation frames with a VSI (expected >= 4)")
-    flights = np.unique(table.flight_id[rows])
-    fold_of = {int(f): i % 2 for i, f in enumerate(np.random.default_rng((split_seed, 2)).permutation(flights))}
-    fold = np.array([fold_of[int(f)] for f in table.flight_id[rows]])
-    if len(np.unique(fold)) < 2:
-        fold = np.arange(len(rows)) % 2  # one validation flight: folds by frame
+    fold = _folds(table.flight_id[rows], split_seed)
     vsi, truth = table.vsi[rows], table.truth[rows, :2]
     scores = {}
     for kind in kinds:
@@ -169,7 +164,8 @@ def choose_posterior(table: datasets.FrameTable, fractions=datasets.SPLIT_FRACTI
     best = min(kinds, key=lambda k: sum(float(np.min(v)) for v in scores[k]["beams"].values()))
     sc = scores[best]
     mass_bound = {key: float(bounds[int(np.argmin(v))]) for key, v in sc["beams"].items()}
-    info = {"kind": best, "validation_frames": int(len(rows)), "validation_flights": int(len(flights)),
+    info = {"kind": best, "validation_frames": int(len(rows)),
+            "validation_flights": int(len(np.unique(table.flight_id[rows]))),
             "split_seed": int(split_seed), "fractions": list(map(float, fractions)), "bounds": list(bounds),
             "error_rmse_deg": np.degrees(np.sqrt(np.mean(err**2, axis=0))).tolist(),
             "validation_beams": {k: {key: [round(float(x), 4) for x in v] for key, v in scores[k]["beams"].items()}
@@ -265,8 +261,7 @@ def choose_sigma_posterior(table: datasets.FrameTable, unc, fractions=datasets.S
     "max_sigma_cells": {"s<k>": t | None}, "info": ...}``."""
     from .vsi_calibration import RULE_GRID, sigma_cells
 
-    all_flights = np.unique(table.flight_id) if flights is None else np.asarray(flights)
-    val = datasets.split_by_flight(table.flight_id, fractions, split_seed, all_flights)[1]
+    val = _validation_mask(table, fractions, split_seed, flights)
     rows, err = vsi_errors(table, val)
     if len(rows) < 4:
         raise ValueError(f"choose_sigma_posterior: {len(rows)} validation frames with a VSI (expected >= 4)")
@@ -371,8 +366,7 @@ def choose_track_posteriors(table: datasets.FrameTable, methods, fractions=datas
 
     from ..models.robust import Predictor
 
-    all_flights = np.unique(table.flight_id) if flights is None else np.asarray(flights)
-    val = datasets.split_by_flight(table.flight_id, fractions, split_seed, all_flights)[1]
+    val = _validation_mask(table, fractions, split_seed, flights)
     win = datasets.mmfe_windows(table.select(val), complete=False)
     truth = win["truth"]
     out = {}
@@ -414,6 +408,13 @@ def load_track_posteriors(path: str | Path) -> dict:
     return _load_named(path, TRACK_POSTERIOR_NAME, "tracking posterior", lambda d: {
         m: {"posterior": VsiPosterior.gaussian(*v["sigma_rad"], info={"method": m}),
             "mass_bound": dict(v["mass_bound"])} for m, v in d["methods"].items()})
+
+
+def _validation_mask(table: datasets.FrameTable, fractions, split_seed: int, flights=None) -> np.ndarray:
+    """The rows of ``table`` on the validation flights of the by-flight split over ``flights`` (every flight id of
+    the split; default: the table's)."""
+    all_flights = np.unique(table.flight_id) if flights is None else np.asarray(flights)
+    return datasets.split_by_flight(table.flight_id, fractions, split_seed, all_flights)[1]
 
 
 def _folds(flight_id: np.ndarray, split_seed: int) -> np.ndarray:
