@@ -48,7 +48,19 @@ def slot_of(i: int, stamp: int, th: float, ph: float):
     return Phase.TRACK, True, 1, ScanStage.I1, msi
 
 
-def write_recording(path, n=N_FRAMES, chunk_size=16 * 1024, t0_ns=T0_NS):
+def diagnostics_of_bs_node(stamp_ns: int, scan_mode: str):
+    """bs_node's ``/diagnostics`` status with its ``config.scan_mode`` (``Diagnostics.info``) and a counter."""
+    from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+
+    arr = DiagnosticArray(status=[DiagnosticStatus(name="/bs_node", message="ok", values=[
+        KeyValue(key=topics.CONFIG_SCAN_MODE_KEY, value=scan_mode), KeyValue(key="slots", value="10")])])
+    arr.header.stamp.sec, arr.header.stamp.nanosec = divmod(stamp_ns, 10**9)
+    return arr
+
+
+def write_recording(path, n=N_FRAMES, chunk_size=16 * 1024, t0_ns=T0_NS, scan_mode: str | None = None):
+    """The recording of the module docstring; ``scan_mode``: bs_node's diagnostics say it, once a second (none
+    recorded when None)."""
     rng = np.random.default_rng(3)
     theta = math.radians(125.0) + np.cumsum(rng.normal(0, 0.003, n))
     phi = math.radians(40.0) + np.cumsum(rng.normal(0, 0.003, n))
@@ -75,6 +87,8 @@ def write_recording(path, n=N_FRAMES, chunk_size=16 * 1024, t0_ns=T0_NS):
             w.write(topics.BEAM, convert.beam_to_msg(beam), stamp + LATENCY_NS)
             w.write(topics.MSI, convert.msi_to_msg(msi), stamp + LATENCY_NS)
             w.write(topics.RESOURCES, convert.resources_to_msg(slot_resources(n_beams, stamp)), stamp + LATENCY_NS)
+            if scan_mode is not None and i % 10 == 9:
+                w.write(topics.DIAGNOSTICS_TOPIC, diagnostics_of_bs_node(stamp, scan_mode), stamp + LATENCY_NS)
             w.flush()
     return path
 
@@ -157,6 +171,23 @@ def test_the_recorded_closed_loop_is_under_its_level_and_method(evaluated):
     report = (out / "report.md").read_text()
     assert "## Closed loop of the recorded run beside the paper's protocol" in report
     assert "| 4 | mmfe | 40 |" in report and "Echo-only fallback" in report
+
+
+@pytest.mark.parametrize(("scan_mode", "method"), [(None, "mmfe"), ("diffusive", "mmfe"),
+                                                   ("posterior", "mmfe-posterior")])
+def test_the_closed_loop_is_named_after_bs_nodes_recorded_scan_mode(tmp_path, scan_mode, method):
+    path = write_recording(tmp_path / "r.mcap", n=20, scan_mode=scan_mode)
+    run = evaluate.read_recording(path, allow_partial=False)["run"]
+    assert run["method"] == method
+    assert list(evaluate.closed_loop_of_runs([run])["s4"]) == [method]
+
+
+def test_a_posterior_scan_of_a_method_without_a_variant_is_named_apart():
+    from ccisac_bringup.study.report import closed_loop_method_name
+
+    assert closed_loop_method_name("mmfe", "posterior") == "mmfe-posterior"
+    assert closed_loop_method_name("kf", "posterior") == "kf+posterior"
+    assert closed_loop_method_name("kf", None) == closed_loop_method_name("kf", "diffusive") == "kf"
 
 
 def test_levels_option_selects_the_keys(recording, tmp_path):

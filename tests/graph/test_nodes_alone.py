@@ -172,5 +172,8 @@ def test_bs_node_searches_around_a_late_vsi_when_no_target_is_known(ros_context,
         pub_v.publish(convert.vsi_to_msg(VSI(stamp, True, theta + 0.01, phi - 0.01, 0.9)))  # ... then it comes
         assert wait_for(lambda k=k: late_vsis() >= k + 1, timeout_s=30.0), processes.output(proc)
     got = [convert.beam_from_msg(m) for m in beams.messages]
+    # its diagnostics say its read-only scan mode first (Diagnostics.info; ccisac-eval names the closed loop by it)
+    first = [st.values[0] for arr in list(diags.messages) for st in arr.status if st.name.endswith("bs_node")]
+    assert first and all((kv.key, kv.value) == (topics.CONFIG_SCAN_MODE_KEY, "diffusive") for kv in first)
     assert got[0].phase.name == "IDLE"  # nothing known yet, no VSI: no scan
     assert got[1].phase.name == "SEARCH" and got[1].hit, got  # around the late VSI of frame 0

@@ -116,6 +116,7 @@ class BsNode(Node):
         self.physics, self.method, self.predictor = self.bs.physics, self.bs.method, self.bs.predictor
         self.sim, self.faults, self.tracker, self.rng = self.bs.sim, self.bs.faults, self.bs.tracker, self.bs.rng
         self.diag = Diagnostics(self)
+        self.diag.info[topics.CONFIG_SCAN_MODE_KEY] = self.tracker.cfg.scan_mode  # read-only: ccisac-eval reads it
         self.guard = InputGuard(self.diag, self.get_logger())
         self.clock = RosClock(self)  # the VSI waits: the node's clock (use_sim_time: /clock, docs/graph.md Clocks)
         slot_config = SlotConfig(float(p["vsi_wait_s"]), float(p["late_vsi_max_age_s"]), int(p["truth_buffer"]))

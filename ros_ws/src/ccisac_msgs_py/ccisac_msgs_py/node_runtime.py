@@ -276,7 +276,10 @@ class InputGuard:
 class Diagnostics:
     """Counters and stage latencies of one node, published on ``/diagnostics`` at 1 Hz of host time (steady),
     stamped with the node's ROS clock (simulated time under ``use_sim_time``). Thread-safe: a node may count from a
-    thread of its own (recorder_node's take thread) while the executor's timer publishes."""
+    thread of its own (recorder_node's take thread) while the executor's timer publishes.
+
+    ``info``: configuration facts (key -> text, keys under ``topics.CONFIG_KEY_PREFIX``) published first in every
+    status; a node sets them once, after its parameters are read."""
 
     WINDOW = 512  # latency samples kept per stage
 
@@ -291,6 +294,7 @@ class Diagnostics:
         self._timer = node.create_timer(period_s, self.publish, clock=steady_clock())  # a heartbeat: host time
         self.level_override: int | None = None
         self.message = "ok"
+        self.info: dict[str, str] = {}
 
     def count(self, name: str, n: int = 1) -> None:
         with self._lock:
@@ -320,7 +324,7 @@ class Diagnostics:
         st.message = self.message
         with self._lock:
             counters, stages = sorted(self.counters.items()), sorted(self._lat)
-        st.values = [KeyValue(key=k, value=str(v)) for k, v in counters]
+        st.values = [KeyValue(key=k, value=str(v)) for k, v in (*self.info.items(), *counters)]
         for stage in stages:
             med, p99 = self.stage_ms(stage)
             st.values.append(KeyValue(key=f"latency_ms.{stage}.p50", value=f"{med:.3f}"))

@@ -180,8 +180,14 @@ DIAGNOSTICS_TOPIC = Topic(
     "diagnostic_msgs/msg/DiagnosticArray",
     DIAGNOSTICS,
     "every node",
-    "counters (received, published, rejected, fallbacks) and stage latencies",
+    "counters (received, published, rejected, fallbacks), stage latencies and config.* facts",
 )
+#: Key prefix of the configuration facts a node publishes with every ``/diagnostics`` status
+#: (``node_runtime.Diagnostics.info``): what an evaluation of a recording cannot infer from the data topics.
+CONFIG_KEY_PREFIX = "config."
+#: bs_node's ``scan_mode`` (diffusive | posterior; read-only), so ``ccisac-eval`` tells MMFE's posterior-ordered
+#: closed loop (``mmfe-posterior``) from the paper's I1 -> I4 scan.
+CONFIG_SCAN_MODE_KEY = CONFIG_KEY_PREFIX + "scan_mode"
 
 # --- spatial truth for viewers (docs/graph.md, "Spatial topics"; messages built by ccisac_msgs_py.spatial) ---
 TF_CAMERA = Topic(

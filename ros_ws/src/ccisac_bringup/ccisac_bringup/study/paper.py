@@ -74,7 +74,8 @@ from .paper_reference import (
     PAPER_TABLE3,
 )
 from .recording import METHODS
-from .report import (
+from .report import (  # noqa: F401 - CLOSED_LOOP_VARIANTS re-exported: the study's closed-loop methods
+    CLOSED_LOOP_VARIANTS,
     HIERARCHICAL_ONLY,
     MISSING,
     POSTERIOR_METHOD,
@@ -290,9 +291,6 @@ def evaluate_case(job: dict) -> tuple[str, dict, dict]:
 #: without vision (the baseline of Table 2 run as a system), then MMFE with the posterior-ordered scan (beyond the
 #: paper: :data:`CLOSED_LOOP_VARIANTS`).
 CLOSED_LOOP_METHODS = (*METHODS, HIERARCHICAL_ONLY, POSTERIOR_METHOD)
-#: Closed-loop methods that are another bs_node configuration of a tracker: ``mmfe-posterior`` is MMFE with
-#: ``scan_mode: posterior`` (bs_node.yaml; docs/models.md "Posterior-ordered scanning").
-CLOSED_LOOP_VARIANTS = {POSTERIOR_METHOD: {"method": "mmfe", "scan_mode": "posterior"}}
 
 
 def case_parameters(case: Case, max_offset_s: float) -> dict:

@@ -42,6 +42,7 @@ from ccisac_msgs_py.types import Method
 
 # The sections of the report, shared with ccisac-paper, print the paper's numbers (paper_reference) beside ours.
 from .report import (
+    closed_loop_method_name,
     closed_loop_section,
     closed_loop_text,
     comm_section,
@@ -89,18 +90,29 @@ def read_recording(path: Path, allow_partial: bool, flight_offset: int = 0) -> d
     beams: list[tuple[int, int, int, int]] = []  # (stamp, log_time, beams_scanned, phase)
     snr_db: list[float] = []  # of the valid ESI
 
+    scan_modes: list[str] = []  # bs_node's config.scan_mode, per diagnostics status
+
     def collect(rec, value) -> None:
         if rec.topic == topics.BEAM.name:
             beams.append((value.stamp_ns, rec.log_time_ns, int(value.beams_scanned), int(value.phase)))
         elif rec.topic == topics.ESI.name and value.valid:
             snr_db.append(float(value.snr_db))
 
+    def collect_diagnostics(rec) -> None:
+        try:
+            arr = rec.deserialize()
+        except Exception:  # noqa: BLE001 - a damaged diagnostics record says nothing of the configuration
+            return
+        scan_modes.extend(kv.value for st in arr.status for kv in st.values if kv.key == topics.CONFIG_SCAN_MODE_KEY)
+
     report = ReadReport()
     if not path.is_file():
         raise EvalInputError(f"{path}: no such file")
     try:
         by_topic, rejected = decode_recording(path, (topics.BEAM, topics.MSI, topics.RESOURCES), strict=False,
-                                              allow_partial=allow_partial, report=report, on_message=collect)
+                                              allow_partial=allow_partial, report=report, on_message=collect,
+                                              raw_topics=(topics.DIAGNOSTICS_TOPIC.name,),
+                                              on_raw=collect_diagnostics)
     except McapReadError as exc:
         raise EvalInputError(str(exc)) from None
     table, extra = pair_frames(by_topic, flight_offset)
@@ -108,7 +120,7 @@ def read_recording(path: Path, allow_partial: bool, flight_offset: int = 0) -> d
     return {"table": table, "truth_box": extra["truth_box"], "in_view": extra["in_view"],
             "visible_fraction": extra["visible_fraction"], "beams": beams,
             "snr_db": snr_db, "partial": report.partial, "error": report.error, "rejected": rejected + bad,
-            "frames": len(table), "run": run_of(slots)}
+            "frames": len(table), "run": run_of(slots, scan_modes[-1] if scan_modes else None)}
 
 
 def slot_records(by_topic: dict, flight_offset: int = 0) -> tuple[list, int]:
@@ -142,11 +154,14 @@ def slot_records(by_topic: dict, flight_offset: int = 0) -> tuple[list, int]:
     return out, bad
 
 
-def run_of(slots: list) -> dict:
+def run_of(slots: list, scan_mode: str | None = None) -> dict:
     """What a recording's closed loop ran: the codebook ``level`` (the beam records' most common level), the
     ``method`` (the most common ``MSI.method`` of the TRACK slots whose MSI did not fall back: the configured
     predictor, as a fallback MSI says Echo-only and a search MSI Vision-only; ``"unknown"`` without such a
-    slot), the ``frame_period_s`` (the median step between the slots of a flight, 1 / fps) and the records."""
+    slot; named after bs_node's ``scan_mode`` too, ``report.closed_loop_method_name``: ``mmfe-posterior``), the
+    ``frame_period_s`` (the median step between the slots of a flight, 1 / fps) and the records. ``scan_mode``:
+    bs_node's ``config.scan_mode`` of the recording's ``/diagnostics`` (None: none recorded, e.g. a run shorter
+    than bs_node's first diagnostics; read as the default ``diffusive``)."""
     from collections import Counter
 
     from ccisac_msgs_py.types import Phase
@@ -156,7 +171,8 @@ def run_of(slots: list) -> dict:
     steps = [(b.stamp_ns - a.stamp_ns) / 1e9 for a, b in zip(slots, slots[1:])
              if a.truth.flight_id == b.truth.flight_id and b.stamp_ns > a.stamp_ns]
     return {"level": levels.most_common(1)[0][0] if levels else None,
-            "method": methods.most_common(1)[0][0].cli_name if methods else "unknown",
+            "method": (closed_loop_method_name(methods.most_common(1)[0][0].cli_name, scan_mode) if methods
+                       else "unknown"),
             "frame_period_s": float(np.median(steps)) if steps else None, "records": slots}
 
 

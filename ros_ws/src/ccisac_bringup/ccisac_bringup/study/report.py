@@ -182,6 +182,21 @@ HIERARCHICAL_ONLY = "hierarchical-only"
 #: docs/models.md "Posterior-ordered scanning"). Its protocol figures: MMFE's RMSE, the posterior-ordered steering
 #: (``v2eda_posterior``) and tracking (``tracking_overhead_posterior``).
 POSTERIOR_METHOD = "mmfe-posterior"
+#: Closed-loop methods that are another bs_node configuration of a tracker: ``mmfe-posterior`` is MMFE with
+#: ``scan_mode: posterior`` (bs_node.yaml; docs/models.md "Posterior-ordered scanning").
+CLOSED_LOOP_VARIANTS = {POSTERIOR_METHOD: {"method": "mmfe", "scan_mode": "posterior"}}
+
+
+def closed_loop_method_name(method: str, scan_mode: str | None) -> str:
+    """The closed-loop method of a bs_node that ran the predictor ``method`` (a ``Method.cli_name``) with
+    ``scan_mode`` (None or ``diffusive``: the method itself): the :data:`CLOSED_LOOP_VARIANTS` name of that
+    configuration, else ``method`` (a posterior scan of a method without a variant reads ``METHOD+posterior``)."""
+    if scan_mode in (None, "diffusive"):
+        return method
+    for name, cfg in CLOSED_LOOP_VARIANTS.items():
+        if cfg == {"method": method, "scan_mode": scan_mode}:
+            return name
+    return f"{method}+{scan_mode}"
 
 
 def _protocol_track_beams(m: dict, level_key: str, method: str):

@@ -105,13 +105,16 @@ def load_table(path: str | Path) -> FrameTable:
 # --- MCAP logs -----------------------------------------------------------------------------
 
 def decode_recording(path: str | Path, extra_topics=(), *, strict: bool = True, allow_partial: bool = False,
-                     report=None, on_message=None) -> tuple[dict[str, dict[int, object]], int]:
+                     report=None, on_message=None, raw_topics=(),
+                     on_raw=None) -> tuple[dict[str, dict[int, object]], int]:
     """One pass over an MCAP log: contract topic -> {header stamp: decoded object}, and the rejected count.
 
     Reads the frame topics (TRUTH, TRUTH_CAMERA, DETECTION, CROP, VSI, ESI) and ``extra_topics``;
     TRUTH_CAMERA decodes to its field dict. ``strict``: a message that violates the contract raises
     (``ContractError`` is a ``ValueError``); otherwise it is counted and skipped. ``allow_partial``/``report`` as in
     ``mcap_io.read_messages``. ``on_message(rec, value)`` sees every decoded message (e.g. log times).
+    ``raw_topics`` (topic names without a contract decoder, e.g. ``/diagnostics``) are read in the same pass and
+    handed undecoded to ``on_raw(rec)`` (a ``mcap_io.RecordedMessage``).
     """
     from ccisac_msgs_py import topics
     from ccisac_msgs_py.convert import DECODERS
@@ -121,7 +124,14 @@ def decode_recording(path: str | Path, extra_topics=(), *, strict: bool = True, 
               *extra_topics]
     by_topic: dict[str, dict[int, object]] = {t.name: {} for t in wanted}
     rejected = 0
-    for rec in read_messages(path, [t.name for t in wanted], allow_partial=allow_partial, report=report):
+    raw = set(raw_topics)
+    if raw and on_raw is None:
+        raise ValueError("decode_recording: raw_topics given without on_raw")
+    names = [t.name for t in wanted] + sorted(raw)
+    for rec in read_messages(path, names, allow_partial=allow_partial, report=report):
+        if rec.topic in raw:
+            on_raw(rec)
+            continue
         try:
             value = DECODERS[rec.topic](rec.deserialize())
         except ValueError:  # ContractError, or CDR that does not deserialise
