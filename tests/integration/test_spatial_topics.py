@@ -212,3 +212,24 @@ def test_scene3d_bad_input_is_one_line(run_dir, tmp_path, capsys):
             w.write(topics.VSI, m.deserialize(), 1)
     assert scene3d.main([str(bare), "--out", str(tmp_path / "x.png")]) == 2
     assert topics.TF_CAMERA.name in capsys.readouterr().err
+
+
+def test_every_image_is_the_simulated_cameras_own_jpeg(run_dir, rec):
+    # camera_node's image_camera_jpeg (the default): the published bytes are the renderer's JPEG of that frame,
+    # whose decoding is what the detector saw (no second encode); the render is redone here from the recorded truth
+    from ccisac_camera.render import Renderer
+    from ccisac_msgs_py import convert
+    from ccisac_msgs_py.mcap_io import read_messages
+
+    parts: dict[int, dict] = defaultdict(dict)
+    for m in read_messages(run_dir / "graph.mcap", [topics.TRUTH.name, topics.TRUTH_CAMERA.name]):
+        msg = m.deserialize()
+        parts[stamp(msg.header)][m.topic] = msg
+    renderer = Renderer(Scene(SceneConfig.from_yaml(seed=SEED)))
+    images = {stamp(m.header): bytes(m.data) for m in rec[topics.IMAGE_COMPRESSED.name]}
+    assert len(images) == FRAMES
+    for s, data in sorted(images.items()):
+        truth = convert.truth_from_msgs(parts[s][topics.TRUTH.name], parts[s][topics.TRUTH_CAMERA.name])
+        rgb = renderer.render(truth)
+        assert renderer.last_jpeg is not None and renderer.last_jpeg.tobytes() == data, s
+        assert np.array_equal(cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB), rgb)

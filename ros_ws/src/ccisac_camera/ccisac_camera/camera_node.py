@@ -12,7 +12,9 @@ stamped with that capture time:
 * ``/ccisac/camera/detection``: eq. (9) box and score, or the explicit "no detection";
 * ``/ccisac/camera/crop``: the 64x64 crop (eq. (10)), when detected;
 * ``/ccisac/camera/image[/compressed]``: the full frame, every ``image_every_n``-th frame,
-  as ``publish_image`` says (``compressed`` = JPEG keeps MCAP logs usable), each followed by its
+  as ``publish_image`` says (``compressed`` = JPEG keeps MCAP logs usable; with ``image_camera_jpeg`` the
+  simulated camera's own JPEG, whose decoding is the frame the detector saw, else encoded at ``jpeg_quality``),
+  each followed by its
   ``/ccisac/camera/camera_info`` (the pinhole model; same stamp and frame_id) and ``/ccisac/camera/detection_box``
   (the detection's box on it, an ImageMarker);
 * once at start (transient local): ``/ccisac/tf_static/camera`` (``bs_enu -> camera_optical``, and ``/tf_static``
@@ -98,7 +100,10 @@ NODE_PARAMS = (
           "own, waiting there if it has not landed", lo=1, hi=100),
     Param("publish_image", "full frames on the graph", choices=("none", "compressed", "raw")),
     Param("image_every_n", "publish every n-th full frame", lo=1, hi=10_000, dynamic=True),
-    Param("jpeg_quality", "JPEG quality of compressed frames", lo=1, hi=100, dynamic=True),
+    Param("jpeg_quality", "JPEG quality of compressed frames encoded here", lo=1, hi=100, dynamic=True),
+    Param("image_camera_jpeg", "true: a compressed frame is the simulated camera's own JPEG (the bytes the "
+          "detected frame was decoded from, at the flight's quality; no second encode), where it has one; false: "
+          "every frame encoded at jpeg_quality"),
     Param("max_frame_age_s", "drop a frame older than this when its turn comes [s] (0 = never)", lo=0.0, hi=60.0,
           dynamic=True),
     # fault injection (docs/reliability.md)
@@ -144,6 +149,7 @@ class CameraNode(Node):
             self.renderer.prepare(0)  # the first flight's sky, before the first frame arrives
         self.publish_image = p["publish_image"]
         self.image_every_n = int(p["image_every_n"])
+        self.image_camera_jpeg = bool(p["image_camera_jpeg"])
         self.jpeg_quality = int(p["jpeg_quality"])
         self.frames = 0
         self.diag = Diagnostics(self)
@@ -250,23 +256,24 @@ class CameraNode(Node):
             self.pub_crop.publish(convert.crop_to_msg(out.crop))
         if out.rgb is not None:
             if self.pub_img is not None and self.frames % self.image_every_n == 0:
-                self._publish_image(stamp_ns, out.rgb)
+                self._publish_image(stamp_ns, out.rgb, out.jpeg if self.image_camera_jpeg else None)
                 d = out.detection  # its box on that image, for an image viewer (docs/graph.md, "Spatial topics")
                 self.pub_box.publish(spatial.detection_box_marker(stamp_ns, d.detected, (d.x_c, d.y_c, d.w, d.h),
                                                                   (out.rgb.shape[1], out.rgb.shape[0])))
             self.frames += 1
         self.diag.count("published")
 
-    def _publish_image(self, stamp_ns: int, rgb) -> None:
-        """Publish the full frame: raw at once; compressed on the worker thread, after the previous one."""
+    def _publish_image(self, stamp_ns: int, rgb, jpeg=None) -> None:
+        """Publish the full frame: raw at once; compressed on the worker thread, after the previous one (``jpeg``:
+        the camera's own bytes of ``rgb``, published as they are; None: encoded at ``jpeg_quality``)."""
         if self._images is None:
             self._send_image(stamp_ns, rgb)
         else:
-            self._images.submit(lambda: self._send_image(stamp_ns, rgb))
+            self._images.submit(lambda: self._send_image(stamp_ns, rgb, jpeg))
 
-    def _send_image(self, stamp_ns: int, rgb) -> None:
+    def _send_image(self, stamp_ns: int, rgb, jpeg=None) -> None:
         """The full frame, then its CameraInfo (same stamp and frame_id; K scaled to the frame's size)."""
-        self.pub_img.publish(self._image_msg(stamp_ns, rgb))
+        self.pub_img.publish(self._image_msg(stamp_ns, rgb, jpeg))
         cam = self.camera_model
         self.pub_info.publish(spatial.camera_info(stamp_ns, cam.width_px, cam.height_px, cam.intrinsics,
                                                   image_size_px=(rgb.shape[1], rgb.shape[0])))
@@ -298,10 +305,11 @@ class CameraNode(Node):
         self.diag.count("image_errors")
         self.rlog.warn("image", f"full frame: not published: {exc}")
 
-    def _image_msg(self, stamp_ns: int, rgb):
+    def _image_msg(self, stamp_ns: int, rgb, jpeg=None):
         if self.publish_image == "raw":
             return convert.rgb_to_image_msg(stamp_ns, rgb)
-        msg = topics.IMAGE_COMPRESSED.msg_class(format="jpeg", data=fp.encode_jpeg(rgb, self.jpeg_quality))
+        data = jpeg.tobytes() if jpeg is not None else fp.encode_jpeg(rgb, self.jpeg_quality)
+        msg = topics.IMAGE_COMPRESSED.msg_class(format="jpeg", data=data)
         msg.header.stamp = convert.stamp_to_msg(stamp_ns)
         msg.header.frame_id = "camera_optical"
         return msg

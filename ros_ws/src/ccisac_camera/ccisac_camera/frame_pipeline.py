@@ -167,11 +167,15 @@ class CameraFaults:
 
 @dataclass(frozen=True)
 class FrameOutput:
-    """What a frame publishes: its detection, the crop (detected) and the rendered frame (None: blackout)."""
+    """What a frame publishes: its detection, the crop (detected) and the rendered frame (None: blackout).
+    ``jpeg``: the simulated camera's own JPEG file bytes (n,) uint8 whose decoding is ``rgb`` bit for bit
+    (``Renderer.last_jpeg``: the flight's quality); None where there are none (quality 100, a recorded source)
+    or a fault drew on the frame after them (occlusion)."""
 
     detection: Detection
     crop: Crop | None
     rgb: np.ndarray | None
+    jpeg: np.ndarray | None = None
 
 
 class FramePipeline:
@@ -243,13 +247,15 @@ class FramePipeline:
             return FrameOutput(Detection.none(stamp), None, None)
         t0 = time.perf_counter()
         rgb = self.renderer.render(truth)
+        jpeg = getattr(self.renderer, "last_jpeg", None)
         self._prepare_next(truth.flight_id)
         if truth.in_view and self.faults.occluded(t_s):
             occlude(rgb, truth.box_xywh)
+            jpeg = None  # the camera's bytes no longer decode to this frame
             self.diag.count("fault.occluded_frames")
         t1 = time.perf_counter()
         self.diag.latency("render", t1 - t0)
-        return self._detect(rgb, stamp, truth.flight_id)
+        return self._detect(rgb, stamp, truth.flight_id, jpeg)
 
     def process_frame(self, rgb: np.ndarray, stamp_ns: int, due_ns: int | None = None) -> FrameOutput | None:
         """A real frame (``ccisac_camera.sources``: (H, W, 3) uint8 RGB, captured at ``stamp_ns`` [ns]) without
@@ -264,7 +270,7 @@ class FramePipeline:
             return FrameOutput(Detection.none(stamp_ns), None, None)
         return self._detect(rgb, stamp_ns, 0)
 
-    def _detect(self, rgb: np.ndarray, stamp: int, flight_id: int) -> FrameOutput:
+    def _detect(self, rgb: np.ndarray, stamp: int, flight_id: int, jpeg: np.ndarray | None = None) -> FrameOutput:
         t1 = time.perf_counter()
         if flight_id != self.flight_id:  # a new flight: the UAV is elsewhere
             self.detector.reset()
@@ -283,7 +289,7 @@ class FramePipeline:
         self.diag.count("detections", int(det.detected))
         self.diag.counters.update({f"detect_{k}": v for k, v in self.detector.counts.items()})
         self.diag.latency("detect", t2 - t1)
-        return FrameOutput(det, crop, rgb)
+        return FrameOutput(det, crop, rgb, jpeg)
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int) -> bytes:

@@ -29,7 +29,8 @@ camera_node:
     track.fold_bn: false         # true: the tracked pass with batch norm folded (faster; equal to float rounding only)
     publish_image: compressed    # none | compressed | raw; JPEG keeps MCAP logs usable (~60 KB/frame)
     image_every_n: 1             # publish every n-th full frame
-    jpeg_quality: 85
+    jpeg_quality: 85             # of frames encoded here: recorded sources, occluded frames, image_camera_jpeg false
+    image_camera_jpeg: true      # compressed frames: the simulated camera's own JPEG (the detector's input; no second encode)
     # training recipe of the shipped weights (ccisac-train-detector)
     train_seed: 0
     train_steps: 2400
