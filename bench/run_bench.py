@@ -18,6 +18,12 @@ Writes ``bench/results.json``:
   from /proc: user + system, every thread) per frame of the flight (``frames``), keyed like ``node_resources``:
   by node for a process of one node, by host for a process of several (``--layout hosts``, its ``nodes`` listed
   in ``layout``): CPU is measured per process, the nodes of one process share its executor thread;
+* ``e2e_realtime`` -> fps30 / fps60 -> the same, of the real-time profile (:data:`REALTIME_ARGS`: ccisac_bringup's
+  config/realtime.yaml, ``--layout hosts --executor events``; docs/perf.md section 8), run after the defaults;
+* ``e2e[_realtime]`` -> ``startup`` -> {frames, cpu_s_total}: a 1-s run of the same graph (start-up: imports, model
+  loading, discovery, plus its few frames), and per fps ``cpu_ms_per_frame_total_steady``: the run's CPU less that
+  start-up, per frame beyond the start-up run's (a long run's cost per frame; ``cpu_ms_per_frame_total`` keeps the
+  start-up in, over the run's frames);
 * ``cpu_ms_per_frame`` -> node -> [ms]: the fps30 run's, at the top level (the figure of docs/perf.md);
 * ``machine``: cores and CPU model.
 
@@ -204,6 +210,26 @@ def e2e(fps: float, seconds: float, out_dir: Path, extra_args: tuple[str, ...] =
     }
 
 
+#: ccisac-launch flags of the real-time profile (docs/perf.md section 8): the detection policy and the process
+#: layout that are not the defaults (the offline figures are runs of the synchronous detector).
+REALTIME_ARGS = ("--config", str(HERE.parent / "ros_ws" / "src" / "ccisac_bringup" / "config" / "realtime.yaml"),
+                 "--layout", "hosts", "--executor", "events")
+
+
+#: Length [s] of the run whose CPU is taken as the graph's start-up (``e2e.startup``).
+STARTUP_RUN_S = 1.0
+
+
+def steady_cpu_ms_per_frame(run: dict, startup: dict) -> float | None:
+    """CPU [ms] per frame of the whole graph beyond its start-up: (the run's CPU s - the start-up run's) / (its
+    frames - the start-up run's); None when either lacks CPU or the run is not longer."""
+    total = [float(v["cpu_s"]) for v in run.get("nodes", {}).values() if v.get("cpu_s") is not None]
+    frames = run.get("frames", 0) - startup.get("frames", 0)
+    if not total or frames <= 0 or startup.get("cpu_s_total") is None:
+        return None
+    return round(1e3 * (sum(total) - startup["cpu_s_total"]) / frames, 2)
+
+
 def cpu_ms_per_frame(resources: dict[str, dict], frames: int) -> dict[str, float]:
     """CPU [ms] per frame of each process of ``summary.json``'s ``node_resources`` (cpu_s over ``frames``); {} when
     the run had no frames or no resources (a failed run)."""
@@ -256,21 +282,34 @@ def main(argv=None) -> int:
         b = BUDGET_MS.get(k)
         print(f"{k:<16}{v['median']:>10.3f}{v['p99']:>10.3f}{('-' if b is None else f'{b:.2f}'):>11}")
     if not args.skip_e2e:
+        results["e2e_realtime"] = {}
         with tempfile.TemporaryDirectory() as tmp:
-            for fps in (30.0, 60.0):
-                r = e2e(fps, args.e2e_seconds, Path(tmp))
-                results["e2e"][f"fps{int(fps)}"] = r
-                budget = 1000.0 / fps
-                print(f"e2e {fps:.0f} fps: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms (budget {budget:.1f}), "
-                      f"max {r['max_ms']:.1f} ms, dropped {r['dropped_frames']} slots / {r['camera_dropped']} camera "
-                      f"frames of {r['frames']}, peak RSS {r['peak_rss_mb_total']:.0f} MB (budget 2048)")
-                print(f"  CPU per frame {r['cpu_ms_per_frame_total']} ms (one core: {budget:.1f}): "
-                      + ", ".join(f"{n} {v:.1f}" for n, v in r["cpu_ms_per_frame"].items()))
+            for key, label, flags in (("e2e", "defaults", ()), ("e2e_realtime", "real-time profile", REALTIME_ARGS)):
+                up = e2e(30.0, STARTUP_RUN_S, Path(tmp), flags, name=f"{key}_startup")
+                cpu = [float(v["cpu_s"]) for v in up["nodes"].values() if v.get("cpu_s") is not None]
+                start = {"frames": up["frames"], "cpu_s_total": round(sum(cpu), 2) if cpu else None}
+                results[key]["startup"] = start
+                print(f"e2e {label} start-up ({STARTUP_RUN_S:.0f} s run): {start['cpu_s_total']} CPU s, "
+                      f"{start['frames']} frames")
+                for fps in (30.0, 60.0):
+                    r = e2e(fps, args.e2e_seconds, Path(tmp), flags, name=f"{key}_fps{int(fps)}")
+                    r["cpu_ms_per_frame_total_steady"] = steady_cpu_ms_per_frame(r, start)
+                    results[key][f"fps{int(fps)}"] = r
+                    budget = 1000.0 / fps
+                    print(f"e2e {label} {fps:.0f} fps: p50 {r['p50_ms']:.1f} ms, p99 {r['p99_ms']:.1f} ms (budget "
+                          f"{budget:.1f}), max {r['max_ms']:.1f} ms, dropped {r['dropped_frames']} slots / "
+                          f"{r['camera_dropped']} camera frames of {r['frames']}, peak RSS "
+                          f"{r['peak_rss_mb_total']:.0f} MB (budget 2048)")
+                    print(f"  CPU per frame {r['cpu_ms_per_frame_total']} ms (one core: {budget:.1f}; less the "
+                          f"start-up: {r['cpu_ms_per_frame_total_steady']}): "
+                          + ", ".join(f"{n} {v:.1f}" for n, v in r["cpu_ms_per_frame"].items()))
     # a part not measured this time (--skip-e2e, no --offline) is carried over from the previous results file,
     # marked as such, so that the file always holds every figure
     prev = json.loads(args.out.read_text()) if args.out.is_file() else {}
     if args.skip_e2e and prev.get("e2e"):
         results["e2e"] = {**prev["e2e"], "carried_over": True}
+    if args.skip_e2e and prev.get("e2e_realtime"):
+        results["e2e_realtime"] = {**prev["e2e_realtime"], "carried_over": True}
     results["cpu_ms_per_frame"] = results["e2e"].get("fps30", {}).get("cpu_ms_per_frame")
     results["offline_x_realtime"] = None
     if not args.offline and prev.get("offline"):
