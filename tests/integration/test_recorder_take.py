@@ -102,3 +102,44 @@ def test_a_write_error_on_the_take_thread_ends_the_spin_with_exit_code_3(ros_con
         ex.shutdown(timeout_sec=1.0)
         rec.destroy_node()
         pub_node.destroy_node()
+
+
+def test_a_message_that_cannot_be_recorded_is_counted_and_the_next_ones_are_written(ros_context, tmp_path):
+    # not an I/O error (those end the recording, above): one message the writer refuses; the take thread logs it,
+    # counts it (record_errors) and goes on with the next
+    from rclpy.executors import SingleThreadedExecutor
+
+    from ccisac_msgs_py.recorder_node import RecorderNode
+
+    out = tmp_path / "one_bad.mcap"
+    rec = RecorderNode({"output": str(out), "topics": [topics.BEAM.name]}, context=ros_context)
+    write = rec.writer.write_cdr
+    calls = []
+
+    def refuse_the_first(*a, **kw):
+        calls.append(threading.current_thread().name)
+        if len(calls) == 1:
+            raise ValueError("a message the writer cannot take")
+        return write(*a, **kw)
+
+    rec.writer.write_cdr = refuse_the_first
+    pub_node, pubs = _publisher(ros_context)
+    ex = SingleThreadedExecutor(context=ros_context)
+    ex.add_node(rec)
+    n = 5
+    try:
+        _wait_matched(pub_node, {topics.BEAM.name: pubs[topics.BEAM.name]})
+        for k in range(n):
+            msg = topics.BEAM.msg_class()
+            msg.header.stamp.sec = k + 1
+            pubs[topics.BEAM.name].publish(msg)
+        _spin_until(ex, lambda: rec.diag.counters.get("received", 0) >= n - 1)
+        assert rec.diag.counters["record_errors"] == 1 and rec.failed is None
+        assert rec._taker.is_alive() and set(calls) == {"recorder_take"}
+    finally:
+        rec.close()
+        ex.shutdown(timeout_sec=1.0)
+        rec.destroy_node()
+        pub_node.destroy_node()
+    got = [int(m.deserialize().header.stamp.sec) for m in mcap_io.read_messages(out) if m.topic == topics.BEAM.name]
+    assert got == list(range(2, n + 1))
