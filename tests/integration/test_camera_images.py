@@ -39,11 +39,11 @@ def test_a_failed_encode_is_counted_and_the_camera_goes_on(ros_context):
     real = node._image_msg
     calls = []
 
-    def flaky(stamp_ns, rgb):
+    def flaky(stamp_ns, rgb, jpeg=None):
         calls.append(stamp_ns)
         if len(calls) == 2:
             raise RuntimeError("encoder failure")
-        return real(stamp_ns, rgb)
+        return real(stamp_ns, rgb, jpeg)
 
     node._image_msg = flaky
     try:
