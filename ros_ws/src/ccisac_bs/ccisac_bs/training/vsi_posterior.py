@@ -143,12 +143,7 @@ def choose_posterior(table: datasets.FrameTable, fractions=datasets.SPLIT_FRACTI
     """The posterior and the mass bound per level chosen on the validation flights (module docstring):
     ``{"posterior": VsiPosterior, "mass_bound": {"s<k>": bound}, "info": validation figures}``. ``flights``: every
     flight id of the split (default: the table's; pass them for a table of some flights only)."""
-    val = _validation_mask(table, fractions, split_seed, flights)
-    rows, err = vsi_errors(table, val)
-    if len(rows) < 4:
-        raise ValueError(f"choose_posterior: {len(rows)} validation frames with a VSI (expected >= 4)")
-    fold = _folds(table.flight_id[rows], split_seed)
-    vsi, truth = table.vsi[rows], table.truth[rows, :2]
+    rows, err, fold, vsi, truth = _validation_frames(table, fractions, split_seed, flights, "choose_posterior")
     scores = {}
     for kind in kinds:
         tot = {f"s{s}": np.zeros(len(bounds)) for s in levels}
@@ -261,12 +256,7 @@ def choose_sigma_posterior(table: datasets.FrameTable, unc, fractions=datasets.S
     "max_sigma_cells": {"s<k>": t | None}, "info": ...}``."""
     from .vsi_calibration import RULE_GRID, sigma_cells
 
-    val = _validation_mask(table, fractions, split_seed, flights)
-    rows, err = vsi_errors(table, val)
-    if len(rows) < 4:
-        raise ValueError(f"choose_sigma_posterior: {len(rows)} validation frames with a VSI (expected >= 4)")
-    fold = _folds(table.flight_id[rows], split_seed)
-    vsi, truth = table.vsi[rows], table.truth[rows, :2]
+    rows, err, fold, vsi, truth = _validation_frames(table, fractions, split_seed, flights, "choose_sigma_posterior")
     sig = predicted_sigma_rad(unc, table, rows)
     ref = np.median(sig, axis=0)
     sig_norm = sig / np.array([frames.FOV_WINDOW.theta_span_rad, frames.FOV_WINDOW.phi_span_rad])
@@ -408,6 +398,16 @@ def load_track_posteriors(path: str | Path) -> dict:
     return _load_named(path, TRACK_POSTERIOR_NAME, "tracking posterior", lambda d: {
         m: {"posterior": VsiPosterior.gaussian(*v["sigma_rad"], info={"method": m}),
             "mass_bound": dict(v["mass_bound"])} for m, v in d["methods"].items()})
+
+
+def _validation_frames(table: datasets.FrameTable, fractions, split_seed: int, flights, caller: str):
+    """The validation frames with a VSI that a choice reads: ``(rows, errors (N, 2) [rad], fold (N,) in {0, 1},
+    vsi (N, 2) [rad], truth (N, 2) [rad])`` (:func:`_validation_mask`, :func:`vsi_errors`, :func:`_folds`); fewer
+    than 4 is an error naming ``caller``."""
+    rows, err = vsi_errors(table, _validation_mask(table, fractions, split_seed, flights))
+    if len(rows) < 4:
+        raise ValueError(f"{caller}: {len(rows)} validation frames with a VSI (expected >= 4)")
+    return rows, err, _folds(table.flight_id[rows], split_seed), table.vsi[rows], table.truth[rows, :2]
 
 
 def _validation_mask(table: datasets.FrameTable, fractions, split_seed: int, flights=None) -> np.ndarray:
