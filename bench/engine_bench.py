@@ -75,8 +75,8 @@ def run_bs(params, frames, vsis, clock: StageClock | None, path: str = "vectoris
         pred.numpy_forward = None  # the predictor is shared by the runs of this process (engine._MODELS)
 
 
-def count_noise_only(params, frames, vsis, path: str) -> tuple[int, int]:
-    """(dwells drawn as noise only, dwells) of one untimed BS-side run on ``path``."""
+def counted_run(params, frames, vsis, path: str) -> tuple[list, int]:
+    """One untimed BS-side run on ``path`` (the warm-up): (its records, the dwells drawn as noise only)."""
     from ccisac_bs import radar
 
     calls = [0]
@@ -91,7 +91,7 @@ def count_noise_only(params, frames, vsis, path: str) -> tuple[int, int]:
         records, _ = run_bs(params, frames, vsis, None, path)
     finally:
         radar.synthesize_noise_only = real
-    return calls[0], sum(r.beam.beams_scanned for r in records)
+    return records, calls[0]
 
 
 class _Timed:
@@ -311,16 +311,14 @@ def main(argv=None) -> int:
         v2eda_s += time.process_time() - t0
         flight_s += n / float(params["scene_node"]["fps"])
         records = {}
-        for p in paths:  # warm-up: models frozen, caches filled
-            records[p], _ = run_bs(params, frames, vsis, None, p)
+        for p in paths:  # warm-up: models frozen, caches filled; its noise-only dwells counted
+            records[p], k = counted_run(params, frames, vsis, p)
+            noise_only[p][0] += k
+            noise_only[p][1] += sum(r.beam.beams_scanned for r in records[p])
         for p in paths[1:]:
             d, a = compare_records(records["vectorised"], records[p])
             differing[p] += d
             max_angle[p] = max(max_angle[p], a)
-        for p in paths:
-            k, n_dw = count_noise_only(params, frames, vsis, p)
-            noise_only[p][0] += k
-            noise_only[p][1] += n_dw
         for _ in range(args.reps):
             for p in paths:
                 clock = StageClock()

@@ -220,14 +220,19 @@ REALTIME_ARGS = ("--config", str(HERE.parent / "ros_ws" / "src" / "ccisac_bringu
 STARTUP_RUN_S = 1.0
 
 
+def cpu_s_total(run: dict) -> float | None:
+    """CPU [s] of every process of an :func:`e2e` run (``nodes``: summary.json's node_resources); None without any."""
+    cpu = [float(v["cpu_s"]) for v in run.get("nodes", {}).values() if v.get("cpu_s") is not None]
+    return sum(cpu) if cpu else None
+
+
 def steady_cpu_ms_per_frame(run: dict, startup: dict) -> float | None:
     """CPU [ms] per frame of the whole graph beyond its start-up: (the run's CPU s - the start-up run's) / (its
     frames - the start-up run's); None when either lacks CPU or the run is not longer."""
-    total = [float(v["cpu_s"]) for v in run.get("nodes", {}).values() if v.get("cpu_s") is not None]
-    frames = run.get("frames", 0) - startup.get("frames", 0)
-    if not total or frames <= 0 or startup.get("cpu_s_total") is None:
+    total, frames = cpu_s_total(run), run.get("frames", 0) - startup.get("frames", 0)
+    if total is None or frames <= 0 or startup.get("cpu_s_total") is None:
         return None
-    return round(1e3 * (sum(total) - startup["cpu_s_total"]) / frames, 2)
+    return round(1e3 * (total - startup["cpu_s_total"]) / frames, 2)
 
 
 def cpu_ms_per_frame(resources: dict[str, dict], frames: int) -> dict[str, float]:
@@ -286,8 +291,8 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory() as tmp:
             for key, label, flags in (("e2e", "defaults", ()), ("e2e_realtime", "real-time profile", REALTIME_ARGS)):
                 up = e2e(30.0, STARTUP_RUN_S, Path(tmp), flags, name=f"{key}_startup")
-                cpu = [float(v["cpu_s"]) for v in up["nodes"].values() if v.get("cpu_s") is not None]
-                start = {"frames": up["frames"], "cpu_s_total": round(sum(cpu), 2) if cpu else None}
+                cpu = cpu_s_total(up)
+                start = {"frames": up["frames"], "cpu_s_total": None if cpu is None else round(cpu, 2)}
                 results[key]["startup"] = start
                 print(f"e2e {label} start-up ({STARTUP_RUN_S:.0f} s run): {start['cpu_s_total']} CPU s, "
                       f"{start['frames']} frames")
@@ -306,10 +311,9 @@ def main(argv=None) -> int:
     # a part not measured this time (--skip-e2e, no --offline) is carried over from the previous results file,
     # marked as such, so that the file always holds every figure
     prev = json.loads(args.out.read_text()) if args.out.is_file() else {}
-    if args.skip_e2e and prev.get("e2e"):
-        results["e2e"] = {**prev["e2e"], "carried_over": True}
-    if args.skip_e2e and prev.get("e2e_realtime"):
-        results["e2e_realtime"] = {**prev["e2e_realtime"], "carried_over": True}
+    for key in ("e2e", "e2e_realtime"):
+        if args.skip_e2e and prev.get(key):
+            results[key] = {**prev[key], "carried_over": True}
     results["cpu_ms_per_frame"] = results["e2e"].get("fps30", {}).get("cpu_ms_per_frame")
     results["offline_x_realtime"] = None
     if not args.offline and prev.get("offline"):

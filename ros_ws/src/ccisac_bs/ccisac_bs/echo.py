@@ -336,10 +336,13 @@ def _dirichlet_sum(x: np.ndarray, n: int) -> np.ndarray:
 def _hann_dft_of_tone(k: np.ndarray, nu: float, n: int, sign: float) -> np.ndarray:
     """Periodic-Hann-windowed DFT of a unit tone at fractional bin nu, read at bins k (closed form).
 
-    ``sum_m w[m] exp(j sign 2 pi (k - nu) m / n)`` with ``w = 1/2 - 1/4 e^{+j..} - 1/4 e^{-j..}``.
+    ``sum_m w[m] exp(j sign 2 pi (k - nu) m / n)`` with ``w = 1/2 - 1/4 e^{+j..} - 1/4 e^{-j..}``. ``k`` and
+    ``nu`` broadcast (e.g. (B, rows) bins and (B, 1) tones); the three Dirichlet sums in one call (elementwise
+    ufuncs: the values of three calls).
     """
     x = sign * (k - nu)
-    return 0.5 * _dirichlet_sum(x, n) - 0.25 * _dirichlet_sum(x + sign, n) - 0.25 * _dirichlet_sum(x - sign, n)
+    d = _dirichlet_sum(np.stack([x, x + sign, x - sign]), n)
+    return 0.5 * d[0] - 0.25 * d[1] - 0.25 * d[2]
 
 
 def _cn(rng: np.random.Generator, shape, var: float) -> np.ndarray:
@@ -392,6 +395,20 @@ def gate_false_alarms(rng: np.random.Generator, fm: FmcwParams, rcfg: RadarConfi
     return fas
 
 
+def _condition_snapshots(g: np.ndarray, target: EchoTarget, beam: Beam, cfg: EchoConfig, combined_noise: np.ndarray,
+                         echo: complex, slow: np.ndarray) -> None:
+    """The snapshots of a dwell's detected range bin, in place: white per-element noise ``g`` (N_c, M) conditioned
+    on the combined channel's noise ``combined_noise`` (N_c,) of that bin, ``n = w z + (I - w w^H) g`` (exact),
+    plus the echo ``echo`` (alpha times the range response at the bin) x slow time ``slow`` (N_c,) x steering."""
+    w_flat = _rx_combiner_flat(beam, cfg)
+    sp = (np.exp(1j * target.psi_h_rad * np.arange(cfg.rx_elements_h))[:, None]
+          * np.exp(1j * target.psi_v_rad * np.arange(cfg.rx_elements_v))[None, :]).reshape(-1)
+    # In place: the same sums as g = g + ..., without two (N_c, M) temporaries.
+    proj = np.einsum("cm,m->c", g, w_flat.conj())  # no BLAS: see music.dominant_eigenvector
+    g += (combined_noise - proj)[:, None] * w_flat[None, :]
+    g += echo * slow[:, None] * sp[None, :]
+
+
 def synthesize_fast(target: EchoTarget, beam: Beam, cfg: EchoConfig, rcfg: RadarConfig,
                     rng: np.random.Generator) -> RangeDopplerData:
     """The processed data of :func:`synthesize_if` + range/Doppler FFT, drawn directly (module docstring)."""
@@ -405,11 +422,7 @@ def synthesize_fast(target: EchoTarget, beam: Beam, cfg: EchoConfig, rcfg: Radar
     k_center = int(round(nu_r))
     k0 = k_center - margin
     n_rows = 2 * margin + 1
-    # _hann_dft_of_tone(k, nu_r, n_s, +1) at the rows' bins k: its three Dirichlet sums in one call (elementwise
-    # ufuncs: the same values)
-    x = 1.0 * (np.arange(k0, k0 + n_rows).astype(float) - nu_r)
-    dsum = _dirichlet_sum(np.stack([x, x + 1.0, x - 1.0]), n_s)
-    tone = 0.5 * dsum[0] - 0.25 * dsum[1] - 0.25 * dsum[2]  # (n_rows,)
+    tone = _hann_dft_of_tone(np.arange(k0, k0 + n_rows).astype(float), nu_r, n_s, 1.0)  # (n_rows,)
 
     sigma2 = noise_variance(cfg)
     var_bin = sigma2 * HANN_NOISE_FACTOR * n_s  # per element, per range bin, per chirp
@@ -435,14 +448,7 @@ def synthesize_fast(target: EchoTarget, beam: Beam, cfg: EchoConfig, rcfg: Radar
         g = _cn(rng, (n_c, n_r), var_bin)
         row = k - k0
         if 0 <= row < n_rows:
-            w_flat = _rx_combiner_flat(beam, cfg)
-            sp = (np.exp(1j * target.psi_h_rad * np.arange(cfg.rx_elements_h))[:, None]
-                  * np.exp(1j * target.psi_v_rad * np.arange(cfg.rx_elements_v))[None, :]).reshape(-1)
-            # Condition on the combined channel: n = w z_noise + (I - w w^H) g (exact). In place: the
-            # same sums as g = g + ..., without two (N_c, M) temporaries.
-            proj = np.einsum("cm,m->c", g, w_flat.conj())  # no BLAS: see music.dominant_eigenvector
-            g += (noise_rows[:, row] - proj)[:, None] * w_flat[None, :]
-            g += alpha * tone[row] * slow[:, None] * sp[None, :]
+            _condition_snapshots(g, target, beam, cfg, noise_rows[:, row], alpha * tone[row], slow)
         return g.reshape(n_c, cfg.rx_elements_h, cfg.rx_elements_v)
 
     return RangeDopplerData(cells=cells, k0=k0, eval_rows=slice(half_r, n_rows - half_r), full_map=False,
@@ -587,13 +593,8 @@ class FastBatch:
         g = _cn(rng, (n_c, n_r), self.var_bin)
         row = k - int(self.k0[i])
         if 0 <= row < self.n_rows:
-            t = self.targets[i]
-            w_flat = _rx_combiner_flat(self.beams[i], cfg)
-            sp = (np.exp(1j * t.psi_h_rad * np.arange(cfg.rx_elements_h))[:, None]
-                  * np.exp(1j * t.psi_v_rad * np.arange(cfg.rx_elements_v))[None, :]).reshape(-1)
-            proj = np.einsum("cm,m->c", g, w_flat.conj())
-            g += (self.noise_rows[i, row] - proj)[:, None] * w_flat[None, :]
-            g += self.alpha[i] * self.tone[i, row] * self.slow[i][:, None] * sp[None, :]
+            _condition_snapshots(g, self.targets[i], self.beams[i], cfg, self.noise_rows[i, row],
+                                 self.alpha[i] * self.tone[i, row], self.slow[i])
         return g.reshape(n_c, cfg.rx_elements_h, cfg.rx_elements_v)
 
 
@@ -627,10 +628,7 @@ def synthesize_fast_batch(targets, beams, cfg: EchoConfig, rcfg: RadarConfig, rn
     k0 = k_center - margin
     n_rows = 2 * margin + 1
     k = (k0[:, None] + np.arange(n_rows)[None, :]).astype(float)  # (B, n_rows): k_abs[1:-1] of each dwell
-    # _hann_dft_of_tone(k, nu, n_s, +1) of every dwell in one call: the three Dirichlet sums stacked
-    x = 1.0 * (k - nu_r[:, None])
-    dsum = _dirichlet_sum(np.stack([x, x + 1.0, x - 1.0]), n_s)
-    tone = 0.5 * dsum[0] - 0.25 * dsum[1] - 0.25 * dsum[2]
+    tone = _hann_dft_of_tone(k, nu_r[:, None], n_s, 1.0)  # (B, n_rows): every dwell in one call
 
     sigma2 = noise_variance(cfg)
     var_bin = sigma2 * HANN_NOISE_FACTOR * n_s

@@ -370,6 +370,11 @@ class DwellResult:
     psi_v_focused_rad: float = 0.0
     quality_sigma: float = math.nan  # MUSIC vs focused direction [CRB sigmas]; the ESI is valid up to the gate
 
+    @classmethod
+    def miss(cls, beam: Beam, stamp_ns: int) -> DwellResult:
+        """A dwell of ``beam`` whose CFAR detected nothing: no detection, an invalid ESI, SNR -inf."""
+        return cls(beam, False, False, types.ESI(stamp_ns=stamp_ns, valid=False), float("-inf"))
+
 
 class EchoSimulator:
     """Eq. (1) echoes of a UAV for one beam, processed to an ESI (fast or full synthesis path).
@@ -429,7 +434,7 @@ class EchoSimulator:
         rd = self.rd_data(target, beam, rng, fast)
         peak = cfar_detect(rd, self.cfg)
         if peak is None:
-            return DwellResult(beam, False, False, types.ESI(stamp_ns=stamp_ns, valid=False), float("-inf"))
+            return DwellResult.miss(beam, stamp_ns)
         return self._from_peak(beam, peak, rd, stamp_ns, reference=self.reference)
 
     def dwells(self, targets, beams, rng: np.random.Generator, stamp_ns: int = 0) -> list[tuple[DwellResult, object]]:
@@ -446,27 +451,25 @@ class EchoSimulator:
         if n == 0 or len(targets) != n:
             raise ValueError(f"dwells: expected as many targets as beams (>= 1), got {len(targets)}, {n}")
         out: list[tuple[DwellResult, object]] = []
-        miss = lambda beam: DwellResult(beam, False, False, types.ESI(stamp_ns=stamp_ns, valid=False),  # noqa: E731
-                                        float("-inf"))
+        quiet = [self.noise_only(t, b) for t, b in zip(targets, beams)]
         i = 0
         while i < n:
-            if self.noise_only(targets[i], beams[i]):
-                rd = synthesize_noise_only(self.cfg.echo, self.cfg.radar, rng)
-                peak = cfar_detect(rd, self.cfg)
-                if peak is not None:
-                    out.append((self._from_peak(beams[i], peak, rd, stamp_ns), None))
+            if quiet[i]:  # a noise-only dwell: dwell() draws it by its statistics
+                res = self.dwell(targets[i], beams[i], rng, stamp_ns)
+                if res.detected:
+                    out.append((res, None))
                     return out
-                out.append((miss(beams[i]), rng.bit_generator.state if i < n - 1 else None))
+                out.append((res, rng.bit_generator.state if i < n - 1 else None))
                 i += 1
                 continue
             j = i + 1  # the run of consecutive dwells that are synthesised, as one batch
-            while j < n and not self.noise_only(targets[j], beams[j]):
+            while j < n and not quiet[j]:
                 j += 1
             batch = synthesize_fast_batch(targets[i:j], beams[i:j], self.cfg.echo, self.cfg.radar, rng,
                                           keep_states=n > 1)
             for m, peak in enumerate(cfar_detect_batch(batch, self.cfg)):
                 if peak is None:
-                    out.append((miss(batch.beams[m]), batch.states[m] if i + m < n - 1 else None))
+                    out.append((DwellResult.miss(batch.beams[m], stamp_ns), batch.states[m] if i + m < n - 1 else None))
                     continue
                 if m < len(batch) - 1:  # give back the draws of the dwells after this one
                     rng.bit_generator.state = batch.states[m]

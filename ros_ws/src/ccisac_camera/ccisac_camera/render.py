@@ -211,16 +211,19 @@ def motion_blur_plan(camera: PinholeCamera, position_enu_m, velocity_enu_mps, ex
 
 def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, attitude_xyzw,
                       velocity_enu_mps=(0.0, 0.0, 0.0), exposure_s: float = 0.0,
-                      sun_dir_enu=(0.0, 0.0, 1.0), ambient: float = 0.35, with_color: bool = True) -> Sprite | None:
+                      sun_dir_enu=(0.0, 0.0, 1.0), ambient: float = 0.35, with_color: bool = True, *,
+                      rotation: np.ndarray | None = None, blur_plan: tuple | None = None) -> Sprite | None:
     """Project and rasterise the quadrotor at a pose; None if it is behind the camera or too close.
 
     Shading: ``rgb * (ambient + (1 - ambient) max(0, n . sun))`` per face (Lambert).
     Motion blur: the sprite is convolved with a line of length ``|du/dt| * exposure_s`` [px] along the
     image velocity of the UAV centre (``velocity_enu_mps`` [m/s] projected over 10 ms).
     ``with_color=False``: the alpha alone (the same values as with the colour; ``Sprite.color`` is None).
+    ``rotation`` / ``blur_plan``: :func:`sprite_rotation` / :func:`motion_blur_plan` of these inputs when the
+    caller has them already (None: computed here).
     """
     p = np.asarray(position_enu_m, dtype=float)
-    rot = sprite_rotation(attitude_xyzw)
+    rot = sprite_rotation(attitude_xyzw) if rotation is None else rotation
     faces = _stacked_faces(model)
     depth_c = camera.to_camera(p)[2]
     if depth_c <= max(2.0, model.span_m):
@@ -235,7 +238,7 @@ def render_uav_sprite(camera: PinholeCamera, model: Quadrotor, position_enu_m, a
         sun = np.asarray(sun_dir_enu, dtype=float)
         shaded = {i: faces.rgb[i] * (ambient + (1.0 - ambient) * max(0.0, float(rot @ faces.normals[i] @ sun)))
                   for i in order}
-    margin, line = motion_blur_plan(camera, p, velocity_enu_mps, exposure_s)
+    margin, line = motion_blur_plan(camera, p, velocity_enu_mps, exposure_s) if blur_plan is None else blur_plan
     x0 = int(math.floor(allv[:, 0].min())) - margin
     y0 = int(math.floor(allv[:, 1].min())) - margin
     x1 = int(math.ceil(allv[:, 0].max())) + margin

@@ -284,14 +284,15 @@ class Scene:
     def _truth_of(self, setup: FlightSetup, i: int) -> UAVTruth:
         fl = setup.flight
         p, v, q = fl.position_enu_m[i], fl.velocity_enu_mps[i], fl.attitude_xyzw[i]
-        sprite = render_uav_sprite(self.camera, setup.model, p, q, v, setup.sky.exposure_s, setup.sky.sun_dir_enu,
-                                   with_color=self._sprite_colour)
-        # what the sprite depends on, for sprite_for: the pose, and (for a renderer) the rotation and the blur
+        # what the sprite depends on, for sprite_for: the pose, and (for a renderer) the rotation and the blur,
+        # computed once for the sprite and its cache entry
         share = self._sprite_colour
+        rot = sprite_rotation(q) if share else None
+        plan = motion_blur_plan(self.camera, p, v, setup.sky.exposure_s) if share else None
+        sprite = render_uav_sprite(self.camera, setup.model, p, q, v, setup.sky.exposure_s, setup.sky.sun_dir_enu,
+                                   with_color=share, rotation=rot, blur_plan=plan)
         self._sprites[(setup.flight_id, i)] = (
-            tuple(float(c) for c in p), tuple(float(c) for c in q), tuple(float(c) for c in v),
-            sprite_rotation(q) if share else None,
-            motion_blur_plan(self.camera, p, v, setup.sky.exposure_s) if share else None, sprite)
+            tuple(float(c) for c in p), tuple(float(c) for c in q), tuple(float(c) for c in v), rot, plan, sprite)
         while len(self._sprites) > SPRITE_CACHE_FRAMES:
             self._sprites.popitem(last=False)
         frac, box = sprite_visibility(sprite, setup.occluder_alpha, self.camera.width_px, self.camera.height_px)

@@ -122,11 +122,12 @@ class RecorderNode(Node):
             )
             self._subs.append((sub, t))
         self.create_timer(float(p["flush_period_s"]), self._flush, clock=steady_clock())
-        # a write error on the take thread ends the process from the executor's thread (SystemExit there)
-        self._failed_gc = self.create_guard_condition(self._exit_failed)
         self._taker = None
         if self.TAKE_THREAD:
             from rclpy.guard_condition import GuardCondition
+
+            # a write error on the take thread ends the process from the executor's thread (SystemExit there)
+            self._failed_gc = self.create_guard_condition(self._exit_failed)
 
             self._stop_taking = threading.Event()
             self._wake_taker = GuardCondition(None, None, self.context)  # no node's: the take thread's alone

@@ -74,7 +74,7 @@ from .paper_reference import (
     PAPER_TABLE3,
 )
 from .recording import METHODS
-from .report import (  # noqa: F401 - CLOSED_LOOP_VARIANTS re-exported: the study's closed-loop methods
+from .report import (
     CLOSED_LOOP_VARIANTS,
     HIERARCHICAL_ONLY,
     MISSING,

@@ -199,27 +199,33 @@ def closed_loop_method_name(method: str, scan_mode: str | None) -> str:
     return f"{method}+{scan_mode}"
 
 
+def _variant(method: str) -> tuple[str, bool]:
+    """(the tracker, whether it scans posterior-ordered) of closed-loop ``method`` (:data:`CLOSED_LOOP_VARIANTS`)."""
+    cfg = CLOSED_LOOP_VARIANTS.get(method, {})
+    return cfg.get("method", method), cfg.get("scan_mode") == "posterior"
+
+
 def _protocol_track_beams(m: dict, level_key: str, method: str):
     """The paper protocol's beams per tracking slot of ``method`` at ``level_key`` (hierarchical-only: the
-    hierarchical baseline of Table 2; mmfe-posterior: MMFE's posterior-ordered tracking scan)."""
+    hierarchical baseline of Table 2; a posterior-ordered variant: its tracker's posterior-ordered tracking scan)."""
     if method == HIERARCHICAL_ONLY:
         return (m.get("steering_overhead", {}).get(level_key) or {}).get("hierarchical")
-    if method == POSTERIOR_METHOD:
-        return (m.get("tracking_overhead_posterior", {}).get("mmfe") or {}).get(level_key)
-    return (m.get("tracking_overhead", {}).get(method) or {}).get(level_key)
+    tracker, posterior = _variant(method)
+    key = "tracking_overhead_posterior" if posterior else "tracking_overhead"
+    return (m.get(key, {}).get(tracker) or {}).get(level_key)
 
 
 def _protocol_steer(m: dict, level_key: str, method: str):
-    """The paper protocol's steering beams of the SEARCH slots of ``method`` (the posterior-ordered one for
-    mmfe-posterior; none for hierarchical-only)."""
+    """The paper protocol's steering beams of the SEARCH slots of ``method`` (the posterior-ordered one for a
+    posterior-ordered variant; none for hierarchical-only)."""
     if method == HIERARCHICAL_ONLY:
         return None
     so = m.get("steering_overhead", {}).get(level_key) or {}
-    return so.get("v2eda_posterior") if method == POSTERIOR_METHOD else so.get("v2eda")
+    return so.get("v2eda_posterior" if _variant(method)[1] else "v2eda")
 
 
 def _protocol_rmse(m: dict, method: str) -> dict:
-    return m.get("rmse_deg", {}).get("mmfe" if method == POSTERIOR_METHOD else method, {})
+    return m.get("rmse_deg", {}).get(_variant(method)[0], {})
 
 
 def _protocol_t_comm(m: dict, level_key: str, method: str):

@@ -279,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
         table = datasets.FrameTable.concatenate(tables)
         del tables
         data = train.prepare(MODEL, table, seed=rec["seed"])
-        rows_truth = table.truth[datasets.v2eda_samples(table)["row"]]
+        rows_truth = table.truth[data["row"]]
         del table
         for size, pool in pools.items():
             path = out / f"size_{size}.json"

@@ -85,12 +85,13 @@ def load_training_config(path: str | Path | None = None, node: str = CONFIG_NODE
 def prepare(name: str, table: datasets.FrameTable, seed: int = 0) -> dict:
     """Model inputs (numpy, model units), targets and flight ids of ``name`` from a table.
 
-    For the tracking models also ``inputs_lost``: the same windows with one history echo each
-    dropped and imputed as at inference (:func:`with_one_echo_imputed`), for ``echo_loss_augment``."""
+    For the V2EDA models also ``row``: each sample's table row. For the tracking models also ``inputs_lost``: the
+    same windows with one history echo each dropped and imputed as at inference (:func:`with_one_echo_imputed`),
+    for ``echo_loss_augment``."""
     if name in V2EDA_NAMES:
         s = datasets.v2eda_samples(table)
         return {"inputs": (s["box"], s["crop"]), "target": s["target"], "flight_id": s["flight_id"],
-                "all_flights": np.unique(table.flight_id)}
+                "all_flights": np.unique(table.flight_id), "row": s["row"]}
     w = datasets.mmfe_windows(table, complete=True)
     lost = with_one_echo_imputed(w["window"], modality_aware=name != "echo-only", seed=seed)
     return {"inputs": datasets.mmfe_model_inputs(name, w["window"]), "target": w["target"],

@@ -301,12 +301,17 @@ def choose_sigma_posterior(table: datasets.FrameTable, unc, fractions=datasets.S
 
 
 def save_sigma_posterior(choice: dict, directory: str | Path) -> Path:
-    path = Path(directory) / f"{SIGMA_POSTERIOR_NAME}.json"
+    return _save_named(directory, SIGMA_POSTERIOR_NAME, {
+        "unit_posterior": choice["unit"].to_dict(), "power": choice["power"], "reference_rad": choice["reference_rad"],
+        "mass_bound": choice["mass_bound"], "max_sigma_cells": choice["max_sigma_cells"], "info": choice["info"]})
+
+
+def _save_named(directory: str | Path, name: str, body: dict) -> Path:
+    """``directory/<name>.json``: ``body`` with its ``name`` and ``format_version`` 1 (the reader of
+    :func:`_load_named`), keys sorted."""
+    path = Path(directory) / f"{name}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
-    d = {"name": SIGMA_POSTERIOR_NAME, "format_version": 1, "unit_posterior": choice["unit"].to_dict(),
-         "power": choice["power"], "reference_rad": choice["reference_rad"], "mass_bound": choice["mass_bound"],
-         "max_sigma_cells": choice["max_sigma_cells"], "info": choice["info"]}
-    path.write_text(json.dumps(d, sort_keys=True) + "\n")
+    path.write_text(json.dumps({"name": name, "format_version": 1, **body}, sort_keys=True) + "\n")
     return path
 
 
@@ -385,11 +390,7 @@ def choose_track_posteriors(table: datasets.FrameTable, methods, fractions=datas
 
 
 def save_track_posteriors(choice: dict, directory: str | Path, info: dict | None = None) -> Path:
-    path = Path(directory) / f"{TRACK_POSTERIOR_NAME}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    d = {"name": TRACK_POSTERIOR_NAME, "format_version": 1, "methods": choice, "info": info or {}}
-    path.write_text(json.dumps(d, sort_keys=True) + "\n")
-    return path
+    return _save_named(directory, TRACK_POSTERIOR_NAME, {"methods": choice, "info": info or {}})
 
 
 def load_track_posteriors(path: str | Path) -> dict:
@@ -426,12 +427,8 @@ def _folds(flight_id: np.ndarray, split_seed: int) -> np.ndarray:
 
 
 def save_posterior(choice: dict, directory: str | Path) -> Path:
-    path = Path(directory) / f"{POSTERIOR_NAME}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    d = {"name": POSTERIOR_NAME, "format_version": 1, "posterior": choice["posterior"].to_dict(),
-         "mass_bound": choice["mass_bound"], "info": choice["info"]}
-    path.write_text(json.dumps(d, sort_keys=True) + "\n")
-    return path
+    return _save_named(directory, POSTERIOR_NAME, {"posterior": choice["posterior"].to_dict(),
+                                                   "mass_bound": choice["mass_bound"], "info": choice["info"]})
 
 
 def load_posterior(path: str | Path) -> dict:
