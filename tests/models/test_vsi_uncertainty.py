@@ -8,6 +8,7 @@ import torch
 
 from ccisac_bs.models.vsi_uncertainty import (
     N_FEATURES,
+    NOMINAL_COVERAGE,
     VsiUncertainty,
     calibrate_scale,
     coverage,
@@ -67,3 +68,45 @@ def test_calibration_fixes_a_sigma_that_is_too_small():
     cov = coverage(too_small * scale, e)
     assert abs(cov["cover_1sigma"] - 0.6827) < 0.03 and abs(cov["joint_2sigma"] - 0.865) < 0.03
     assert coverage(np.zeros((0, 2)), np.zeros((0, 2)))["cover_1sigma"] is None
+
+
+def _gaps(sigma, e) -> np.ndarray:
+    """(2,) |1-sigma coverage - nominal|, |2-sigma coverage - nominal| (mean of the two axes)."""
+    cov = coverage(sigma, e)
+    return np.abs([cov["cover_1sigma"] - NOMINAL_COVERAGE[1], cov["cover_2sigma"] - NOMINAL_COVERAGE[2]])
+
+
+def test_minimax_calibration_splits_a_heavy_tails_miss_between_the_two_coverages():
+    """Student-t errors (3 degrees of freedom): no factor makes both coverages nominal. The sum criterion puts
+    the 1-sigma coverage on nominal and the whole miss on the 2-sigma one; minimax balances the two gaps, so its
+    larger gap is smaller."""
+    rng = np.random.default_rng(11)
+    e = rng.standard_t(3, (20000, 2)) * np.array([0.01, 0.02])
+    sigma = np.full_like(e, 1.0) * np.array([0.01, 0.02])
+    g_sum = _gaps(sigma * calibrate_scale(sigma, e, criterion="sum"), e)
+    g_max = _gaps(sigma * calibrate_scale(sigma, e), e)
+    assert g_sum[0] < 0.01 and g_sum[1] > 0.03  # the miss on the 2-sigma coverage
+    assert g_max.max() < g_sum.max() - 0.01
+    assert abs(g_max[0] - g_max[1]) < 0.01  # split between the two
+    with pytest.raises(ValueError, match="criterion 'mean'"):
+        calibrate_scale(sigma, e, criterion="mean")
+
+
+def test_recalibration_undoes_the_previous_scale_and_keeps_the_training_record(make_table):
+    from ccisac_bs.training.vsi_calibration import calibrate_uncertainty, normalised_errors, table_features
+
+    table = make_table(n_flights=30, n_frames=24, seed=7)
+    rng = np.random.default_rng(8)
+    table.vsi[:] = table.truth[:, :2] + rng.standard_t(3, (len(table), 2)) * np.radians([0.5, 1.0])
+    m = VsiUncertainty()
+    rows = np.arange(len(table))
+    m.fit(table_features(table, rows), normalised_errors(table, rows), epochs=150, seed=0)
+    m.info = {"training_frames": 123, "epochs": 150}
+    first = calibrate_uncertainty(m, table, levels=(2,)).scale.clone()
+    assert np.all((first.numpy() > 0.26) & (first.numpy() < 7.9))  # inside the grid, not at a bound
+    m.scale.mul_(3.0)  # a stale scale must not leak into the next calibration
+    again = calibrate_uncertainty(m, table, levels=(2,))
+    torch.testing.assert_close(again.scale, first)
+    assert again.info["training_frames"] == 123 and again.info["criterion"] == "minimax"
+    summed = calibrate_uncertainty(m, table, levels=(2,), criterion="sum")
+    assert summed.info["criterion"] == "sum" and not torch.equal(summed.scale, first)

@@ -153,14 +153,27 @@ def coverage(sigma: np.ndarray, errors: np.ndarray) -> dict:
     return out
 
 
-def calibrate_scale(sigma: np.ndarray, errors: np.ndarray, grid=None) -> np.ndarray:
-    """(2,) per-axis factor on ``sigma`` that brings the 1- and 2-sigma coverage of ``errors`` closest to nominal
-    (the sum of the two absolute gaps; a log grid from 0.25 to 8 by default)."""
+#: Criteria of :func:`calibrate_scale`: how the 1- and 2-sigma coverage gaps of one axis combine.
+CALIBRATION_CRITERIA = ("minimax", "sum")
+
+
+def calibrate_scale(sigma: np.ndarray, errors: np.ndarray, grid=None, criterion: str = "minimax") -> np.ndarray:
+    """(2,) per-axis factor on ``sigma`` that brings the 1- and 2-sigma coverage of ``errors`` closest to nominal,
+    searched on a log grid from 0.25 to 8 by default.
+
+    ``criterion``: ``"minimax"`` (default) minimises the larger of the two absolute gaps, i.e. the target "each
+    coverage within k points of nominal"; with a tail heavier than a Gaussian's no single factor meets both, and
+    this splits the miss between them. ``"sum"`` minimises the sum of the two gaps, which puts the factor where
+    the steeper of the two (the 1-sigma coverage) is exact and leaves the whole miss on the 2-sigma one (the
+    shipped criterion before; docs/models.md "VSI uncertainty")."""
+    if criterion not in CALIBRATION_CRITERIA:
+        raise ValueError(f"calibrate_scale: criterion {criterion!r} (expected one of {CALIBRATION_CRITERIA})")
     grid = np.exp(np.linspace(np.log(0.25), np.log(8.0), 161)) if grid is None else np.asarray(grid, float)
     z = np.abs(np.asarray(errors, float)) / np.maximum(np.asarray(sigma, float), 1e-12)
+    combine = max if criterion == "minimax" else (lambda a, b: a + b)
     out = np.ones(2)
     for k in range(2):
-        gap = [abs(np.mean(z[:, k] <= c) - NOMINAL_COVERAGE[1]) + abs(np.mean(z[:, k] <= 2 * c) - NOMINAL_COVERAGE[2])
-               for c in grid]
+        gap = [combine(abs(np.mean(z[:, k] <= c) - NOMINAL_COVERAGE[1]),
+                       abs(np.mean(z[:, k] <= 2 * c) - NOMINAL_COVERAGE[2])) for c in grid]
         out[k] = grid[int(np.argmin(gap))]
     return out

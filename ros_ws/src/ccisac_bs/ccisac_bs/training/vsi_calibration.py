@@ -5,7 +5,8 @@ uncertainty"), and choose a VSI validity rule: ``python -m ccisac_bs.training.vs
 * **Training**: the Gaussian NLL on the errors of the TRAINING flights' VSI. That VSI must be one the model did
   not fit: the table's cross-fitted VSI (``simulate --add-vsi --cross-fit``), as for MMFE; a VSI of the model
   that trained on those flights is too good and would teach a sigma too small.
-* **Calibration** (validation flights): the per-axis scale of ``vsi_uncertainty.calibrate_scale``.
+* **Calibration** (validation flights): the per-axis scale of ``vsi_uncertainty.calibrate_scale`` (minimax of the
+  1- and 2-sigma coverage gaps by default). ``--recalibrate`` redoes only this and the rule on the shipped head.
 * **Validity rule** (validation flights): reject a VSI whose predicted sigma, in cells of level s (the larger of
   the two axes, through the local derivative of eq. (6)), exceeds a threshold chosen per level (:data:`RULE_GRID`,
   ``inf`` = keep all) by the mean beams of the steering scan where a rejected frame costs the hierarchical search
@@ -27,7 +28,14 @@ import torch
 from ccisac_msgs_py import frames
 
 from ..codebook import Beam, beamwidth
-from ..models.vsi_uncertainty import VsiUncertainty, calibrate_scale, coverage, uncertainty_features
+from ..models.vsi_uncertainty import (
+    CALIBRATION_CRITERIA,
+    UNCERTAINTY_NAME,
+    VsiUncertainty,
+    calibrate_scale,
+    coverage,
+    uncertainty_features,
+)
 from ..scanning import geometric_illuminator, hierarchical_search, scan
 from . import datasets
 
@@ -77,20 +85,33 @@ def rule_beams(vsi: np.ndarray, truth: np.ndarray, cells: dict, levels=LEVELS, g
 
 
 def train_uncertainty(table: datasets.FrameTable, fractions=datasets.SPLIT_FRACTIONS, split_seed: int = 0, *,
-                      epochs: int = 300, seed: int = 0, levels=LEVELS) -> VsiUncertainty:
+                      epochs: int = 300, seed: int = 0, levels=LEVELS, criterion: str = "minimax") -> VsiUncertainty:
     """The head trained on the training flights, scaled and its rule chosen on the validation flights (module
-    docstring); ``info`` records the validation figures."""
-    train, val, _ = datasets.split_by_flight(table.flight_id, fractions, split_seed, np.unique(table.flight_id))
-    tr, va = np.flatnonzero(table.vsi_valid & train), np.flatnonzero(table.vsi_valid & val)
-    if len(tr) < 10 or len(va) < 10:
-        raise ValueError(f"train_uncertainty: {len(tr)} training and {len(va)} validation frames with a VSI "
-                         "(expected >= 10 each)")
+    docstring, :func:`calibrate_uncertainty`); ``info`` records the training and the validation figures."""
+    train, _, _ = datasets.split_by_flight(table.flight_id, fractions, split_seed, np.unique(table.flight_id))
+    tr = np.flatnonzero(table.vsi_valid & train)
+    if len(tr) < 10:
+        raise ValueError(f"train_uncertainty: {len(tr)} training frames with a VSI (expected >= 10)")
     torch.manual_seed(seed)
     model = VsiUncertainty()
     curve = model.fit(table_features(table, tr), normalised_errors(table, tr), epochs=epochs, seed=seed)
+    model.info = {"training_frames": int(len(tr)), "epochs": int(epochs), "seed": int(seed), "final_nll": curve[-1]}
+    return calibrate_uncertainty(model, table, fractions, split_seed, levels=levels, criterion=criterion)
+
+
+def calibrate_uncertainty(model: VsiUncertainty, table: datasets.FrameTable, fractions=datasets.SPLIT_FRACTIONS,
+                          split_seed: int = 0, *, levels=LEVELS, criterion: str = "minimax") -> VsiUncertainty:
+    """Calibrate a trained head on the validation flights of ``table``: the per-axis scale of
+    ``vsi_uncertainty.calibrate_scale`` (``criterion``) on the head's raw sigma (the previous scale undone), then
+    the validity rule chosen there. Updates ``model.scale`` and ``model.info`` (the training record kept)."""
+    _, val, _ = datasets.split_by_flight(table.flight_id, fractions, split_seed, np.unique(table.flight_id))
+    va = np.flatnonzero(table.vsi_valid & val)
+    if len(va) < 10:
+        raise ValueError(f"calibrate_uncertainty: {len(va)} validation frames with a VSI (expected >= 10)")
     e_va = normalised_errors(table, va)
+    model.scale.fill_(1.0)
     raw = model.sigma(table_features(table, va))
-    scale = calibrate_scale(raw, e_va)
+    scale = calibrate_scale(raw, e_va, criterion=criterion)
     model.scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
     sig = model.sigma(table_features(table, va))
     vsi, truth = table.vsi[va], table.truth[va, :2]
@@ -98,9 +119,8 @@ def train_uncertainty(table: datasets.FrameTable, fractions=datasets.SPLIT_FRACT
     beams = rule_beams(vsi, truth, cells, levels)
     best = {f"s{s}": RULE_GRID[int(np.argmin(beams[f"s{s}"]))] for s in levels}
     rule = {k: (None if np.isinf(t) else float(t)) for k, t in best.items()}  # None: keep every VSI
-    model.info = {"training_frames": int(len(tr)), "validation_frames": int(len(va)), "epochs": int(epochs),
-                  "seed": int(seed), "split_seed": int(split_seed), "fractions": list(map(float, fractions)),
-                  "final_nll": curve[-1], "scale": scale.tolist(),
+    model.info = {**model.info, "validation_frames": int(len(va)), "split_seed": int(split_seed),
+                  "fractions": list(map(float, fractions)), "criterion": criterion, "scale": scale.tolist(),
                   "validation_coverage_raw": coverage(raw, e_va), "validation_coverage": coverage(sig, e_va),
                   "rule_max_sigma_cells": rule, "rule_grid": [str(x) for x in RULE_GRID],
                   "validation_rule_beams": {k: np.round(v, 4).tolist() for k, v in beams.items()}}
@@ -120,6 +140,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--split-seed", type=int, default=int(cfg["split_seed"]))
     ap.add_argument("--seed", type=int, default=int(cfg["seed"]))
     ap.add_argument("--epochs", type=int, default=300)
+    ap.add_argument("--criterion", choices=CALIBRATION_CRITERIA, default="minimax",
+                    help="how the scale trades the 1- and 2-sigma coverage gaps (vsi_uncertainty.calibrate_scale)")
+    ap.add_argument("--recalibrate", action="store_true",
+                    help="keep the shipped head's weights: only its scale and validity rule, on the validation flights "
+                         "(the table's VSI there needs no cross-fit)")
     args = ap.parse_args(argv)
     try:
         table = datasets.load_tables(args.data)
@@ -127,10 +152,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vsi_calibration: {exc}", file=sys.stderr)
         return 2
     torch.set_num_threads(int(cfg["threads"]))
+    fractions = tuple(cfg["split_fractions"])
     try:
-        model = train_uncertainty(table, tuple(cfg["split_fractions"]), args.split_seed, epochs=args.epochs,
-                                  seed=args.seed)
-    except ValueError as exc:
+        if args.recalibrate:
+            model = calibrate_uncertainty(VsiUncertainty.load(SOURCE_WEIGHTS_DIR / f"{UNCERTAINTY_NAME}.json"), table,
+                                          fractions, args.split_seed, criterion=args.criterion)
+        else:
+            model = train_uncertainty(table, fractions, args.split_seed, epochs=args.epochs, seed=args.seed,
+                                      criterion=args.criterion)
+    except (ValueError, FileNotFoundError) as exc:
         print(f"vsi_calibration: {exc}", file=sys.stderr)
         return 2
     out = Path(args.out) if args.out else (SOURCE_WEIGHTS_DIR if args.ship else Path("runs/train"))
