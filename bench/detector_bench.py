@@ -3,7 +3,7 @@
 detection off the critical path").
 
     AMENT_PREFIX_PATH=$PWD/.venv .venv/bin/python bench/detector_bench.py [--seeds 9000:9009] [--frames 200]
-        [--fps 30] [--policy NAME=FULL_EVERY,SEARCH_EVERY,BACKGROUND ...] [--no-pace] [--json]
+        [--fps 30] [--policy NAME=FULL_EVERY,SEARCH_EVERY,BACKGROUND ...] [--runtime R] [--no-pace] [--json]
 
 For each seed the consecutive frames ``0 .. frames-1`` of the default scenario are rendered first (not timed),
 then every policy (a :class:`ccisac_camera.detector.infer.TrackedDetector`, reset at every new flight, as in
@@ -21,7 +21,8 @@ arrive at camera_node; ``--no-pace``: back to back). Torch and OpenCV run on one
   true positive (runs never found count as their length).
 
 Also printed: the CPU time [ms] of one tracked pass (``TwoStageDetector.detect_at``, camera_node's
-``track.passes``) and of one full detection, median of blocks, on frames with the UAV in view.
+``track.passes``; folded, unfolded and in each ONNX runtime of ``track.runtime``) and of one full detection,
+median of interleaved blocks, on frames with the UAV in view. ``--runtime``: the policies' tracked pass.
 Default policies: ``old`` (full_every 10, synchronous, a full pass on every frame with no track),
 ``new`` (camera_node.yaml's ``track.*``), ``full`` (a full detection on every frame: the evaluation protocol).
 
@@ -125,8 +126,11 @@ def acquisition_delay(rows: list[dict], frames_per_seq: list[int]) -> float:
 
 
 def pass_cpu_ms(detector, frames, passes: int, blocks: int = 7, reps: int = 20) -> dict:
-    """CPU [ms] of one tracked pass (with the folded stage 2 of ``TwoStageDetector.fold_tracked_pass`` and
-    without), and of one full detection: median over blocks of ``reps`` calls, the variants interleaved."""
+    """CPU [ms] of one tracked pass (with the folded stage 2 of ``TwoStageDetector.fold_tracked_pass``, without it,
+    and exported to ONNX in each runtime of ``tracked_runtime.RUNTIMES``), and of one full detection: median over
+    blocks of ``reps`` calls, the variants interleaved."""
+    from ccisac_camera.detector.tracked_runtime import RUNTIMES
+
     sample = [(rgb, gt) for seq in frames for _t, rgb, gt, _d in seq if gt is not None][:reps]
     model = detector.model
     folded = model.__dict__.get("_tracked_refine")
@@ -144,6 +148,12 @@ def pass_cpu_ms(detector, frames, passes: int, blocks: int = 7, reps: int = 20) 
 
     fns = {"tracked_pass": tracked, "tracked_pass_unfolded": unfolded,
            "full_detection": lambda rgb, gt: detector.detect_raw(rgb)}
+    for runtime in RUNTIMES[1:]:  # the folded stage 2 exported to ONNX, in each runtime (track.runtime)
+        exported = type(model)()
+        exported.load_state_dict(model.state_dict())
+        exported.compile_tracked_pass(runtime)
+        fns[f"tracked_pass_{runtime}"] = (lambda m: lambda rgb, gt: m.detect_at(
+            rgb, (gt[0] + gt[2]) / 2, (gt[1] + gt[3]) / 2, refine_passes=passes, flips=detector.flips))(exported)
     times = {k: [] for k in fns}
     for fn in fns.values():
         for rgb, gt in sample[:3]:
@@ -244,6 +254,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-pace", action="store_true", help="frames back to back (waits then count the worst case)")
     ap.add_argument("--policy", type=parse_policy, action="append", default=None,
                     help=f"NAME=FULL_EVERY,SEARCH_EVERY,BACKGROUND (default: old=10,1,0 {new} full=1,1,0)")
+    ap.add_argument("--runtime", choices=("torch", "onnxruntime", "opencv"), default="torch",
+                    help="the policies' tracked pass: the folded stage 2 in torch or exported (track.runtime)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--base", help="compare the tracked pass with model.py of this git revision (no policies)")
     args = ap.parse_args(argv)
@@ -257,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     detector = Detector(score_threshold=float(p["score_threshold"]), top_k=int(p["top_k"]), flips=bool(p["flips"]),
-                        fold_tracked=True)  # every policy on the folded tracked pass (track.fold_bn)
+                        fold_tracked=True,  # every policy on the folded tracked pass (track.fold_bn) ...
+                        tracked_runtime=args.runtime)  # ... in this runtime (track.runtime)
     seqs = []
     for seed in range(first, last + 1):
         scene = Scene(replace(SceneConfig.from_yaml(), seed=seed))
@@ -307,7 +320,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"seeds {out['seeds']}, {args.frames} consecutive frames each, {pace}, merge_after {track['merge_after']}; "
           f"load {out['load_at_start']:.1f} -> {out['load_at_end']:.1f}")
     print(f"CPU per call: tracked pass {pc['tracked_pass']:.2f} ms (unfolded stage 2: "
-          f"{pc['tracked_pass_unfolded']:.2f} ms), full detection {pc['full_detection']:.2f} ms")
+          f"{pc['tracked_pass_unfolded']:.2f} ms; onnxruntime {pc['tracked_pass_onnxruntime']:.2f} ms, OpenCV DNN "
+          f"{pc['tracked_pass_opencv']:.2f} ms), full detection {pc['full_detection']:.2f} ms; the policies' tracked "
+          f"pass: {args.runtime}")
     hdr = f"{'policy':<8}{'full/search/bg':>16}{'CPU ms/frame':>14}{'waits':>8}{'full':>7}{'recall':>9}" \
           f"{'precision':>11}{'mAP@0.5':>9}{'FP/frame':>10}{'acq delay':>11}"
     print(hdr)

@@ -10,7 +10,7 @@ ENV DEBIAN_FRONTEND=noninteractive PIP_NO_CACHE_DIR=1 PIP_BREAK_SYSTEM_PACKAGES=
 # versions come from requirements.lock (the project's one pin file); the ROS pins in it
 # (ros-jazzy-* wheels) and the venv's build tools are replaced here by the image's own
 # ROS install, colcon and rosdep.
-ARG PIP_RUNTIME="numpy scipy torch opencv-python-headless matplotlib mcap rosbags tqdm zstandard lz4 filterpy onnx dask distributed bokeh foxglove-sdk"
+ARG PIP_RUNTIME="numpy scipy torch opencv-python-headless matplotlib mcap rosbags tqdm zstandard lz4 filterpy onnx onnxruntime dask distributed bokeh foxglove-sdk"
 
 RUN apt-get update \
  && apt-get install -y --no-install-recommends python3-pip \

@@ -44,8 +44,8 @@ ROSDEP_KEYS = {
 }
 #: Import name -> its PyPI name, for the libraries without a rosdep key (pinned in requirements.lock): a package
 #: that imports one names it in its "pip-only" comment.
-PIP_ONLY = {"mcap": "mcap", "zstandard": "zstandard", "lz4": "lz4", "onnx": "onnx", "foxglove": "foxglove-sdk",
-            "dask": "dask", "distributed": "distributed"}
+PIP_ONLY = {"mcap": "mcap", "zstandard": "zstandard", "lz4": "lz4", "onnx": "onnx", "onnxruntime": "onnxruntime",
+            "foxglove": "foxglove-sdk", "dask": "dask", "distributed": "distributed"}
 #: ROS keys a package needs without importing them, with the reason.
 NOT_IMPORTED = {
     "ccisac_bringup": {"ros2launch": "the `ros2 launch` command that runs launch/ccisac.launch.py"},

@@ -17,7 +17,7 @@
   <exec_depend>python3-opencv</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
   <exec_depend>python3-torch</exec_depend>
-  <!-- pip-only (no rosdep key; pinned in requirements.lock): onnx -->
+  <!-- pip-only (no rosdep key; pinned in requirements.lock): onnx, onnxruntime -->
 
   <test_depend>python3-pytest</test_depend>
 

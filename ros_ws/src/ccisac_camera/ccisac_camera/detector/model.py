@@ -28,6 +28,7 @@ explicit "no detection".
 from __future__ import annotations
 
 import copy
+import math
 
 import numpy as np
 import torch
@@ -308,9 +309,24 @@ class TwoStageDetector(nn.Module):
                 block[1] = nn.Identity()
         self.__dict__["_tracked_refine"] = folded.eval()
 
+    def compile_tracked_pass(self, runtime: str) -> None:
+        """Run the first stage-2 pass of :meth:`detect_at` in ``runtime`` (``tracked_runtime.RUNTIMES``): the folded
+        copy of :meth:`fold_tracked_pass` exported to ONNX and run by onnxruntime or OpenCV DNN
+        (``tracked_runtime.TrackedRuntime``; equal to the folded torch pass to float rounding). ``"torch"`` keeps
+        the folded torch pass. Like the folded copy, dropped by :meth:`train` and kept out of the state dict."""
+        from .tracked_runtime import RUNTIMES, TrackedRuntime
+
+        if runtime not in RUNTIMES:
+            raise ValueError(f"tracked runtime {runtime!r}: expected one of {RUNTIMES}")
+        self.fold_tracked_pass()
+        self.__dict__.pop("_tracked_runtime", None)
+        if runtime != "torch":
+            self.__dict__["_tracked_runtime"] = TrackedRuntime(self.__dict__["_tracked_refine"], runtime)
+
     def train(self, mode: bool = True):
         if mode:
             self.__dict__.pop("_tracked_refine", None)
+            self.__dict__.pop("_tracked_runtime", None)
         return super().train(mode)
 
     @torch.inference_mode()
@@ -331,6 +347,11 @@ class TwoStageDetector(nn.Module):
         # a prediction can leave the frame (a UAV flying out): the patch stays centred on the frame
         ccx, ccy = float(round(min(max(cx, 0.0), w - 1.0))), float(round(min(max(cy, 0.0), h - 1.0)))
         patch = self._patch_tensor(rgb, ccx, ccy)
+        runtime = self.__dict__.get("_tracked_runtime")  # the exported pass (compile_tracked_pass)
+        if runtime is not None:
+            logit, box = runtime(patch)
+            score = 1.0 / (1.0 + math.exp(-logit)) if logit >= 0 else math.exp(logit) / (1.0 + math.exp(logit))
+            return self._regress(rgb, ccx, ccy, score, box, refine_passes, flips)
         score_logit, maps = refine.score_and_maps(patch)
         box = refine.dense_box(maps)["box"][0]
         return self._regress(rgb, ccx, ccy, float(torch.sigmoid(score_logit[0])), box, refine_passes, flips)
@@ -351,7 +372,7 @@ class TwoStageDetector(nn.Module):
         score, box = self.refine.flip_averaged(x)
         return float(score), (box * BOX_UNIT_PX).tolist()
 
-    def _regress(self, rgb: np.ndarray, ccx: float, ccy: float, score: float, box: torch.Tensor,
+    def _regress(self, rgb: np.ndarray, ccx: float, ccy: float, score: float, box: torch.Tensor | np.ndarray,
                  refine_passes: int, flips: bool):
         """(score, box [px]) from the first pass's ``score`` and ``box`` (units of BOX_UNIT_PX, relative to the
         patch centre ``(ccx, ccy)``), re-centred and regressed ``refine_passes - 1`` more times
