@@ -240,11 +240,17 @@ class RateLimitedLog:
         self._suppressed: dict[str, int] = defaultdict(int)
 
     def warn(self, key: str, text: str) -> None:
+        self._log(self._logger.warning, key, text)
+
+    def error(self, key: str, text: str) -> None:
+        self._log(self._logger.error, key, text)
+
+    def _log(self, emit, key: str, text: str) -> None:
         now = time.monotonic()
         if now - self._last.get(key, -math.inf) >= self._interval:
             n = self._suppressed.pop(key, 0)
             suffix = f" ({n} similar suppressed)" if n else ""
-            self._logger.warning(f"{text}{suffix}")
+            emit(f"{text}{suffix}")
             self._last[key] = now
         else:
             self._suppressed[key] += 1

@@ -45,6 +45,7 @@ from .node_runtime import (
     Diagnostics,
     Param,
     ParameterError,
+    RateLimitedLog,
     RosClock,
     declare_parameters,
     node_defaults,
@@ -105,6 +106,7 @@ class RecorderNode(Node):
         self.writer = McapWriter(self.path, chunk_size=int(p["chunk_size_bytes"]), compression=p["compression"])
         self.failed: OSError | None = None
         self.diag = Diagnostics(self)
+        self.rlog = RateLimitedLog(self.get_logger())  # a flood of bad messages logs one line per topic per 5 s
         self.clock = RosClock(self)  # log times: the node's clock (simulated time with use_sim_time)
         from rclpy.event_handler import SubscriptionEventCallbacks
 
@@ -164,7 +166,7 @@ class RecorderNode(Node):
                                 self._on_raw(t, *taken)
                             except Exception as exc:  # one bad message must not stop the recording: log, count, go on
                                 self.diag.count("record_errors")
-                                self.get_logger().error(f"cannot record a message of {t.name}: {exc!r}")
+                                self.rlog.error(t.name, f"cannot record a message of {t.name}: {exc!r}")
             except Exception:
                 if self._stop_taking.is_set() or not self.context.ok():  # shut down while waiting or taking
                     return
