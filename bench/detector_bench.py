@@ -46,6 +46,7 @@ import statistics  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from dataclasses import replace  # noqa: E402
+from pathlib import Path  # noqa: E402
 
 
 def parse_policy(text: str) -> tuple[str, dict]:
@@ -174,22 +175,11 @@ BASE_CENTRE_OFFSET_PX = (3.3, -2.1)
 def load_model_at(rev: str):
     """``ccisac_camera.detector.model`` as of git revision ``rev`` (its source run as a module of the installed
     package, so that its relative imports resolve); SystemExit naming ``rev`` if git cannot show it."""
-    import importlib.util
-    import subprocess
-    from pathlib import Path
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from at_revision import module_at
 
-    rel = "ros_ws/src/ccisac_camera/ccisac_camera/detector/model.py"
-    repo = Path(__file__).resolve().parents[1]
-    try:
-        src = subprocess.run(["git", "-C", str(repo), "show", f"{rev}:{rel}"], check=True, capture_output=True,
-                             text=True).stdout
-    except subprocess.CalledProcessError as exc:
-        raise SystemExit(f"--base: git cannot show {rel} at {rev!r}: {exc.stderr.strip()}") from None
-    spec = importlib.util.spec_from_loader("ccisac_camera.detector._model_at_base", loader=None)
-    mod = importlib.util.module_from_spec(spec)
-    mod.__package__ = "ccisac_camera.detector"
-    exec(compile(src, f"{rev}:{rel}", "exec"), mod.__dict__)
-    return mod
+    return module_at(rev, "ros_ws/src/ccisac_camera/ccisac_camera/detector/model.py",
+                     "ccisac_camera.detector._model_at_base", "ccisac_camera.detector")
 
 
 def base_comparison(rev: str, detector, seqs, blocks: int = 7) -> dict:

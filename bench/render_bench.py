@@ -29,8 +29,6 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import importlib.util  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import types  # noqa: E402
@@ -39,7 +37,9 @@ from pathlib import Path  # noqa: E402
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 
-REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from at_revision import module_at  # noqa: E402
+
 PKG_DIR = "ros_ws/src/ccisac_camera/ccisac_camera"
 #: The revision the render and truth changes of docs/camera.md "Render and truth cost" were measured against.
 DEFAULT_BASE = "e01ada0"
@@ -60,18 +60,8 @@ def load_revision(rev: str) -> types.SimpleNamespace:
     pkg.trajectories = trajectories
     out = {}
     for name in ("world", "render", "scene"):
-        try:
-            src = subprocess.run(["git", "-C", str(REPO), "show", f"{rev}:{PKG_DIR}/{name}.py"], check=True,
-                                 capture_output=True, text=True).stdout
-        except subprocess.CalledProcessError as e:
-            raise SystemExit(f"--base: git could not show {PKG_DIR}/{name}.py at {rev!r}: {e.stderr.strip()}") from e
-        spec = importlib.util.spec_from_loader(f"{pkg_name}.{name}", loader=None)
-        mod = importlib.util.module_from_spec(spec)
-        mod.__package__ = pkg_name
-        sys.modules[spec.name] = mod
-        exec(compile(src, f"{rev}:{PKG_DIR}/{name}.py", "exec"), mod.__dict__)
-        setattr(pkg, name, mod)
-        out[name] = mod
+        out[name] = module_at(rev, f"{PKG_DIR}/{name}.py", f"{pkg_name}.{name}", pkg_name)
+        setattr(pkg, name, out[name])
     return types.SimpleNamespace(**out)
 
 
