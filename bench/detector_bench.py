@@ -128,33 +128,25 @@ def acquisition_delay(rows: list[dict], frames_per_seq: list[int]) -> float:
 
 def pass_cpu_ms(detector, frames, passes: int, blocks: int = 7, reps: int = 20) -> dict:
     """CPU [ms] of one tracked pass (with the folded stage 2 of ``TwoStageDetector.fold_tracked_pass``, without it,
-    and exported to ONNX in each runtime of ``tracked_runtime.RUNTIMES``), and of one full detection: median over
-    blocks of ``reps`` calls, the variants interleaved."""
+    and exported to ONNX in each runtime of ``tracked_runtime.RUNTIMES``: each on its own copy of the weights,
+    whatever ``--runtime`` the policies use), and of one full detection: median over blocks of ``reps`` calls, the
+    variants interleaved."""
     from ccisac_camera.detector.tracked_runtime import RUNTIMES
 
     sample = [(rgb, gt) for seq in frames for _t, rgb, gt, _d in seq if gt is not None][:reps]
-    model = detector.model
-    folded = model.__dict__.get("_tracked_refine")
 
-    def tracked(rgb, gt):
-        model.detect_at(rgb, (gt[0] + gt[2]) / 2, (gt[1] + gt[3]) / 2, refine_passes=passes, flips=detector.flips)
+    def copy_with(runtime: str | None):
+        m = type(detector.model)()
+        m.load_state_dict(detector.model.state_dict())
+        m.eval()
+        if runtime is not None:
+            m.compile_tracked_pass(runtime)  # "torch": the folded torch pass
+        return lambda rgb, gt: m.detect_at(rgb, (gt[0] + gt[2]) / 2, (gt[1] + gt[3]) / 2, refine_passes=passes,
+                                           flips=detector.flips)
 
-    def unfolded(rgb, gt):
-        model.__dict__.pop("_tracked_refine", None)
-        try:
-            tracked(rgb, gt)
-        finally:
-            if folded is not None:
-                model.__dict__["_tracked_refine"] = folded
-
-    fns = {"tracked_pass": tracked, "tracked_pass_unfolded": unfolded,
+    fns = {"tracked_pass": copy_with("torch"), "tracked_pass_unfolded": copy_with(None),
+           **{f"tracked_pass_{r}": copy_with(r) for r in RUNTIMES[1:]},
            "full_detection": lambda rgb, gt: detector.detect_raw(rgb)}
-    for runtime in RUNTIMES[1:]:  # the folded stage 2 exported to ONNX, in each runtime (track.runtime)
-        exported = type(model)()
-        exported.load_state_dict(model.state_dict())
-        exported.compile_tracked_pass(runtime)
-        fns[f"tracked_pass_{runtime}"] = (lambda m: lambda rgb, gt: m.detect_at(
-            rgb, (gt[0] + gt[2]) / 2, (gt[1] + gt[3]) / 2, refine_passes=passes, flips=detector.flips))(exported)
     times = {k: [] for k in fns}
     for fn in fns.values():
         for rgb, gt in sample[:3]:
@@ -309,7 +301,7 @@ def main(argv: list[str] | None = None) -> int:
     pace = f"paced at {args.fps:g} fps" if out["paced"] else "unpaced"
     print(f"seeds {out['seeds']}, {args.frames} consecutive frames each, {pace}, merge_after {track['merge_after']}; "
           f"load {out['load_at_start']:.1f} -> {out['load_at_end']:.1f}")
-    print(f"CPU per call: tracked pass {pc['tracked_pass']:.2f} ms (unfolded stage 2: "
+    print(f"CPU per call: tracked pass {pc['tracked_pass']:.2f} ms (torch, folded; unfolded stage 2: "
           f"{pc['tracked_pass_unfolded']:.2f} ms; onnxruntime {pc['tracked_pass_onnxruntime']:.2f} ms, OpenCV DNN "
           f"{pc['tracked_pass_opencv']:.2f} ms), full detection {pc['full_detection']:.2f} ms; the policies' tracked "
           f"pass: {args.runtime}")
