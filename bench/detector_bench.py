@@ -134,6 +134,8 @@ def pass_cpu_ms(detector, frames, passes: int, blocks: int = 7, reps: int = 20) 
     from ccisac_camera.detector.tracked_runtime import RUNTIMES
 
     sample = [(rgb, gt) for seq in frames for _t, rgb, gt, _d in seq if gt is not None][:reps]
+    if not sample:
+        raise SystemExit(NO_UAV)
 
     def copy_with(runtime: str | None):
         m = type(detector.model)()
@@ -160,6 +162,8 @@ def pass_cpu_ms(detector, frames, passes: int, blocks: int = 7, reps: int = 20) 
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+#: The message of a run whose frames never show the UAV (nothing to time a tracked pass on).
+NO_UAV = "detector_bench: no frame of --seeds / --frames shows the UAV (expected some: more --frames)"
 #: Offset [px] of the tracked pass's centre from the truth box centre in ``--base`` (a track's prediction error).
 BASE_CENTRE_OFFSET_PX = (3.3, -2.1)
 
@@ -191,6 +195,8 @@ def base_comparison(rev: str, detector, seqs, blocks: int = 7) -> dict:
     dx, dy = BASE_CENTRE_OFFSET_PX
     sample = [(rgb, ((gt[0] + gt[2]) / 2 + dx, (gt[1] + gt[3]) / 2 + dy)) for seq in seqs for _t, rgb, gt, _d in seq
               if gt is not None]
+    if not sample:
+        raise SystemExit(NO_UAV)
     differ = {}
     for folded in (True, False):
         a, b = models[("base", folded)], models[("this tree", folded)]
