@@ -66,3 +66,18 @@ def test_the_default_detector_keeps_the_eager_pass():
     assert "_tracked_runtime" not in det.model.__dict__ and "_tracked_refine" not in det.model.__dict__
     torch_folded = Detector(tracked_runtime="torch", fold_tracked=True)
     assert "_tracked_runtime" not in torch_folded.model.__dict__ and "_tracked_refine" in torch_folded.model.__dict__
+
+
+def test_camera_node_offers_exactly_the_runtimes_the_detector_has():
+    from ccisac_camera.camera_node import NODE_PARAMS as PARAMS
+    from ccisac_camera.detector.tracked_runtime import RUNTIMES
+
+    spec = next(p for p in PARAMS if p.name == "track.runtime")
+    assert tuple(spec.choices) == RUNTIMES
+
+
+def test_stable_sigmoid_does_not_overflow():
+    from ccisac_camera.detector.model import stable_sigmoid
+
+    assert stable_sigmoid(0.0) == 0.5 and stable_sigmoid(800.0) == 1.0 and stable_sigmoid(-800.0) == 0.0
+    assert stable_sigmoid(2.0) == pytest.approx(1 / (1 + np.exp(-2.0))) == 1 - stable_sigmoid(-2.0)

@@ -110,3 +110,34 @@ def test_recalibration_undoes_the_previous_scale_and_keeps_the_training_record(m
     assert again.info["training_frames"] == 123 and again.info["criterion"] == "minimax"
     summed = calibrate_uncertainty(m, table, levels=(2,), criterion="sum")
     assert summed.info["criterion"] == "sum" and not torch.equal(summed.scale, first)
+
+
+def test_the_shipped_sigma_posterior_was_chosen_on_the_shipped_scale():
+    """weights/vsi_posterior_sigma.json scales its error shape by the uncertainty head's calibrated sigma: it must
+    have been chosen on the scale the shipped head has (re-run ``vsi_posterior --what sigma --ship`` after a
+    recalibration)."""
+    import json
+
+    from ccisac_bs.models.weights import SOURCE_WEIGHTS_DIR
+
+    head = json.loads((SOURCE_WEIGHTS_DIR / "vsi_uncertainty.json").read_text())["info"]
+    posterior = json.loads((SOURCE_WEIGHTS_DIR / "vsi_posterior_sigma.json").read_text())["info"]
+    assert posterior["uncertainty_scale"] == pytest.approx(head["scale"], rel=1e-12)
+
+
+def test_calibrate_scale_names_a_bad_shape():
+    with pytest.raises(ValueError, match=r"calibrate_scale: sigma \(5,\) and errors \(5, 2\)"):
+        calibrate_scale(np.ones(5), np.ones((5, 2)))
+
+
+def test_recalibration_keeps_the_heads_split():
+    from ccisac_bs.training.vsi_calibration import recalibration_split
+
+    head = VsiUncertainty()
+    head.info = {"split_seed": 3, "fractions": [0.6, 0.2, 0.2]}
+    assert recalibration_split(head, (0.7, 0.1, 0.2), None) == ((0.6, 0.2, 0.2), 3)
+    assert recalibration_split(head, (0.7, 0.1, 0.2), 3) == ((0.6, 0.2, 0.2), 3)
+    with pytest.raises(ValueError, match="--split-seed 0: the shipped head was trained on the split of seed 3"):
+        recalibration_split(head, (0.7, 0.1, 0.2), 0)
+    head.info = {}
+    assert recalibration_split(head, (0.7, 0.1, 0.2), None) == ((0.7, 0.1, 0.2), 0)

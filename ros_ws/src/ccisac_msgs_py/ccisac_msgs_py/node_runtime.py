@@ -231,7 +231,9 @@ def steady_clock():
 
 
 class RateLimitedLog:
-    """Log at most one line per key per ``interval_s``; report how many were suppressed."""
+    """Log at most one line per key per ``interval_s``; report how many were suppressed (on the next line of that
+    key: a burst's last suppressed lines are only counted by the caller's diagnostics). One thread per instance:
+    its tables are not locked."""
 
     def __init__(self, logger, interval_s: float = 5.0):
         self._logger = logger

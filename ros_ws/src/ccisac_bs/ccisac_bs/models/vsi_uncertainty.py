@@ -153,13 +153,15 @@ def coverage(sigma: np.ndarray, errors: np.ndarray) -> dict:
     return out
 
 
+#: The log grid of :func:`calibrate_scale`'s factor: (lowest, highest, points).
+SCALE_GRID = (0.25, 8.0, 161)
 #: Criteria of :func:`calibrate_scale`: how the 1- and 2-sigma coverage gaps of one axis combine.
 CALIBRATION_CRITERIA = ("minimax", "sum")
 
 
 def calibrate_scale(sigma: np.ndarray, errors: np.ndarray, grid=None, criterion: str = "minimax") -> np.ndarray:
     """(2,) per-axis factor on ``sigma`` that brings the 1- and 2-sigma coverage of ``errors`` closest to nominal,
-    searched on a log grid from 0.25 to 8 by default.
+    searched on the log grid :data:`SCALE_GRID` by default. ``sigma``, ``errors``: (N, 2), one unit.
 
     ``criterion``: ``"minimax"`` (default) minimises the larger of the two absolute gaps, i.e. the target "each
     coverage within k points of nominal"; with a tail heavier than a Gaussian's no single factor meets both, and
@@ -168,8 +170,13 @@ def calibrate_scale(sigma: np.ndarray, errors: np.ndarray, grid=None, criterion:
     shipped criterion before; docs/models.md "VSI uncertainty")."""
     if criterion not in CALIBRATION_CRITERIA:
         raise ValueError(f"calibrate_scale: criterion {criterion!r} (expected one of {CALIBRATION_CRITERIA})")
-    grid = np.exp(np.linspace(np.log(0.25), np.log(8.0), 161)) if grid is None else np.asarray(grid, float)
-    z = np.abs(np.asarray(errors, float)) / np.maximum(np.asarray(sigma, float), 1e-12)
+    sigma, errors = np.asarray(sigma, float), np.asarray(errors, float)
+    if sigma.ndim != 2 or sigma.shape[1] != 2 or sigma.shape != errors.shape or not len(sigma):
+        raise ValueError(f"calibrate_scale: sigma {sigma.shape} and errors {errors.shape} (expected the same (N, 2), "
+                         "N >= 1)")
+    lo, hi, n = SCALE_GRID
+    grid = np.exp(np.linspace(np.log(lo), np.log(hi), n)) if grid is None else np.asarray(grid, float)
+    z = np.abs(errors) / np.maximum(sigma, 1e-12)
     combine = max if criterion == "minimax" else (lambda a, b: a + b)
     out = np.ones(2)
     for k in range(2):

@@ -127,6 +127,18 @@ def calibrate_uncertainty(model: VsiUncertainty, table: datasets.FrameTable, fra
     return model.eval()
 
 
+def recalibration_split(head: VsiUncertainty, fractions, split_seed: int | None) -> tuple[tuple, int]:
+    """The (fractions, split seed) a recalibration of ``head`` must use: those it was trained with (its ``info``),
+    so that its validation flights are ones it did not train on. ``split_seed`` (the command line's, or None) must
+    agree; ``fractions`` is the fallback for a head without a record."""
+    rec_seed, rec_fr = head.info.get("split_seed"), head.info.get("fractions")
+    if rec_seed is not None and split_seed is not None and int(split_seed) != int(rec_seed):
+        raise ValueError(f"--split-seed {split_seed}: the shipped head was trained on the split of seed {rec_seed} "
+                         "(recalibrating on another split would read its training flights as validation)")
+    seed = int(rec_seed if rec_seed is not None else (0 if split_seed is None else split_seed))
+    return (tuple(float(x) for x in rec_fr) if rec_fr else tuple(fractions)), seed
+
+
 def main(argv: list[str] | None = None) -> int:
     from ..models.weights import SOURCE_WEIGHTS_DIR
     from .train import load_training_config
@@ -137,14 +149,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--data", nargs="+", required=True, help="FrameTable .npz with the cross-fitted VSI")
     ap.add_argument("--out", default=None, help="output folder (default runs/train; --ship: the package weights)")
     ap.add_argument("--ship", action="store_true", help=f"write vsi_uncertainty.json into {SOURCE_WEIGHTS_DIR}")
-    ap.add_argument("--split-seed", type=int, default=int(cfg["split_seed"]))
+    ap.add_argument("--split-seed", type=int, default=None,
+                    help=f"by-flight split seed (default {cfg['split_seed']}; --recalibrate: the head's own)")
     ap.add_argument("--seed", type=int, default=int(cfg["seed"]))
     ap.add_argument("--epochs", type=int, default=300)
     ap.add_argument("--criterion", choices=CALIBRATION_CRITERIA, default="minimax",
                     help="how the scale trades the 1- and 2-sigma coverage gaps (vsi_uncertainty.calibrate_scale)")
     ap.add_argument("--recalibrate", action="store_true",
                     help="keep the shipped head's weights: only its scale and validity rule, on the validation flights "
-                         "(the table's VSI there needs no cross-fit)")
+                         "of the split it was trained with (the table's VSI there needs no cross-fit; --epochs and "
+                         "--seed do not apply)")
     args = ap.parse_args(argv)
     try:
         table = datasets.load_tables(args.data)
@@ -152,13 +166,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vsi_calibration: {exc}", file=sys.stderr)
         return 2
     torch.set_num_threads(int(cfg["threads"]))
-    fractions = tuple(cfg["split_fractions"])
+    fractions, split_seed = tuple(cfg["split_fractions"]), args.split_seed
     try:
         if args.recalibrate:
-            model = calibrate_uncertainty(VsiUncertainty.load(SOURCE_WEIGHTS_DIR / f"{UNCERTAINTY_NAME}.json"), table,
-                                          fractions, args.split_seed, criterion=args.criterion)
+            head = VsiUncertainty.load(SOURCE_WEIGHTS_DIR / f"{UNCERTAINTY_NAME}.json")
+            fractions, split_seed = recalibration_split(head, fractions, split_seed)
+            model = calibrate_uncertainty(head, table, fractions, split_seed, criterion=args.criterion)
         else:
-            model = train_uncertainty(table, fractions, args.split_seed, epochs=args.epochs, seed=args.seed,
+            split_seed = int(cfg["split_seed"]) if split_seed is None else split_seed
+            model = train_uncertainty(table, fractions, split_seed, epochs=args.epochs, seed=args.seed,
                                       criterion=args.criterion)
     except (ValueError, FileNotFoundError) as exc:
         print(f"vsi_calibration: {exc}", file=sys.stderr)

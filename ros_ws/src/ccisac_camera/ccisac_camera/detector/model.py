@@ -60,6 +60,14 @@ EDGE_MARGIN_BINS = 4
 EDGE_BINS = PATCH_PX // EDGE_BIN_PX + 2 * EDGE_MARGIN_BINS
 
 
+def stable_sigmoid(x: float) -> float:
+    """The logistic function of a Python float without overflow for large ``|x|`` (a score from a logit)."""
+    if x >= 0:
+        return 1.0 / (1.0 + math.exp(-x))
+    e = math.exp(x)
+    return e / (1.0 + e)
+
+
 def _cbr(cin: int, cout: int, stride: int = 1, dilation: int = 1) -> nn.Sequential:
     return nn.Sequential(
         nn.Conv2d(cin, cout, 3, stride=stride, padding=dilation, dilation=dilation, bias=False),
@@ -350,8 +358,7 @@ class TwoStageDetector(nn.Module):
         runtime = self.__dict__.get("_tracked_runtime")  # the exported pass (compile_tracked_pass)
         if runtime is not None:
             logit, box = runtime(patch)
-            score = 1.0 / (1.0 + math.exp(-logit)) if logit >= 0 else math.exp(logit) / (1.0 + math.exp(logit))
-            return self._regress(rgb, ccx, ccy, score, box, refine_passes, flips)
+            return self._regress(rgb, ccx, ccy, stable_sigmoid(logit), box, refine_passes, flips)
         score_logit, maps = refine.score_and_maps(patch)
         box = refine.dense_box(maps)["box"][0]
         return self._regress(rgb, ccx, ccy, float(torch.sigmoid(score_logit[0])), box, refine_passes, flips)

@@ -2,12 +2,13 @@
 detection off the critical path").
 
 A tracked frame runs stage 2 (:class:`~.model.RefineNet`: backbone, score MLP, dense box head) on one
-(1, 3, 96, 96) patch. In torch eager that is ~40 operator calls, each with its dispatch overhead, on maps of at
-most 96 x 96: the overhead, not the arithmetic, is most of its ~2-3 ms. Exported once to ONNX (the batch-norm
-folded copy of :meth:`~.model.TwoStageDetector.fold_tracked_pass`, its outputs the score logit and the box in
-:data:`~.model.BOX_UNIT_PX`), the same graph runs in one runtime call. Outputs equal the torch pass to float
-rounding (~3e-6; ``tests/camera/test_tracked_runtime.py``), as the folded pass does: the offline figures keep
-the unfolded torch pass bit for bit.
+(1, 3, 96, 96) patch: in torch eager ~40 operator calls on maps of at most 96 x 96, ~2 ms of CPU of which the
+convolutions are most and the per-call dispatch the rest. Exported once to ONNX (the batch-norm folded copy of
+:meth:`~.model.TwoStageDetector.fold_tracked_pass`, its outputs the score logit and the box in
+:data:`~.model.BOX_UNIT_PX`), the same graph runs in one runtime call, whose kernels are also faster on these
+small maps: 0.65x the folded torch pass in onnxruntime (docs/camera.md). Outputs equal the folded torch pass to
+float rounding (the score within 1e-5, the box within 1e-3 px: ``tests/camera/test_tracked_runtime.py``), as the
+folded pass equals the unfolded one: the offline figures keep the unfolded torch pass bit for bit.
 
 Runtimes (:data:`RUNTIMES`): ``onnxruntime`` (the faster: ``bench/detector_bench.py`` prints the per-call CPU of
 each side by side) and ``opencv`` (OpenCV DNN, no dependency beyond OpenCV). Both on one thread, as camera_node.
