@@ -21,8 +21,9 @@ arrive at camera_node; ``--no-pace``: back to back). Torch and OpenCV run on one
   true positive (runs never found count as their length).
 
 Also printed: the CPU time [ms] of one tracked pass (``TwoStageDetector.detect_at``, camera_node's
-``track.passes``; folded, unfolded and in each ONNX runtime of ``track.runtime``) and of one full detection,
-median of interleaved blocks, on frames with the UAV in view. ``--runtime``: the policies' tracked pass.
+``track.passes``; folded, unfolded and in onnxruntime) and of one full detection (torch and onnxruntime), median
+of interleaved blocks, on frames with the UAV in view. ``--runtime``: the policies' networks (camera_node's
+``runtime``).
 Default policies: ``old`` (full_every 10, synchronous, a full pass on every frame with no track),
 ``new`` (camera_node.yaml's ``track.*``), ``full`` (a full detection on every frame: the evaluation protocol).
 
@@ -128,10 +129,10 @@ def acquisition_delay(rows: list[dict], frames_per_seq: list[int]) -> float:
 
 def pass_cpu_ms(detector, frames, passes: int, blocks: int = 7, reps: int = 20) -> dict:
     """CPU [ms] of one tracked pass (with the folded stage 2 of ``TwoStageDetector.fold_tracked_pass``, without it,
-    and exported to ONNX in each runtime of ``tracked_runtime.RUNTIMES``: each on its own copy of the weights,
-    whatever ``--runtime`` the policies use), and of one full detection: median over blocks of ``reps`` calls, the
+    and in each runtime of ``exported.RUNTIMES``) and of one full detection (torch and each runtime): each on its
+    own copy of the weights, whatever ``--runtime`` the policies use; median over blocks of ``reps`` calls, the
     variants interleaved."""
-    from ccisac_camera.detector.tracked_runtime import RUNTIMES
+    from ccisac_camera.detector.exported import RUNTIMES
 
     sample = [(rgb, gt) for seq in frames for _t, rgb, gt, _d in seq if gt is not None][:reps]
     if not sample:
@@ -142,13 +143,20 @@ def pass_cpu_ms(detector, frames, passes: int, blocks: int = 7, reps: int = 20) 
         m.load_state_dict(detector.model.state_dict())
         m.eval()
         if runtime is not None:
-            m.compile_tracked_pass(runtime)  # "torch": the folded torch pass
+            m.compile_runtime(runtime)  # "torch": the folded torch pass
+        return m
+
+    def tracked(m):
         return lambda rgb, gt: m.detect_at(rgb, (gt[0] + gt[2]) / 2, (gt[1] + gt[3]) / 2, refine_passes=passes,
                                            flips=detector.flips)
 
-    fns = {"tracked_pass": copy_with("torch"), "tracked_pass_unfolded": copy_with(None),
-           **{f"tracked_pass_{r}": copy_with(r) for r in RUNTIMES[1:]},
-           "full_detection": lambda rgb, gt: detector.detect_raw(rgb)}
+    def full(m):
+        return lambda rgb, gt: m.detect_boxes(rgb, detector.top_k, flips=detector.flips)
+
+    models = {r: copy_with(r) for r in RUNTIMES}
+    fns = {"tracked_pass": tracked(models["torch"]), "tracked_pass_unfolded": tracked(copy_with(None)),
+           **{f"tracked_pass_{r}": tracked(models[r]) for r in RUNTIMES[1:]},
+           "full_detection": full(models["torch"]), **{f"full_detection_{r}": full(models[r]) for r in RUNTIMES[1:]}}
     times = {k: [] for k in fns}
     for fn in fns.values():
         for rgb, gt in sample[:3]:
@@ -242,8 +250,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-pace", action="store_true", help="frames back to back (waits then count the worst case)")
     ap.add_argument("--policy", type=parse_policy, action="append", default=None,
                     help=f"NAME=FULL_EVERY,SEARCH_EVERY,BACKGROUND (default: old=10,1,0 {new} full=1,1,0)")
-    ap.add_argument("--runtime", choices=("torch", "onnxruntime", "opencv"), default="torch",
-                    help="the policies' tracked pass: the folded stage 2 in torch or exported (track.runtime)")
+    ap.add_argument("--runtime", choices=("torch", "onnxruntime"), default="torch",
+                    help="the policies' detector networks: torch (the folded tracked pass) or exported (runtime)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--base", help="compare the tracked pass with model.py of this git revision (no policies)")
     args = ap.parse_args(argv)
@@ -258,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
     cv2.setNumThreads(1)
     detector = Detector(score_threshold=float(p["score_threshold"]), top_k=int(p["top_k"]), flips=bool(p["flips"]),
                         fold_tracked=True,  # every policy on the folded tracked pass (track.fold_bn) ...
-                        tracked_runtime=args.runtime)  # ... in this runtime (track.runtime)
+                        runtime=args.runtime)  # ... and the networks in this runtime (camera_node's runtime)
     seqs = []
     for seed in range(first, last + 1):
         scene = Scene(replace(SceneConfig.from_yaml(), seed=seed))
@@ -308,9 +316,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"seeds {out['seeds']}, {args.frames} consecutive frames each, {pace}, merge_after {track['merge_after']}; "
           f"load {out['load_at_start']:.1f} -> {out['load_at_end']:.1f}")
     print(f"CPU per call: tracked pass {pc['tracked_pass']:.2f} ms (torch, folded; unfolded stage 2: "
-          f"{pc['tracked_pass_unfolded']:.2f} ms; onnxruntime {pc['tracked_pass_onnxruntime']:.2f} ms, OpenCV DNN "
-          f"{pc['tracked_pass_opencv']:.2f} ms), full detection {pc['full_detection']:.2f} ms; the policies' tracked "
-          f"pass: {args.runtime}")
+          f"{pc['tracked_pass_unfolded']:.2f} ms; onnxruntime {pc['tracked_pass_onnxruntime']:.2f} ms), full detection "
+          f"{pc['full_detection']:.2f} ms (onnxruntime {pc['full_detection_onnxruntime']:.2f} ms); the policies' "
+          f"runtime: {args.runtime}")
     hdr = f"{'policy':<8}{'full/search/bg':>16}{'CPU ms/frame':>14}{'waits':>8}{'full':>7}{'recall':>9}" \
           f"{'precision':>11}{'mAP@0.5':>9}{'FP/frame':>10}{'acq delay':>11}"
     print(hdr)

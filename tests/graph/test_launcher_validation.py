@@ -201,17 +201,17 @@ def test_a_node_missing_from_its_prefix_is_named_and_nothing_is_written(tmp_path
 def test_the_real_time_profile_validates_and_builds_its_detector(tmp_path):
     """The shipped real-time profile (ccisac_bringup/config/realtime.yaml, docs/perf.md section 8) is a valid
     --config for every node it names, and camera_node's detector built from it is the profile's: full detections
-    in the background, the tracked pass exported to onnxruntime."""
+    in the background, the networks exported to onnxruntime."""
     from ccisac_camera import frame_pipeline
     from ccisac_msgs_py.paths import share_dir
 
     config = share_dir("ccisac_bringup") / "config" / "realtime.yaml"
     effective = validate_run(graph.build_params(config, {}, tmp_path), graph.GRAPH)
     cam = effective["camera_node"]
-    assert cam["track.background"] is True and cam["track.runtime"] == "onnxruntime"
+    assert cam["track.background"] is True and cam["runtime"] == "onnxruntime"
     tracker = frame_pipeline.build_detector(cam)
     try:
         assert tracker.background and tracker.search_every == cam["track.search_every"]
-        assert tracker.detector.model.__dict__["_tracked_runtime"].runtime == "onnxruntime"
+        assert tracker.detector.model.__dict__["_exported"].runtime == "onnxruntime"
     finally:
         tracker.close()

@@ -9,4 +9,4 @@ camera_node:
     track.search_every: 3        # with no track held, a full detection at most every 3rd frame
     track.merge_after: 2         # merged at the start of the 2nd frame after its own
     track.fold_bn: true          # the tracked pass with batch norm folded
-    track.runtime: onnxruntime   # ... exported to ONNX and run by onnxruntime (docs/camera.md)
+    runtime: onnxruntime         # the detector's networks exported to ONNX, run by onnxruntime (docs/camera.md)

@@ -95,9 +95,9 @@ NODE_PARAMS = (
           "track.merge_after frames later (no frame waits for one); false: in the frame that needs one"),
     Param("track.fold_bn", "true: the tracked pass on stage 2 with batch norm folded into its convolutions "
           "(faster; equal to float rounding, not bit for bit)"),
-    Param("track.runtime", "runtime of the tracked pass's stage 2: torch (eager), onnxruntime or opencv (the "
-          "batch-norm folded stage 2 exported to ONNX; faster; equal to float rounding, not bit for bit)",
-          choices=("torch", "onnxruntime", "opencv")),
+    Param("runtime", "runtime of the two-stage detector's networks: torch (eager), or onnxruntime (stage 1 and the "
+          "batch-norm folded stage 2 exported to ONNX, the full and the tracked pass; faster; equal to float "
+          "rounding, not bit for bit)", choices=("torch", "onnxruntime")),
     Param("track.search_every", "with no track held, a full detection at most every n frames", lo=1, hi=10_000),
     Param("track.merge_after", "a background full detection is merged at the start of the n-th frame after its "
           "own, waiting there if it has not landed", lo=1, hi=100),

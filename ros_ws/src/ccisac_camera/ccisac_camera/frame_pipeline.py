@@ -110,7 +110,7 @@ def build_detector(params: dict):
         return TrackedDetector(OnnxDetector.from_params(params, threshold), full_every=1)
     return TrackedDetector(
         Detector(params["weights"] or None, threshold, int(params["top_k"]), num_threads=1, flips=params["flips"],
-                 fold_tracked=params["track.fold_bn"], tracked_runtime=params["track.runtime"]),
+                 fold_tracked=params["track.fold_bn"], runtime=params["runtime"]),
         full_every=int(params["track.full_every"]), passes=int(params["track.passes"]),
         max_gap_s=float(params["track.max_gap_s"]), search_every=int(params["track.search_every"]),
         background=params["track.background"], merge_after=int(params["track.merge_after"]),

@@ -27,7 +27,7 @@ camera_node:
     track.search_every: 1        # with no track held, a full detection at most every n-th frame (realtime: 3)
     track.merge_after: 2         # a background full detection is merged at the start of the 2nd frame after its own (waits there if late)
     track.fold_bn: false         # true: the tracked pass with batch norm folded (faster; equal to float rounding only)
-    track.runtime: torch         # onnxruntime / opencv: the folded stage 2 exported to ONNX for the tracked pass (faster; float rounding)
+    runtime: torch               # onnxruntime: the detector's networks exported to ONNX, full and tracked pass (faster; float rounding)
     publish_image: compressed    # none | compressed | raw; JPEG keeps MCAP logs usable (~60 KB/frame)
     image_every_n: 1             # publish every n-th full frame
     jpeg_quality: 85             # of frames encoded here: recorded sources, occluded frames, image_camera_jpeg false

@@ -55,13 +55,13 @@ class Detector:
     (:data:`~.model.RECENTRED_FLIPS`; False only for the ablation, ``ccisac-eval-detector --no-flips``).
     ``fold_tracked``: the tracked pass (:meth:`TwoStageDetector.detect_at`) on a copy of stage 2 with batch norm
     folded into its convolutions (:meth:`TwoStageDetector.fold_tracked_pass`): faster, equal to float rounding
-    only, so off by default (the offline figures keep the unfolded pass bit for bit). ``tracked_runtime``: the
-    tracked pass's stage 2 in torch (default) or, exported to ONNX, in onnxruntime / OpenCV DNN
-    (:meth:`TwoStageDetector.compile_tracked_pass`; implies the folded copy)."""
+    only, so off by default (the offline figures keep the unfolded pass bit for bit). ``runtime``: the networks in
+    torch (default) or, exported to ONNX, in onnxruntime, the tracked pass and the full detection
+    (:meth:`TwoStageDetector.compile_runtime`; implies the folded copy; equal to float rounding only)."""
 
     def __init__(self, weights: str | Path | None = None, score_threshold: float = DEFAULT_SCORE_THRESHOLD,
                  top_k: int = TOP_K, num_threads: int | None = None, flips: bool = RECENTRED_FLIPS,
-                 fold_tracked: bool = False, tracked_runtime: str = "torch"):
+                 fold_tracked: bool = False, runtime: str = "torch"):
         if not 0.0 <= score_threshold <= 1.0:
             raise ValueError(f"score_threshold: expected a value in [0, 1], got {score_threshold}")
         if top_k < 1:
@@ -77,8 +77,8 @@ class Detector:
         except Exception as exc:  # noqa: BLE001 - torch raises pickle, zip and key errors for foreign files
             raise ValueError(f"{path}: not detector weights of this model ({exc})") from None
         self.model.eval()
-        if tracked_runtime != "torch":
-            self.model.compile_tracked_pass(tracked_runtime)  # folded, exported, run in that runtime
+        if runtime != "torch":
+            self.model.compile_runtime(runtime)  # stage 1 and the folded stage 2 exported, run in that runtime
         elif fold_tracked:
             self.model.fold_tracked_pass()  # the tracked pass with batch norm folded (TwoStageDetector.detect_at)
         self.weights_path = path

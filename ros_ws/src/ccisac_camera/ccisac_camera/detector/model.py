@@ -206,10 +206,23 @@ class RefineNet(nn.Module):
         """One patch (1, 3, 96, 96) and its horizontal, vertical and double flips as one batch of 4 (flip
         test-time augmentation): each flipped box is mapped back (the flipped axis' offset changes sign), and
         the four scores (probabilities) and boxes are averaged. Returns (score (), box (4,) [BOX_UNIT_PX])."""
-        score, box = self(torch.cat([x, x.flip(3), x.flip(2), x.flip(2).flip(3)]))
-        sign = torch.tensor([[1.0, 1.0], [-1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])  # (dx, dy) of each flip
-        box = torch.cat([box[:, :2] * sign, box[:, 2:]], dim=1)
-        return torch.sigmoid(score).mean(), box.mean(dim=0)
+        return flip_average(*self(flip_batch(x)))
+
+
+def flip_batch(x: torch.Tensor) -> torch.Tensor:
+    """One patch (1, 3, 96, 96) -> (4, 3, 96, 96): it, its horizontal, vertical and double flip."""
+    return torch.cat([x, x.flip(3), x.flip(2), x.flip(2).flip(3)])
+
+
+#: The sign of (dx, dy) in each flip of :func:`flip_batch`.
+FLIP_SIGNS = ((1.0, 1.0), (-1.0, 1.0), (1.0, -1.0), (-1.0, -1.0))
+
+
+def flip_average(score_logits: torch.Tensor, boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Stage 2's outputs on :func:`flip_batch` (logits (4,), boxes (4, 4)) -> the mean probability () and the mean
+    box (4,) [BOX_UNIT_PX], each flipped box mapped back (the flipped axis' offset changes sign)."""
+    box = torch.cat([boxes[:, :2] * torch.tensor(FLIP_SIGNS), boxes[:, 2:]], dim=1)
+    return torch.sigmoid(score_logits).mean(), box.mean(dim=0)
 
 
 def load_compatible(model: nn.Module, state: dict) -> list[str]:
@@ -281,8 +294,12 @@ class TwoStageDetector(nn.Module):
         the mean over the patch and its flips, as the box (:meth:`_regress`), and the first pass only ranks
         the candidates; without, the score is the first pass's.
         """
-        self.eval()
-        logits = self.coarse(self.coarse_input(rgb))[0, 0]
+        exported = self.__dict__.get("_exported")  # the networks in onnxruntime (compile_runtime)
+        if exported is None:
+            self.eval()
+            logits = self.coarse(self.coarse_input(rgb))[0, 0]
+        else:
+            logits = torch.from_numpy(exported.coarse(self.coarse_input(rgb).numpy()))[0, 0]
         pooled = nn.functional.max_pool2d(logits[None, None], 3, 1, 1)[0, 0]
         peaks = torch.nonzero(logits == pooled)
         if len(peaks) == 0:
@@ -293,6 +310,11 @@ class TwoStageDetector(nn.Module):
         centres = [((int(c) + 0.5) * cell, (int(r) + 0.5) * cell) for r, c in peaks[order].tolist()]
         patches = np.stack([self.patch_at(rgb, cx, cy) for cx, cy in centres])
         x = torch.from_numpy(patches).permute(0, 3, 1, 2).float() / 255.0
+        if exported is not None:
+            scores = torch.sigmoid(torch.from_numpy(exported.scores(x.numpy())))
+            i = int(torch.argmax(scores))
+            box = exported.refine(x[i:i + 1].numpy())[1][0]  # the dense box head on the winner only
+            return self._regress(rgb, *centres[i], float(scores[i]), box, refine_passes, flips)
         score_logit, maps = self.refine.score_and_maps(x)
         scores = torch.sigmoid(score_logit)
         i = int(torch.argmax(scores))
@@ -317,24 +339,25 @@ class TwoStageDetector(nn.Module):
                 block[1] = nn.Identity()
         self.__dict__["_tracked_refine"] = folded.eval()
 
-    def compile_tracked_pass(self, runtime: str) -> None:
-        """Run the first stage-2 pass of :meth:`detect_at` in ``runtime`` (``tracked_runtime.RUNTIMES``): the folded
-        copy of :meth:`fold_tracked_pass` exported to ONNX and run by onnxruntime or OpenCV DNN
-        (``tracked_runtime.TrackedRuntime``; equal to the folded torch pass to float rounding). ``"torch"`` keeps
-        the folded torch pass. Like the folded copy, dropped by :meth:`train` and kept out of the state dict."""
-        from .tracked_runtime import RUNTIMES, TrackedRuntime
+    def compile_runtime(self, runtime: str) -> None:
+        """Run the detector's networks in ``runtime`` (``exported.RUNTIMES``): ``"onnxruntime"`` exports stage 1 and
+        the folded copy of stage 2 (:meth:`fold_tracked_pass`) to ONNX and runs :meth:`detect_boxes` and
+        :meth:`detect_at` on them (``exported.ExportedDetector``; equal to the torch passes to float rounding);
+        ``"torch"`` keeps torch, with the folded tracked pass. Like the folded copy, dropped by :meth:`train` and kept
+        out of the state dict."""
+        from .exported import RUNTIMES, ExportedDetector
 
         if runtime not in RUNTIMES:
-            raise ValueError(f"tracked runtime {runtime!r}: expected one of {RUNTIMES}")
+            raise ValueError(f"detector runtime {runtime!r}: expected one of {RUNTIMES}")
         self.fold_tracked_pass()
-        self.__dict__.pop("_tracked_runtime", None)
+        self.__dict__.pop("_exported", None)
         if runtime != "torch":
-            self.__dict__["_tracked_runtime"] = TrackedRuntime(self.__dict__["_tracked_refine"], runtime)
+            self.__dict__["_exported"] = ExportedDetector(self.coarse, self.__dict__["_tracked_refine"], runtime)
 
     def train(self, mode: bool = True):
         if mode:
             self.__dict__.pop("_tracked_refine", None)
-            self.__dict__.pop("_tracked_runtime", None)
+            self.__dict__.pop("_exported", None)
         return super().train(mode)
 
     @torch.inference_mode()
@@ -355,10 +378,10 @@ class TwoStageDetector(nn.Module):
         # a prediction can leave the frame (a UAV flying out): the patch stays centred on the frame
         ccx, ccy = float(round(min(max(cx, 0.0), w - 1.0))), float(round(min(max(cy, 0.0), h - 1.0)))
         patch = self._patch_tensor(rgb, ccx, ccy)
-        runtime = self.__dict__.get("_tracked_runtime")  # the exported pass (compile_tracked_pass)
-        if runtime is not None:
-            logit, box = runtime(patch)
-            return self._regress(rgb, ccx, ccy, stable_sigmoid(logit), box, refine_passes, flips)
+        exported = self.__dict__.get("_exported")  # the networks in onnxruntime (compile_runtime)
+        if exported is not None:
+            logit, box = exported.refine(patch.numpy())
+            return self._regress(rgb, ccx, ccy, stable_sigmoid(float(logit[0])), box[0], refine_passes, flips)
         score_logit, maps = refine.score_and_maps(patch)
         box = refine.dense_box(maps)["box"][0]
         return self._regress(rgb, ccx, ccy, float(torch.sigmoid(score_logit[0])), box, refine_passes, flips)
@@ -374,6 +397,13 @@ class TwoStageDetector(nn.Module):
         With ``flips``: :meth:`RefineNet.flip_averaged` (the patch and its three flips, averaged).
         """
         x = self._patch_tensor(rgb, cx, cy)
+        exported = self.__dict__.get("_exported")  # the networks in onnxruntime (compile_runtime)
+        if exported is not None:
+            if not flips:
+                return float("nan"), (exported.refine(x.numpy())[1][0] * BOX_UNIT_PX).tolist()
+            logits, boxes = exported.refine(flip_batch(x).numpy())
+            score, box = flip_average(torch.from_numpy(logits), torch.from_numpy(boxes))
+            return float(score), (box * BOX_UNIT_PX).tolist()
         if not flips:
             return float("nan"), (self.refine(x)[1][0] * BOX_UNIT_PX).tolist()
         score, box = self.refine.flip_averaged(x)
