@@ -22,8 +22,8 @@ arrive at camera_node; ``--no-pace``: back to back). Torch and OpenCV run on one
 
 Also printed: the CPU time [ms] of one tracked pass (``TwoStageDetector.detect_at``, camera_node's
 ``track.passes``; folded, unfolded and in onnxruntime) and of one full detection (torch and onnxruntime), median
-of interleaved blocks, on frames with the UAV in view. ``--runtime``: the policies' networks (camera_node's
-``runtime``).
+of interleaved blocks, on frames with the UAV in view, and two parts of the full detection (stage 1; the re-centred
+pass on the patch and its flips) in both. ``--runtime``: the policies' networks (camera_node's ``runtime``).
 Default policies: ``old`` (full_every 10, synchronous, a full pass on every frame with no track),
 ``new`` (camera_node.yaml's ``track.*``), ``full`` (a full detection on every frame: the evaluation protocol).
 
@@ -153,10 +153,20 @@ def pass_cpu_ms(detector, frames, passes: int, blocks: int = 7, reps: int = 20) 
     def full(m):
         return lambda rgb, gt: m.detect_boxes(rgb, detector.top_k, flips=detector.flips)
 
+    def stage1(m):  # the full detection's stage 1 alone (its input made as there)
+        exported = m.__dict__.get("_exported")
+        if exported is None:
+            return lambda rgb, gt: m.coarse(m.coarse_input(rgb))
+        return lambda rgb, gt: exported.coarse(m.coarse_input(rgb).numpy())
+
+    def flip_pass(m):  # the full detection's re-centred pass on the patch and its 3 flips, at the truth's centre
+        return lambda rgb, gt: m._recentred_pass(rgb, (gt[0] + gt[2]) / 2, (gt[1] + gt[3]) / 2, True)
+
     models = {r: copy_with(r) for r in RUNTIMES}
     fns = {"tracked_pass": tracked(models["torch"]), "tracked_pass_unfolded": tracked(copy_with(None)),
            **{f"tracked_pass_{r}": tracked(models[r]) for r in RUNTIMES[1:]},
-           "full_detection": full(models["torch"]), **{f"full_detection_{r}": full(models[r]) for r in RUNTIMES[1:]}}
+           "full_detection": full(models["torch"]), **{f"full_detection_{r}": full(models[r]) for r in RUNTIMES[1:]},
+           **{f"{part.__name__}_{r}": part(models[r]) for part in (stage1, flip_pass) for r in RUNTIMES}}
     times = {k: [] for k in fns}
     for fn in fns.values():
         for rgb, gt in sample[:3]:
@@ -317,8 +327,9 @@ def main(argv: list[str] | None = None) -> int:
           f"load {out['load_at_start']:.1f} -> {out['load_at_end']:.1f}")
     print(f"CPU per call: tracked pass {pc['tracked_pass']:.2f} ms (torch, folded; unfolded stage 2: "
           f"{pc['tracked_pass_unfolded']:.2f} ms; onnxruntime {pc['tracked_pass_onnxruntime']:.2f} ms), full detection "
-          f"{pc['full_detection']:.2f} ms (onnxruntime {pc['full_detection_onnxruntime']:.2f} ms); the policies' "
-          f"runtime: {args.runtime}")
+          f"{pc['full_detection']:.2f} ms (onnxruntime {pc['full_detection_onnxruntime']:.2f} ms), of it stage 1 "
+          f"{pc['stage1_torch']:.2f} ms ({pc['stage1_onnxruntime']:.2f}) and the flip pass {pc['flip_pass_torch']:.2f} "
+          f"ms ({pc['flip_pass_onnxruntime']:.2f}); the policies' runtime: {args.runtime}")
     hdr = f"{'policy':<8}{'full/search/bg':>16}{'CPU ms/frame':>14}{'waits':>8}{'full':>7}{'recall':>9}" \
           f"{'precision':>11}{'mAP@0.5':>9}{'FP/frame':>10}{'acq delay':>11}"
     print(hdr)
