@@ -5,8 +5,9 @@ In torch eager, stage 2 (:class:`~.model.RefineNet`: backbone, score MLP, dense 
 patch is ~40 operator calls on maps of at most 96 x 96, ~2 ms of CPU, of which the convolutions are most and the
 per-call dispatch the rest; a full detection runs it on the :data:`~.model.TOP_K` candidates, on the winner and
 on the re-centred patch's four flips, after stage 1 (:class:`~.model.CoarseNet`) on the downscaled frame.
-Exported once to ONNX, each network runs as one onnxruntime call (one thread, as camera_node), whose kernels are
-also faster on these small maps (docs/camera.md). Three graphs, all from the batch-norm folded copy of stage 2
+Exported once to ONNX, each network runs as one onnxruntime call (one thread, as camera_node): stage 1, the
+candidates' scores and the tracked pass cost less there, the 4-flip pass about the same (docs/camera.md,
+docs/perf.md section 8). Three graphs, all from the batch-norm folded copy of stage 2
 (:meth:`~.model.TwoStageDetector.fold_tracked_pass`) and stage 1 as it is:
 
 * ``coarse``: the stage-1 input (1, 3, H', W') -> the logit map (1, 1, H' / 8, W' / 8) ((1, 3, 272, 480) for the
