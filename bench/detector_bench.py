@@ -243,6 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from ccisac_camera.detector.evaluate import summarise
+    from ccisac_camera.detector.exported import RUNTIMES
     from ccisac_camera.detector.infer import Detector
     from ccisac_camera.detector.train import MIN_VISIBLE_FRACTION, _parse_seeds, gt_box_px
     from ccisac_camera.render import Renderer
@@ -260,7 +261,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-pace", action="store_true", help="frames back to back (waits then count the worst case)")
     ap.add_argument("--policy", type=parse_policy, action="append", default=None,
                     help=f"NAME=FULL_EVERY,SEARCH_EVERY,BACKGROUND (default: old=10,1,0 {new} full=1,1,0)")
-    ap.add_argument("--runtime", choices=("torch", "onnxruntime"), default="torch",
+    ap.add_argument("--runtime", choices=RUNTIMES, default="torch",
                     help="the policies' detector networks: torch (the folded tracked pass) or exported (runtime)")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--base", help="compare the tracked pass with model.py of this git revision (no policies)")

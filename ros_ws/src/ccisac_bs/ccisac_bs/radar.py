@@ -112,10 +112,9 @@ def os_cfar_factor(pfa: float, n_train: int, k: int) -> float:
 
 
 @functools.lru_cache(maxsize=16)
-def _n_eff_cached(guard_r: int, train_r: int, guard_d: int, train_d: int) -> float:
-    rc = RadarConfig(cfar_guard_range=guard_r, cfar_train_range=train_r, cfar_guard_doppler=guard_d,
-                     cfar_train_doppler=train_d)
-    return effective_training_cells(cfar_geometry(rc)[2])
+def _n_eff_cached(rcfg: RadarConfig) -> float:
+    """:func:`effective_training_cells` of the configuration's CFAR window, cached as :func:`cfar_geometry` is."""
+    return effective_training_cells(cfar_geometry(rcfg)[2])
 
 
 @functools.lru_cache(maxsize=16)
@@ -171,8 +170,7 @@ def cfar_threshold(power: np.ndarray, rcfg: RadarConfig, wrap_range: bool) -> tu
     """
     hr, hd, mask = cfar_geometry(rcfg)
     n_train = int(mask.sum())
-    n_eff = _n_eff_cached(rcfg.cfar_guard_range, rcfg.cfar_train_range, rcfg.cfar_guard_doppler,
-                          rcfg.cfar_train_doppler)
+    n_eff = _n_eff_cached(rcfg)
     p = _wrap_pad(power, hr if wrap_range else 0, hd)
     if rcfg.cfar == "ca":
         c = np.zeros((p.shape[0] + 1, p.shape[1] + 1))
@@ -277,8 +275,7 @@ def cfar_detect_batch(batch: FastBatch, cfg: PhysicsConfig) -> list[Peak | None]
     b, n_rows, n_c = power.shape
     hr, hd, mask = cfar_geometry(rcfg)
     n_train = int(mask.sum())
-    n_eff = _n_eff_cached(rcfg.cfar_guard_range, rcfg.cfar_train_range, rcfg.cfar_guard_doppler,
-                          rcfg.cfar_train_doppler)
+    n_eff = _n_eff_cached(rcfg)
     p = np.concatenate([power[:, :, n_c - hd:], power, power[:, :, :hd]], axis=2) if hd else power
     c = np.zeros((b, p.shape[1] + 1, p.shape[2] + 1))
     c[:, 1:, 1:] = np.cumsum(np.cumsum(p, axis=1), axis=2)

@@ -90,7 +90,7 @@ def read_recording(path: Path, allow_partial: bool, flight_offset: int = 0) -> d
     beams: list[tuple[int, int, int, int]] = []  # (stamp, log_time, beams_scanned, phase)
     snr_db: list[float] = []  # of the valid ESI
 
-    scan_modes: list[str] = []  # bs_node's config.scan_mode, per diagnostics status
+    scan_mode: list[str | None] = [None]  # bs_node's config.scan_mode in the last diagnostics status that has it
 
     def collect(rec, value) -> None:
         if rec.topic == topics.BEAM.name:
@@ -103,7 +103,9 @@ def read_recording(path: Path, allow_partial: bool, flight_offset: int = 0) -> d
             arr = rec.deserialize()
         except Exception:  # noqa: BLE001 - a damaged diagnostics record says nothing of the configuration
             return
-        scan_modes.extend(kv.value for st in arr.status for kv in st.values if kv.key == topics.CONFIG_SCAN_MODE_KEY)
+        found = [kv.value for st in arr.status for kv in st.values if kv.key == topics.CONFIG_SCAN_MODE_KEY]
+        if found:
+            scan_mode[0] = found[-1]
 
     report = ReadReport()
     if not path.is_file():
@@ -120,7 +122,7 @@ def read_recording(path: Path, allow_partial: bool, flight_offset: int = 0) -> d
     return {"table": table, "truth_box": extra["truth_box"], "in_view": extra["in_view"],
             "visible_fraction": extra["visible_fraction"], "beams": beams,
             "snr_db": snr_db, "partial": report.partial, "error": report.error, "rejected": rejected + bad,
-            "frames": len(table), "run": run_of(slots, scan_modes[-1] if scan_modes else None)}
+            "frames": len(table), "run": run_of(slots, scan_mode[0])}
 
 
 def slot_records(by_topic: dict, flight_offset: int = 0) -> tuple[list, int]:

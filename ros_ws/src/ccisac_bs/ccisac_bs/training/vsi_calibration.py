@@ -109,11 +109,12 @@ def calibrate_uncertainty(model: VsiUncertainty, table: datasets.FrameTable, fra
     if len(va) < 10:
         raise ValueError(f"calibrate_uncertainty: {len(va)} validation frames with a VSI (expected >= 10)")
     e_va = normalised_errors(table, va)
+    feats = table_features(table, va)
     model.scale.fill_(1.0)
-    raw = model.sigma(table_features(table, va))
+    raw = model.sigma(feats)
     scale = calibrate_scale(raw, e_va, criterion=criterion)
     model.scale.copy_(torch.as_tensor(scale, dtype=torch.float32))
-    sig = model.sigma(table_features(table, va))
+    sig = model.sigma(feats)
     vsi, truth = table.vsi[va], table.truth[va, :2]
     cells = {f"s{s}": sigma_cells(sig, vsi[:, 0], vsi[:, 1], s) for s in levels}
     beams = rule_beams(vsi, truth, cells, levels)
@@ -127,15 +128,16 @@ def calibrate_uncertainty(model: VsiUncertainty, table: datasets.FrameTable, fra
     return model.eval()
 
 
-def recalibration_split(head: VsiUncertainty, fractions, split_seed: int | None) -> tuple[tuple, int]:
+def recalibration_split(head: VsiUncertainty, fractions, split_seed: int | None,
+                        default_seed: int = 0) -> tuple[tuple, int]:
     """The (fractions, split seed) a recalibration of ``head`` must use: those it was trained with (its ``info``),
     so that its validation flights are ones it did not train on. ``split_seed`` (the command line's, or None) must
-    agree; ``fractions`` is the fallback for a head without a record."""
+    agree; ``fractions`` and ``split_seed`` (else ``default_seed``) are the fallback for a head without a record."""
     rec_seed, rec_fr = head.info.get("split_seed"), head.info.get("fractions")
     if rec_seed is not None and split_seed is not None and int(split_seed) != int(rec_seed):
         raise ValueError(f"--split-seed {split_seed}: the shipped head was trained on the split of seed {rec_seed} "
                          "(recalibrating on another split would read its training flights as validation)")
-    seed = int(rec_seed if rec_seed is not None else (0 if split_seed is None else split_seed))
+    seed = int(rec_seed if rec_seed is not None else (default_seed if split_seed is None else split_seed))
     return (tuple(float(x) for x in rec_fr) if rec_fr else tuple(fractions)), seed
 
 
@@ -170,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if args.recalibrate:
             head = VsiUncertainty.load(SOURCE_WEIGHTS_DIR / f"{UNCERTAINTY_NAME}.json")
-            fractions, split_seed = recalibration_split(head, fractions, split_seed)
+            fractions, split_seed = recalibration_split(head, fractions, split_seed, int(cfg["split_seed"]))
             model = calibrate_uncertainty(head, table, fractions, split_seed, criterion=args.criterion)
         else:
             split_seed = int(cfg["split_seed"]) if split_seed is None else split_seed

@@ -41,15 +41,6 @@ RUNTIMES = ("torch", "onnxruntime")
 EXPORT_OPSET = 17
 
 
-class _Coarse(nn.Module):
-    def __init__(self, coarse: CoarseNet):
-        super().__init__()
-        self.coarse = coarse
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.coarse(x)
-
-
 class _Scores(nn.Module):
     def __init__(self, refine: RefineNet):
         super().__init__()
@@ -83,22 +74,20 @@ def export_graph(module: nn.Module, example: torch.Tensor, outputs: list[str], d
 
 class ExportedDetector:
     """Stage 1 (``coarse``) and the folded stage 2 (``refine``) in onnxruntime, one thread: :meth:`coarse`,
-    :meth:`scores`, :meth:`refine` (module docstring for the shapes). ``runtime``: one of :data:`RUNTIMES` but
-    ``torch``."""
+    :meth:`scores`, :meth:`refine` (module docstring for the shapes)."""
 
-    def __init__(self, coarse: CoarseNet, refine: RefineNet, runtime: str = "onnxruntime"):
-        if runtime not in RUNTIMES[1:]:
-            raise ValueError(f"detector runtime {runtime!r}: expected one of {RUNTIMES}")
+    runtime = "onnxruntime"
+
+    def __init__(self, coarse: CoarseNet, refine: RefineNet):
         try:
             import onnxruntime as ort
         except ImportError as exc:  # pragma: no cover - pinned in requirements.lock
             raise ValueError(f"detector runtime 'onnxruntime': the package is not installed ({exc})") from None
-        self.runtime = runtime
         opts = ort.SessionOptions()
         opts.intra_op_num_threads = opts.inter_op_num_threads = 1
         opts.log_severity_level = 3  # errors only
         patch = torch.zeros(1, 3, PATCH_PX, PATCH_PX)
-        graphs = {"coarse": export_graph(_Coarse(coarse), torch.zeros(1, 3, *COARSE_INPUT_HW), ["logits"],
+        graphs = {"coarse": export_graph(coarse, torch.zeros(1, 3, *COARSE_INPUT_HW), ["logits"],
                                          {2: "height", 3: "width"}),  # any frame size, as the torch stage 1
                   "scores": export_graph(_Scores(refine), patch, ["score"], {0: "batch"}),
                   "refine": export_graph(_Refine(refine), patch, ["score", "box"], {0: "batch"})}
@@ -116,5 +105,4 @@ class ExportedDetector:
 
     def refine(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Patches (B, 3, 96, 96) float32 in [0, 1] -> (score logits (B,), boxes (B, 4) [BOX_UNIT_PX])."""
-        score, box = self._sessions["refine"].run(None, {"x": x})
-        return score, box
+        return tuple(self._sessions["refine"].run(None, {"x": x}))

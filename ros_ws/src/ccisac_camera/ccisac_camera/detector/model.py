@@ -352,7 +352,7 @@ class TwoStageDetector(nn.Module):
         self.fold_tracked_pass()
         self.__dict__.pop("_exported", None)
         if runtime != "torch":
-            self.__dict__["_exported"] = ExportedDetector(self.coarse, self.__dict__["_tracked_refine"], runtime)
+            self.__dict__["_exported"] = ExportedDetector(self.coarse, self.__dict__["_tracked_refine"])
 
     def train(self, mode: bool = True):
         if mode:
